@@ -1,0 +1,31 @@
+// Portability macros for the header-only numerical core.
+//
+// Every routine in csrc/core is written once and compiled both by the host compiler (CPU
+// launchers) and by nvcc (CUDA launchers), so the CPU test-suite exercises the exact math
+// that runs on the GPU.
+#pragma once
+
+#if defined(__CUDACC__) || defined(__HIPCC__)
+#define PROCRUSTES_HD __host__ __device__ __forceinline__
+#else
+#define PROCRUSTES_HD inline
+#endif
+
+// Eigen's fixed-size types are usable in device code; tell it not to emit host-only asserts.
+#ifndef EIGEN_NO_DEBUG
+#define EIGEN_NO_DEBUG
+#endif
+#include <Eigen/Core>
+#include <Eigen/Geometry>  // cross products
+
+namespace procrustes {
+namespace core {
+
+// All per-item math runs in double, whatever the storage dtype: a 3x3 problem is latency
+// bound, so double costs almost nothing on a CPU, and it keeps float32 results within
+// rounding of a float64 reference even for ill-conditioned covariances.
+using Mat3 = Eigen::Matrix<double, 3, 3>;
+using Vec3 = Eigen::Matrix<double, 3, 1>;
+
+}  // namespace core
+}  // namespace procrustes

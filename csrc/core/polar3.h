@@ -1,0 +1,67 @@
+// Special (or orthogonal) polar factor of a 3x3 matrix and its vector-Jacobian product.
+//
+// Forward: R = U' V^T, the rotation nearest to M, from the signed SVD. U' = U (special) or
+// U diag(1, 1, sign sigma3) (reflections allowed); sigma' are the matching det-corrected
+// singular values, so M = U' diag(sigma') V^T in both cases.
+//
+// Backward (docs/derivations.md, section 2): with H = U'^T G V,
+//   dL/dM = U' [ (H - H^T)_ij * d(sigma'_i + sigma'_j) ] V^T,
+// where d(t) = t / (t^2 + eps^2) is 1/t damped near zero, eps = kPolarDamping * ||M||_F.
+// Only sums of singular values appear, so repeated singular values are harmless; the damping
+// bounds the gradient where the rotation itself is undetermined (rank <= 1, or a planar set
+// whose best proper fit needs a reflection).
+#pragma once
+
+#include "macros.h"
+#include "svd3.h"
+
+namespace procrustes {
+namespace core {
+
+// Relative to ||M||_F, so the damping is invariant to the units of the points.
+constexpr double kPolarDamping = 1e-5;
+
+struct Polar3 {
+  Mat3 R;        // nearest rotation (or orthogonal matrix)
+  Mat3 V;        // right singular vectors
+  Vec3 sigma_p;  // det-corrected singular values sigma'
+};
+
+PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
+  const SignedSvd3 svd = signed_svd3(M);
+  Mat3 U = svd.U;
+  Vec3 sp = svd.sigma;
+  if (allow_reflection && sp(2) < 0.0) {
+    U.col(2) = -U.col(2);
+    sp(2) = -sp(2);
+  }
+  Polar3 out;
+  out.R = U * svd.V.transpose();
+  out.V = svd.V;
+  out.sigma_p = sp;
+  return out;
+}
+
+PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
+  const double den = t * t + eps * eps;
+  return den > 0.0 ? t / den : 0.0;
+}
+
+// dL/dM given G = dL/dR and the factors saved by the forward (U' is recovered as R V).
+PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const Vec3& sigma_p) {
+  const Mat3 Up = R * V;
+  const Mat3 H = Up.transpose() * G * V;
+  const double eps = kPolarDamping * sigma_p.norm();
+  Mat3 Omega = Mat3::Zero();
+  const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
+  for (int k = 0; k < 3; ++k) {
+    const int i = pairs[k][0], j = pairs[k][1];
+    const double w = (H(i, j) - H(j, i)) * damped_reciprocal(sigma_p(i) + sigma_p(j), eps);
+    Omega(i, j) = w;
+    Omega(j, i) = -w;
+  }
+  return Up * Omega * V.transpose();
+}
+
+}  // namespace core
+}  // namespace procrustes

@@ -1,0 +1,108 @@
+r"""Weighted rigid (and similarity) alignment of corresponding point sets.
+
+Convention, used everywhere in the library: points are rows, ``X, Y`` of shape (..., P, 3),
+and the alignment of X onto Y is
+
+    aligned = s * X @ R^T + t        (point by point: s R x_p + t),
+
+minimising ``sum_p w_p |s R x_p + t - y_p|^2``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+
+from . import _registration  # noqa: F401  (registers autograd and fake kernels)
+from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
+
+MIN_POINTS = 3
+
+
+class KabschResult(NamedTuple):
+    """Result of :func:`kabsch`: ``aligned = scale * X @ rotation^T + translation``."""
+
+    rotation: torch.Tensor  # (..., 3, 3)
+    translation: torch.Tensor  # (..., 3)
+    scale: torch.Tensor  # (...); ones unless scale=True
+
+
+def _prepare(fn, X, Y, weights):
+    check_floating_tensor(X, "X", fn)
+    check_floating_tensor(Y, "Y", fn)
+    for name, t in (("X", X), ("Y", Y)):
+        if t.dim() < 2 or t.shape[-1] != 3:
+            raise ValueError(f"{fn}: {name} must have shape (..., P, 3) (points as rows); got {tuple(t.shape)}")
+    P = X.shape[-2]
+    if Y.shape[-2] != P:
+        raise ValueError(
+            f"{fn}: X and Y must have the same number of points P; got X {tuple(X.shape)} (P={P}) "
+            f"and Y {tuple(Y.shape)} (P={Y.shape[-2]})"
+        )
+    if P < MIN_POINTS:
+        raise ValueError(f"{fn}: needs at least {MIN_POINTS} points per set to determine a rotation; got P={P}")
+    shapes = {"X": X.shape[:-2], "Y": Y.shape[:-2]}
+    if weights is not None:
+        check_floating_tensor(weights, "weights", fn)
+        if weights.dim() < 1 or weights.shape[-1] != P:
+            raise ValueError(f"{fn}: weights must have shape (..., P) with P={P}; got {tuple(weights.shape)}")
+        shapes["weights"] = weights.shape[:-1]
+    check_same_device(fn, X=X, Y=Y, weights=weights)
+    batch = broadcast_batch_shapes(fn, **shapes)
+    compute, out = compute_dtypes(X, Y, weights)
+
+    def flat(t, tail):
+        return t.to(compute).expand(*batch, *tail).reshape(-1, *tail)
+
+    Xf, Yf = flat(X, (P, 3)), flat(Y, (P, 3))
+    wf = None if weights is None else flat(weights, (P,))
+    return Xf, Yf, wf, batch, out
+
+
+def kabsch(
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    weights: Optional[torch.Tensor] = None,
+    *,
+    scale: bool = False,
+    allow_reflection: bool = False,
+) -> KabschResult:
+    r"""Rotation R, translation t and scale s minimising ``sum_p w_p |s R x_p + t - y_p|^2``.
+
+    The weighted Kabsch solution: with weighted centroids ``xbar, ybar`` and covariance
+    ``M = sum_p w_p (y_p - ybar)(x_p - xbar)^T``, ``R = special_procrustes(M)``,
+    ``s = tr(R^T M) / sum_p w_p |x_p - xbar|^2`` (Umeyama) when ``scale=True`` else 1, and
+    ``t = ybar - s R xbar``.
+
+    Args:
+        X, Y: (..., P, 3) corresponding points as rows, P >= 3; batch dims broadcast.
+        weights: optional (..., P), non-negative. They enter the objective once (not
+            squared); a zero weight is exactly the same as deleting the point. If every weight
+            of an item is zero the problem is empty: R = I, t = 0, s = 1, zero gradients.
+        scale: also fit a similarity scale (Umeyama). A collapsed X (all points equal) gives s = 1.
+        allow_reflection: allow det(R) = -1.
+
+    Returns:
+        :class:`KabschResult` (rotation (..., 3, 3), translation (..., 3), scale (...)).
+
+    Raises ``TypeError`` for non-floating inputs and ``ValueError`` for wrong shapes, devices,
+    negative weights or P < 3. A NaN or Inf in one item makes that item's outputs NaN only.
+    """
+    fn = "kabsch"
+    Xf, Yf, wf, batch, out = _prepare(fn, X, Y, weights)
+    R, t, s, _ = torch.ops.procrustes.kabsch(Xf, Yf, wf, bool(scale), bool(allow_reflection))
+    return KabschResult(R.reshape(*batch, 3, 3).to(out), t.reshape(*batch, 3).to(out), s.reshape(batch).to(out))
+
+
+def align_points(
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    weights: Optional[torch.Tensor] = None,
+    *,
+    scale: bool = False,
+    allow_reflection: bool = False,
+) -> torch.Tensor:
+    """X aligned onto Y: ``s * X @ R^T + t`` with (R, t, s) from :func:`kabsch`; shape of the
+    broadcast batch (..., P, 3)."""
+    R, t, s = kabsch(X, Y, weights, scale=scale, allow_reflection=allow_reflection)
+    return s[..., None, None] * (X.to(R.dtype) @ R.mT) + t[..., None, :]

@@ -1,0 +1,68 @@
+"""Build of the `procrustes._C` extension (C++ CPU kernels; CUDA kernels when building for CUDA).
+
+Install with `pip install --no-build-isolation -e .` into an environment that already has
+torch: the extension must be compiled against the torch it will run with.
+"""
+import glob
+import os
+import sys
+
+from setuptools import setup
+
+try:
+    import torch  # noqa: F401
+    from torch.utils import cpp_extension
+except ImportError:  # pragma: no cover - exercised only by a misconfigured install
+    sys.exit(
+        "error: torch must be installed before building torch-procrustes. Install torch first, "
+        "then run `pip install --no-build-isolation -e .`."
+    )
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def eigen_include_dir() -> str:
+    candidates = [os.environ.get("EIGEN_INCLUDE_DIR"), "/usr/include/eigen3", "/usr/local/include/eigen3"]
+    for path in candidates:
+        if path and os.path.isfile(os.path.join(path, "Eigen", "Core")):
+            return path
+    sys.exit(
+        "error: Eigen 3 headers not found (looked for Eigen/Core in "
+        + ", ".join(p for p in candidates if p)
+        + "). Install them with `sudo apt-get install libeigen3-dev` on Debian/Ubuntu, or set "
+        "EIGEN_INCLUDE_DIR to the folder that contains Eigen/Core."
+    )
+
+
+def wants_cuda() -> bool:
+    # The CPU torch wheel reports CUDA_HOME as None whatever the environment says, so this
+    # fails safe to a CPU-only build there.
+    if os.environ.get("FORCE_CUDA", "0") == "1":
+        if cpp_extension.CUDA_HOME is None:
+            sys.exit("error: FORCE_CUDA=1 but torch found no CUDA toolkit (set CUDA_HOME, use a CUDA torch).")
+        return True
+    return torch.cuda.is_available() and cpp_extension.CUDA_HOME is not None
+
+
+def extension():
+    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
+    cxx_flags = ["-O2", "-g0", "-DNDEBUG"]
+    include_dirs = [os.path.join(HERE, "csrc"), eigen_include_dir()]
+    cuda_sources = sorted(glob.glob("csrc/cuda/*.cu"))
+    if wants_cuda() and cuda_sources:
+        return cpp_extension.CUDAExtension(
+            "procrustes._C",
+            sources + cuda_sources,
+            include_dirs=include_dirs,
+            define_macros=[("PROCRUSTES_WITH_CUDA", "1")],
+            extra_compile_args={"cxx": cxx_flags, "nvcc": ["-O2", "-DNDEBUG", "--expt-relaxed-constexpr"]},
+        )
+    return cpp_extension.CppExtension(
+        "procrustes._C", sources, include_dirs=include_dirs, extra_compile_args={"cxx": cxx_flags}
+    )
+
+
+setup(
+    ext_modules=[extension()],
+    cmdclass={"build_ext": cpp_extension.BuildExtension.with_options(use_ninja=True)},
+)
