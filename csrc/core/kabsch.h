@@ -10,6 +10,7 @@
 #include <cstdint>
 
 #include "macros.h"
+#include "mat3.h"
 #include "polar3.h"
 
 namespace procrustes {
@@ -36,32 +37,52 @@ PROCRUSTES_HD double load_weight(const scalar_t* w, int64_t p) {
 }
 
 // Two passes (means, then centred moments): a single raw-moment pass would cancel
-// catastrophically for point sets far from the origin.
+// catastrophically for point sets far from the origin. Scalar accumulators, because this loop
+// is the only per-point work of the forward (see mat3.h on Eigen products at -O2).
 template <typename scalar_t>
 PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y, const scalar_t* w,
                                            int64_t P) {
   KabschMoments m;
-  Vec3 sx = Vec3::Zero(), sy = Vec3::Zero();
+  double W = 0.0, sx0 = 0.0, sx1 = 0.0, sx2 = 0.0, sy0 = 0.0, sy1 = 0.0, sy2 = 0.0;
+  bool negative = false;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    m.negative_weight = m.negative_weight || wp < 0.0;
-    m.weight_sum += wp;
-    sx += wp * load_point(X + 3 * p);
-    sy += wp * load_point(Y + 3 * p);
+    negative = negative || wp < 0.0;
+    W += wp;
+    sx0 += wp * static_cast<double>(X[3 * p]);
+    sx1 += wp * static_cast<double>(X[3 * p + 1]);
+    sx2 += wp * static_cast<double>(X[3 * p + 2]);
+    sy0 += wp * static_cast<double>(Y[3 * p]);
+    sy1 += wp * static_cast<double>(Y[3 * p + 1]);
+    sy2 += wp * static_cast<double>(Y[3 * p + 2]);
   }
-  if (m.weight_sum > 0.0) {
-    m.x_mean = sx / m.weight_sum;
-    m.y_mean = sy / m.weight_sum;
-  }
+  const double inv_W = W > 0.0 ? 1.0 / W : 0.0;
+  const double mx0 = sx0 * inv_W, mx1 = sx1 * inv_W, mx2 = sx2 * inv_W;
+  const double my0 = sy0 * inv_W, my1 = sy1 * inv_W, my2 = sy2 * inv_W;
+  // Named scalars, not an array: gcc -O2 keeps an accumulator array in memory, and the
+  // store-to-load latency then bounds the loop (2.7x slower, measured).
+  double c00 = 0, c01 = 0, c02 = 0, c10 = 0, c11 = 0, c12 = 0, c20 = 0, c21 = 0, c22 = 0;
+  double var = 0.0;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    const Vec3 xc = load_point(X + 3 * p) - m.x_mean;
-    const Vec3 yc = load_point(Y + 3 * p) - m.y_mean;
-    m.cov += (wp * yc) * xc.transpose();
-    m.x_var += wp * xc.squaredNorm();
+    const double x0 = static_cast<double>(X[3 * p]) - mx0, x1 = static_cast<double>(X[3 * p + 1]) - mx1,
+                 x2 = static_cast<double>(X[3 * p + 2]) - mx2;
+    const double y0 = wp * (static_cast<double>(Y[3 * p]) - my0), y1 = wp * (static_cast<double>(Y[3 * p + 1]) - my1),
+                 y2 = wp * (static_cast<double>(Y[3 * p + 2]) - my2);
+    c00 += y0 * x0, c01 += y0 * x1, c02 += y0 * x2;
+    c10 += y1 * x0, c11 += y1 * x1, c12 += y1 * x2;
+    c20 += y2 * x0, c21 += y2 * x1, c22 += y2 * x2;
+    var += wp * (x0 * x0 + x1 * x1 + x2 * x2);
   }
-  // Any NaN/Inf in the item's points or weights reaches one of these sums.
-  m.finite = std::isfinite(m.cov.sum() + m.x_mean.sum() + m.y_mean.sum() + m.x_var + m.weight_sum);
+  m.weight_sum = W;
+  m.x_mean = Vec3(mx0, mx1, mx2);
+  m.y_mean = Vec3(my0, my1, my2);
+  m.cov << c00, c01, c02, c10, c11, c12, c20, c21, c22;
+  const double total = W + var + mx0 + mx1 + mx2 + my0 + my1 + my2 + c00 + c01 + c02 + c10 + c11 + c12 + c20 + c21 + c22;
+  m.x_var = var;
+  // Any NaN/Inf in the item's points or weights reaches this sum.
+  m.finite = std::isfinite(total);
+  m.negative_weight = negative;
   return m;
 }
 
@@ -76,7 +97,7 @@ PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scal
   sol.polar = polar3(m.cov, allow_reflection);
   // Umeyama: s = tr(R^T M) / var(X) = sum(sigma') / var(X); a collapsed X leaves s free: use 1.
   sol.s = (with_scale && m.x_var > 0.0) ? sol.polar.sigma_p.sum() / m.x_var : 1.0;
-  sol.t = m.y_mean - sol.s * (sol.polar.R * m.x_mean);
+  sol.t = m.y_mean - sol.s * mul(sol.polar.R, m.x_mean);
   return sol;
 }
 
@@ -89,33 +110,45 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
                                         scalar_t* grad_w) {
   const KabschMoments m = kabsch_moments(X, Y, w, P);
   // t = ybar - s R xbar
-  const Mat3 grad_R_total = grad_R - s * grad_t * m.x_mean.transpose();
-  const Vec3 grad_x_mean = -s * (R.transpose() * grad_t);
-  const Vec3 grad_y_mean = grad_t;
-  Mat3 grad_cov = polar3_vjp(grad_R_total, R, V, sigma_p);
+  Mat3 grad_R_total = grad_R;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) grad_R_total(i, j) -= s * grad_t(i) * m.x_mean(j);
+  const Vec3 grad_x_mean = -s * mul_t(R, grad_t);
+  const Vec3& grad_y_mean = grad_t;
+  Mat3 G = polar3_vjp(grad_R_total, R, V, sigma_p);  // dL/dM
   double grad_var = 0.0;
   if (with_scale && m.x_var > 0.0) {
-    const double grad_s_total = grad_s - grad_t.dot(R * m.x_mean);
-    // s = sum(sigma')/var and d sum(sigma') / dM = R (envelope theorem).
-    grad_cov += (grad_s_total / m.x_var) * R;
+    const double grad_s_total = grad_s - dot3(grad_t, mul(R, m.x_mean));
+    // s = sum(sigma') / var and d sum(sigma') / dM = R (R is stationary).
+    G += (grad_s_total / m.x_var) * R;
     grad_var = -grad_s_total * s / m.x_var;
   }
   const double inv_w = m.weight_sum > 0.0 ? 1.0 / m.weight_sum : 0.0;
-  const Vec3 ax = inv_w * grad_x_mean;
-  const Vec3 ay = inv_w * grad_y_mean;
+  const double ax0 = inv_w * grad_x_mean(0), ax1 = inv_w * grad_x_mean(1), ax2 = inv_w * grad_x_mean(2);
+  const double ay0 = inv_w * grad_y_mean(0), ay1 = inv_w * grad_y_mean(1), ay2 = inv_w * grad_y_mean(2);
+  const double two_gv = 2.0 * grad_var;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    const Vec3 xc = load_point(X + 3 * p) - m.x_mean;
-    const Vec3 yc = load_point(Y + 3 * p) - m.y_mean;
-    const Vec3 gx = wp * (grad_cov.transpose() * yc + 2.0 * grad_var * xc + ax);
-    const Vec3 gy = wp * (grad_cov * xc + ay);
-    for (int k = 0; k < 3; ++k) {
-      grad_X[3 * p + k] = static_cast<scalar_t>(gx(k));
-      grad_Y[3 * p + k] = static_cast<scalar_t>(gy(k));
-    }
+    const double x0 = static_cast<double>(X[3 * p]) - m.x_mean(0), x1 = static_cast<double>(X[3 * p + 1]) - m.x_mean(1),
+                 x2 = static_cast<double>(X[3 * p + 2]) - m.x_mean(2);
+    const double y0 = static_cast<double>(Y[3 * p]) - m.y_mean(0), y1 = static_cast<double>(Y[3 * p + 1]) - m.y_mean(1),
+                 y2 = static_cast<double>(Y[3 * p + 2]) - m.y_mean(2);
+    // G^T y and G x: the covariance's gradient pulled back to the centred points.
+    const double gty0 = G(0, 0) * y0 + G(1, 0) * y1 + G(2, 0) * y2;
+    const double gty1 = G(0, 1) * y0 + G(1, 1) * y1 + G(2, 1) * y2;
+    const double gty2 = G(0, 2) * y0 + G(1, 2) * y1 + G(2, 2) * y2;
+    const double gx0 = G(0, 0) * x0 + G(0, 1) * x1 + G(0, 2) * x2;
+    const double gx1 = G(1, 0) * x0 + G(1, 1) * x1 + G(1, 2) * x2;
+    const double gx2 = G(2, 0) * x0 + G(2, 1) * x1 + G(2, 2) * x2;
+    grad_X[3 * p] = static_cast<scalar_t>(wp * (gty0 + two_gv * x0 + ax0));
+    grad_X[3 * p + 1] = static_cast<scalar_t>(wp * (gty1 + two_gv * x1 + ax1));
+    grad_X[3 * p + 2] = static_cast<scalar_t>(wp * (gty2 + two_gv * x2 + ax2));
+    grad_Y[3 * p] = static_cast<scalar_t>(wp * (gx0 + ay0));
+    grad_Y[3 * p + 1] = static_cast<scalar_t>(wp * (gx1 + ay1));
+    grad_Y[3 * p + 2] = static_cast<scalar_t>(wp * (gx2 + ay2));
     if (grad_w != nullptr) {
-      grad_w[p] = static_cast<scalar_t>(yc.dot(grad_cov * xc) + grad_var * xc.squaredNorm() + xc.dot(ax) +
-                                        yc.dot(ay));
+      grad_w[p] = static_cast<scalar_t>(y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) +
+                                        x0 * ax0 + x1 * ax1 + x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2);
     }
   }
 }

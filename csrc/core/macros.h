@@ -16,7 +16,6 @@
 #define EIGEN_NO_DEBUG
 #endif
 #include <Eigen/Core>
-#include <Eigen/Geometry>  // cross products
 
 namespace procrustes {
 namespace core {

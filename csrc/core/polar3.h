@@ -13,6 +13,7 @@
 #pragma once
 
 #include "macros.h"
+#include "mat3.h"
 #include "svd3.h"
 
 namespace procrustes {
@@ -32,11 +33,11 @@ PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
   Mat3 U = svd.U;
   Vec3 sp = svd.sigma;
   if (allow_reflection && sp(2) < 0.0) {
-    U.col(2) = -U.col(2);
+    set_column(U, 2, -column(U, 2));
     sp(2) = -sp(2);
   }
   Polar3 out;
-  out.R = U * svd.V.transpose();
+  out.R = mul_nt(U, svd.V);
   out.V = svd.V;
   out.sigma_p = sp;
   return out;
@@ -49,8 +50,8 @@ PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
 
 // dL/dM given G = dL/dR and the factors saved by the forward (U' is recovered as R V).
 PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const Vec3& sigma_p) {
-  const Mat3 Up = R * V;
-  const Mat3 H = Up.transpose() * G * V;
+  const Mat3 Up = mul(R, V);
+  const Mat3 H = mul(mul_tn(Up, G), V);
   const double eps = kPolarDamping * sigma_p.norm();
   Mat3 Omega = Mat3::Zero();
   const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
@@ -60,7 +61,7 @@ PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const
     Omega(i, j) = w;
     Omega(j, i) = -w;
   }
-  return Up * Omega * V.transpose();
+  return mul_nt(mul(Up, Omega), V);
 }
 
 }  // namespace core

@@ -9,57 +9,66 @@
 #include <cmath>
 
 #include "macros.h"
+#include "mat3.h"
 
 namespace procrustes {
 namespace core {
 
 struct SignedSvd3 {
-  Mat3 U;       // proper rotation
-  Mat3 V;       // proper rotation
-  Vec3 sigma;   // sigma1 >= sigma2 >= |sigma3|, sign(sigma3) = sign(det M)
+  Mat3 U;      // proper rotation
+  Mat3 V;      // proper rotation
+  Vec3 sigma;  // sigma1 >= sigma2 >= |sigma3|, sign(sigma3) = sign(det M)
 };
 
-// One Jacobi rotation that zeroes S(p, q) of the symmetric matrix S, accumulated into V.
-PROCRUSTES_HD void jacobi_rotate(Mat3& S, Mat3& V, int p, int q) {
-  const double apq = S(p, q);
+// The six distinct entries of a symmetric 3x3 matrix, kept in registers during Jacobi.
+struct Sym3 {
+  double a00, a11, a22, a01, a02, a12;
+};
+
+// One Jacobi rotation in the (p, q) plane zeroing a_pq; a_rp, a_rq are the entries coupling
+// the third index r. Uses tan(theta) from one sqrt and one division (the classic formula
+// needs two of each), then cos(theta) from a second sqrt.
+PROCRUSTES_HD void jacobi_rotate(double& app, double& aqq, double& apq, double& arp, double& arq, Mat3& V, int p,
+                                 int q) {
   if (apq == 0.0) return;
-  const double theta = (S(q, q) - S(p, p)) / (2.0 * apq);
-  // Large theta: the rotation is tiny; avoid overflowing theta^2.
-  const double t = std::fabs(theta) > 1e150
-                       ? 0.5 / theta
-                       : (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
-  const double c = 1.0 / std::sqrt(t * t + 1.0);
+  const double d = 0.5 * (aqq - app);
+  const double r = std::sqrt(d * d + apq * apq);
+  const double t = apq / (d >= 0.0 ? d + r : d - r);  // |t| <= 1: the smaller rotation
+  const double c = 1.0 / std::sqrt(1.0 + t * t);
   const double s = t * c;
-  const int r = 3 - p - q;  // the third index
-  S(p, p) -= t * apq;
-  S(q, q) += t * apq;
-  S(p, q) = S(q, p) = 0.0;
-  const double srp = S(r, p), srq = S(r, q);
-  S(r, p) = S(p, r) = c * srp - s * srq;
-  S(r, q) = S(q, r) = s * srp + c * srq;
+  app -= t * apq;
+  aqq += t * apq;
+  apq = 0.0;
+  const double x = arp, y = arq;
+  arp = c * x - s * y;
+  arq = s * x + c * y;
   for (int k = 0; k < 3; ++k) {
-    const double vkp = V(k, p), vkq = V(k, q);
-    V(k, p) = c * vkp - s * vkq;
-    V(k, q) = s * vkp + c * vkq;
+    const double vp = V(k, p), vq = V(k, q);
+    V(k, p) = c * vp - s * vq;
+    V(k, q) = s * vp + c * vq;
   }
 }
 
-// Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix: on return S is diagonal (the
-// eigenvalues) and V holds the eigenvectors as columns. Convergence is quadratic, so the
-// sweep cap is reached only by non-finite input, for which the loop exits at once.
-PROCRUSTES_HD void jacobi_eigen_sym3(Mat3& S, Mat3& V) {
+// Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix: on return the diagonal of S
+// holds the eigenvalues and V the eigenvectors as columns. Convergence is quadratic (3-4
+// sweeps for random input); the cap is reached only by non-finite input, for which the loop
+// exits at once.
+PROCRUSTES_HD void jacobi_eigen_sym3(Sym3& S, Mat3& V) {
   V.setIdentity();
   for (int sweep = 0; sweep < 16; ++sweep) {
-    const double off = S(0, 1) * S(0, 1) + S(0, 2) * S(0, 2) + S(1, 2) * S(1, 2);
-    const double diag = S(0, 0) * S(0, 0) + S(1, 1) * S(1, 1) + S(2, 2) * S(2, 2);
+    const double off = S.a01 * S.a01 + S.a02 * S.a02 + S.a12 * S.a12;
+    const double diag = S.a00 * S.a00 + S.a11 * S.a11 + S.a22 * S.a22;
     if (!(off > 1e-34 * diag)) break;  // also exits on NaN and on the zero matrix
-    jacobi_rotate(S, V, 0, 1);
-    jacobi_rotate(S, V, 0, 2);
-    jacobi_rotate(S, V, 1, 2);
+    jacobi_rotate(S.a00, S.a11, S.a01, S.a02, S.a12, V, 0, 1);
+    jacobi_rotate(S.a00, S.a22, S.a02, S.a01, S.a12, V, 0, 2);
+    jacobi_rotate(S.a11, S.a22, S.a12, S.a01, S.a02, V, 1, 2);
   }
 }
 
-PROCRUSTES_HD void swap_columns(Mat3& A, int i, int j) {
+PROCRUSTES_HD void swap_columns(Mat3& A, Vec3& ev, int i, int j) {
+  const double e = ev(i);
+  ev(i) = ev(j);
+  ev(j) = e;
   for (int k = 0; k < 3; ++k) {
     const double tmp = A(k, i);
     A(k, i) = A(k, j);
@@ -67,19 +76,19 @@ PROCRUSTES_HD void swap_columns(Mat3& A, int i, int j) {
   }
 }
 
-// Unit vector along `b` orthogonal to the unit vector `u`, or, when b has (numerically) no
-// component orthogonal to u, the same construction applied to the fallback directions. The
-// fallbacks are the right singular vectors, so a rank-deficient M maps its null space onto
-// itself and M = 0 gives U = V, R = I.
+// Unit vector along the part of `b` orthogonal to the unit vector `u`. When b has
+// (numerically) no such part, the same is done with the fallback directions, which are the
+// right singular vectors: a rank-deficient M then maps its null space onto itself, and M = 0
+// gives U = V, R = I.
 PROCRUSTES_HD Vec3 orthogonal_unit(const Vec3& u, const Vec3& b, double scale, const Vec3& fallback1,
                                    const Vec3& fallback2) {
-  Vec3 w = b - u.dot(b) * u;
+  Vec3 w = b - dot3(u, b) * u;
   double n = w.norm();
   if (n > 1e-13 * scale && n > 0.0) return w / n;
-  w = fallback1 - u.dot(fallback1) * u;
+  w = fallback1 - dot3(u, fallback1) * u;
   n = w.norm();
   if (n > 1e-6) return w / n;
-  w = fallback2 - u.dot(fallback2) * u;
+  w = fallback2 - dot3(u, fallback2) * u;
   return w / w.norm();
 }
 
@@ -87,28 +96,27 @@ PROCRUSTES_HD Vec3 orthogonal_unit(const Vec3& u, const Vec3& b, double scale, c
 // accuracy in V inside near-degenerate singular subspaces, which does not move R = U V^T:
 // U is rebuilt from M V, so it follows whatever basis V picked.
 PROCRUSTES_HD SignedSvd3 signed_svd3(const Mat3& M) {
+  const Mat3 MtM = mul_tn(M, M);
+  Sym3 S{MtM(0, 0), MtM(1, 1), MtM(2, 2), MtM(0, 1), MtM(0, 2), MtM(1, 2)};
   SignedSvd3 out;
-  Mat3 S = M.transpose() * M;
-  Mat3 V;
+  Mat3& V = out.V;
   jacobi_eigen_sym3(S, V);
-  Vec3 ev(S(0, 0), S(1, 1), S(2, 2));
-  // Sort eigenvalues (squared singular values) in descending order.
-  if (ev(0) < ev(1)) { const double t = ev(0); ev(0) = ev(1); ev(1) = t; swap_columns(V, 0, 1); }
-  if (ev(0) < ev(2)) { const double t = ev(0); ev(0) = ev(2); ev(2) = t; swap_columns(V, 0, 2); }
-  if (ev(1) < ev(2)) { const double t = ev(1); ev(1) = ev(2); ev(2) = t; swap_columns(V, 1, 2); }
-  if (V.determinant() < 0.0) V.col(2) = -V.col(2);
+  Vec3 ev(S.a00, S.a11, S.a22);  // squared singular values
+  if (ev(0) < ev(1)) swap_columns(V, ev, 0, 1);
+  if (ev(0) < ev(2)) swap_columns(V, ev, 0, 2);
+  if (ev(1) < ev(2)) swap_columns(V, ev, 1, 2);
+  if (det3(V) < 0.0) set_column(V, 2, -column(V, 2));
 
-  const Mat3 B = M * V;  // columns sigma_i u_i
-  Vec3 u1 = B.col(0);
-  const double n1 = u1.norm();
-  u1 = n1 > 0.0 ? Vec3(u1 / n1) : Vec3(V.col(0));
-  const Vec3 u2 = orthogonal_unit(u1, B.col(1), n1, V.col(1), V.col(2));
-  const Vec3 u3 = u1.cross(u2);
-  out.U.col(0) = u1;
-  out.U.col(1) = u2;
-  out.U.col(2) = u3;
-  out.V = V;
-  out.sigma = Vec3(u1.dot(B.col(0)), u2.dot(B.col(1)), u3.dot(B.col(2)));
+  const Mat3 B = mul(M, V);  // columns sigma_i u_i
+  const Vec3 b1 = column(B, 0);
+  const double n1 = b1.norm();
+  const Vec3 u1 = n1 > 0.0 ? Vec3(b1 / n1) : column(V, 0);
+  const Vec3 u2 = orthogonal_unit(u1, column(B, 1), n1, column(V, 1), column(V, 2));
+  const Vec3 u3 = cross3(u1, u2);
+  set_column(out.U, 0, u1);
+  set_column(out.U, 1, u2);
+  set_column(out.U, 2, u3);
+  out.sigma = Vec3(dot3(u1, b1), dot3(u2, column(B, 1)), dot3(u3, column(B, 2)));
   return out;
 }
 
