@@ -294,7 +294,7 @@ def extension_build():
     return f"{path.name}, modified {mtime}, sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
 
 
-def environment(command, load_at_start):
+def environment(command, load_at_start, build_at_start):
     cpuinfo = Path("/proc/cpuinfo")
     return {
         "command": command,
@@ -309,7 +309,8 @@ def environment(command, load_at_start):
         "torch": torch.__version__,
         "procrustes": procrustes.__version__,
         "procrustes_backend": procrustes.backend(),
-        "procrustes_extension": extension_build(),
+        "procrustes_extension": build_at_start,
+        "procrustes_extension_rebuilt_during_run": extension_build() != build_at_start,
         "roma": getattr(roma, "__version__", "unknown"),
         "scipy": scipy.__version__,
         "numpy": np.__version__,
@@ -431,7 +432,7 @@ def main(argv=None):
     if args.quick:
         print(f"quick mode: {QUICK_SKIPS}")
 
-    started, load_at_start = time.perf_counter(), os.getloadavg()[0]
+    started, load_at_start, build_at_start = time.perf_counter(), os.getloadavg()[0], extension_build()
     conventions = check_conventions()
     for name, c in conventions.items():
         print(f"convention {name}: {c['verdict']} (max |dR| {c['max_abs_diff_R']:.1e}, "
@@ -441,7 +442,10 @@ def main(argv=None):
     target = check_target(ratios)
     elapsed = time.perf_counter() - started
 
-    env = environment(command, load_at_start)
+    env = environment(command, load_at_start, build_at_start)
+    if env["procrustes_extension_rebuilt_during_run"]:
+        print("warning: the extension file changed on disk during the run; the loaded build is the "
+              f"one at start ({build_at_start})", file=sys.stderr)
     payload = {"environment": env, "quick": args.quick, "quick_skips": QUICK_SKIPS if args.quick else None,
                "repeats": repeats, "min_repeat_s": min_repeat_s, "elapsed_s": elapsed,
                "conventions": conventions, "measurements": [asdict(m) for m in results],

@@ -181,7 +181,11 @@ def polar_vjp(grad_R, M, allow_reflection: bool = False):
 
     tr(Y) I - Y has eigenvalues sigma'_i + sigma'_j, so this equals ``polar_vjp_from_factors``
     (same damping); unlike it, it is a smooth function of (grad_R, M), with R from the
-    differentiable op."""
+    differentiable op. Runs in float64 whatever the input dtype: near a singular K the
+    damping eps^2 sits far below float32 rounding of K^2."""
+    dtype = M.dtype
+    M = M.double()
+    grad_R = grad_R.double()
     R = torch.ops.procrustes.special_procrustes(M, allow_reflection)[0]
     Y = R.mT @ M
     Y = 0.5 * (Y + Y.mT)
@@ -189,7 +193,7 @@ def polar_vjp(grad_R, M, allow_reflection: bool = False):
     K = Y.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye - Y
     g = vee(R.mT @ grad_R - grad_R.mT @ R)
     eps = POLAR_DAMPING * M.detach().flatten(-2).norm(dim=-1)
-    return R @ hat(damped_symmetric_solve(K, g, eps))
+    return (R @ hat(damped_symmetric_solve(K, g, eps))).to(dtype)
 
 
 def kabsch_composite(X, Y, weights=None, scale: bool = False, allow_reflection: bool = False):
