@@ -46,7 +46,9 @@ def wants_cuda() -> bool:
 
 def extension():
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
-    cxx_flags = ["-O2", "-g0", "-DNDEBUG"]
+    # -fopenmp: torch's CPU wheels use the OpenMP backend, and at::parallel_for is an inline
+    # `#pragma omp parallel` in the headers, so without it every launcher runs on one thread.
+    cxx_flags = ["-O3", "-g0", "-DNDEBUG", "-fopenmp"]
     include_dirs = [os.path.join(HERE, "csrc"), eigen_include_dir()]
     cuda_sources = sorted(glob.glob("csrc/cuda/*.cu"))
     if wants_cuda() and cuda_sources:
@@ -56,9 +58,14 @@ def extension():
             include_dirs=include_dirs,
             define_macros=[("PROCRUSTES_WITH_CUDA", "1")],
             extra_compile_args={"cxx": cxx_flags, "nvcc": ["-O2", "-DNDEBUG", "--expt-relaxed-constexpr"]},
+            extra_link_args=["-fopenmp"],
         )
     return cpp_extension.CppExtension(
-        "procrustes._C", sources, include_dirs=include_dirs, extra_compile_args={"cxx": cxx_flags}
+        "procrustes._C",
+        sources,
+        include_dirs=include_dirs,
+        extra_compile_args={"cxx": cxx_flags},
+        extra_link_args=["-fopenmp"],
     )
 
 

@@ -76,6 +76,7 @@ BATCH_SIZES = (1_000, 10_000, 100_000)
 POINT_COUNTS = (17, 100)
 DTYPE = torch.float32
 SCIPY_BATCH = 1_000
+NOISY_SPREAD = 1.5  # flag a measurement whose slowest repeat is this much slower than its fastest
 DEFAULT_THREADS = torch.get_num_threads()  # "all threads": the torch default, before anything changes it
 
 # Target: forward+backward, B=1e5, float32, 1 thread; minimum speedup vs roma and vs naive.
@@ -101,6 +102,7 @@ class Measurement:
     repeats: int
     inner_loops: int
     samples_ns_per_item: list
+    spread: float  # slowest / fastest repeat; large values mean interference from other load
 
 
 # ---------------------------------------------------------------------------------------------
@@ -232,9 +234,11 @@ def run_all(quick, repeats, min_repeat_s, log=print):
                         samples, inner = time_step(make_step(method, *inputs[mode], mode), repeats, min_repeat_s)
                         per_item = [s / B * 1e9 for s in samples]
                         m = Measurement(method, B, P, str(DTYPE).removeprefix("torch."), threads, label, mode,
-                                        statistics.median(per_item), repeats, inner, per_item)
+                                        statistics.median(per_item), repeats, inner, per_item,
+                                        max(per_item) / min(per_item))
                         results.append(m)
-                        log(f"  {label:11s} P={P:3d} B={B:>6d} {mode:16s} {method:12s} {m.ns_per_item:10.1f} ns/item")
+                        log(f"  {label:11s} P={P:3d} B={B:>6d} {mode:16s} {method:12s} {m.ns_per_item:10.1f} ns/item"
+                            f"  (spread {m.spread:.2f})")
     torch.set_num_threads(DEFAULT_THREADS)
     return results
 
@@ -334,6 +338,7 @@ def fmt_ratio(value):
 
 def markdown_tables(results, ratios):
     ns = {(m.B, m.P, m.mode, m.threads, m.method): m.ns_per_item for m in results}
+    noisy = {(m.B, m.P, m.mode, m.threads, m.method) for m in results if m.spread > NOISY_SPREAD}
     ratio = {(r["B"], r["P"], r["mode"], r["threads"]): r for r in ratios}
     lines = []
     for threads, label in thread_settings():
@@ -349,7 +354,8 @@ def markdown_tables(results, ratios):
                     if (B, P, mode, threads, OURS) not in ns:
                         continue
                     r = ratio.get((B, P, mode, threads), {})
-                    cells = [fmt_ns(ns.get((B, P, mode, threads, m))) for m in methods]
+                    cells = [fmt_ns(ns.get((B, P, mode, threads, m)))
+                             + (" †" if (B, P, mode, threads, m) in noisy else "") for m in methods]
                     cells += [fmt_ratio(r.get("speedup_vs_roma")), fmt_ratio(r.get("speedup_vs_naive_torch"))]
                     lines.append(f"| {P} | {fmt_b(B)} | " + " | ".join(cells) + " |")
             lines.append("")
@@ -376,7 +382,10 @@ def render_markdown(env, conventions, results, ratios, target, quick, elapsed_s)
         got = ", ".join(f"vs {b}: {fmt_ratio(v)}" for b, v in row["speedups"].items())
         lines.append(f"- P={row['P']}: need >= {row['required_speedup']:.0f}x; {got} -> "
                      f"**{'MET' if row['met'] else 'MISSED'}**")
-    lines += ["", "## Results", ""] + markdown_tables(results, ratios)
+    lines += ["", "## Results", "",
+              f"† its repeats differed by more than {NOISY_SPREAD}x (slowest / fastest): likely interference "
+              "from other load on the machine, so treat that number and its ratios with care.", ""]
+    lines += markdown_tables(results, ratios)
     return "\n".join(lines) + "\n"
 
 

@@ -34,7 +34,7 @@ def _special_procrustes_backward_fake(grad_R, M, R, factors, allow_reflection):
 def _kabsch_fake(X, Y, weights, scale, allow_reflection):
     torch._check(X.dim() == 3 and X.shape[2] == 3)
     B = X.shape[0]
-    return X.new_empty(B, 3, 3), X.new_empty(B, 3), X.new_empty(B), X.new_empty(B, 4, 3)
+    return X.new_empty(B, 3, 3), X.new_empty(B, 3), X.new_empty(B), X.new_empty(B, 7, 3)
 
 
 @torch.library.register_fake("procrustes::kabsch_backward")

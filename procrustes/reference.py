@@ -96,13 +96,20 @@ def special_procrustes_svd(M: torch.Tensor, allow_reflection: bool = False):
     return _nan_where(bad, R), _nan_where(bad, factors)
 
 
+def kabsch_factors(polar_factors, x_mean, y_mean, weight_sum, x_var):
+    """kabsch's saved state (..., 7, 3): [V; sigma'; xbar; ybar; (W, var(X), 0)]."""
+    stats = torch.stack((weight_sum, x_var, torch.zeros_like(x_var)), -1)
+    return torch.cat((polar_factors, x_mean[..., None, :], y_mean[..., None, :], stats[..., None, :]), dim=-2)
+
+
 def kabsch_svd(X, Y, weights=None, scale: bool = False, allow_reflection: bool = False):
     """Naive weighted Kabsch/Umeyama: returns (R, t, s, factors), aligned = s X R^T + t."""
-    _, _, x_mean, y_mean, _, _, M, x_var = weighted_moments(X, Y, weights)
-    R, factors = special_procrustes_svd(M, allow_reflection)
-    s = _umeyama_scale(factors[..., 3, :].sum(-1), x_var, scale)
+    _, W, x_mean, y_mean, _, _, M, x_var = weighted_moments(X, Y, weights)
+    R, polar_factors = special_procrustes_svd(M, allow_reflection)
+    s = _umeyama_scale(polar_factors[..., 3, :].sum(-1), x_var, scale)
     t = y_mean - s[..., None] * (R @ x_mean[..., None])[..., 0]
-    bad = torch.isnan(R).any(-1).any(-1) | ~torch.isfinite(x_var + x_mean.sum(-1) + y_mean.sum(-1))
+    factors = kabsch_factors(polar_factors, x_mean, y_mean, W, x_var)
+    bad = torch.isnan(R).any(-1).any(-1) | ~torch.isfinite(x_var + x_mean.sum(-1) + y_mean.sum(-1) + W)
     return _nan_where(bad, R), _nan_where(bad, t), _nan_where(bad, s), _nan_where(bad, factors)
 
 
@@ -128,12 +135,17 @@ def polar_vjp_from_factors(grad_R, R, factors):
 
 
 def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, scale: bool):
-    """Gradients (X, Y, weights) of kabsch; weights' gradient is empty when weights is None."""
-    w, W, x_mean, y_mean, Xc, Yc, _, x_var = weighted_moments(X, Y, weights)
+    """Gradients (X, Y, weights) of kabsch from its saved factors, in one pass over the points;
+    weights' gradient is empty when weights is None."""
+    w = torch.ones_like(X[..., 0]) if weights is None else weights
+    x_mean, y_mean = factors[..., 4, :], factors[..., 5, :]
+    W, x_var = factors[..., 6, 0], factors[..., 6, 1]
+    Xc = X - x_mean[..., None, :]
+    Yc = Y - y_mean[..., None, :]
     grad_R_total = grad_R - s[..., None, None] * grad_t[..., :, None] * x_mean[..., None, :]
     grad_x_mean = -s[..., None] * (R.mT @ grad_t[..., None])[..., 0]
     grad_y_mean = grad_t
-    grad_M = polar_vjp_from_factors(grad_R_total, R, factors)
+    grad_M = polar_vjp_from_factors(grad_R_total, R, factors[..., :4, :])
     use_scale = (x_var > 0) & scale
     inv_var = torch.where(use_scale, _safe_reciprocal(x_var), torch.zeros_like(x_var))
     grad_s_total = grad_s - (grad_t * (R @ x_mean[..., None])[..., 0]).sum(-1)

@@ -75,6 +75,8 @@ def test_compile_fullgraph_forward_and_backward(backend):
         return (R.square().sum() + t.sum() + s.sum() + (aligned - Y).square().mean() + Rm.sum())
 
     compiled = torch.compile(loss_fn, fullgraph=True, backend=backend)
+    # Inductor's on-disk graph cache does not see a rebuilt extension's changed fake kernels.
+    torch._inductor.config.fx_graph_cache = False
     X, Y, w = _kabsch_args(torch.float32, True, True, B=4, P=9)
     M = well_conditioned(5).float().requires_grad_()
     expected = loss_fn(X, Y, w, M)

@@ -16,12 +16,16 @@
 namespace procrustes {
 namespace core {
 
-struct KabschMoments {
+// What the backward needs of the forward's first pass (saved, so it is not recomputed).
+struct KabschStats {
   double weight_sum = 0.0;  // W = sum_p w_p
   Vec3 x_mean = Vec3::Zero();
   Vec3 y_mean = Vec3::Zero();
+  double x_var = 0.0;  // sum_p w_p |x_p - xbar|^2
+};
+
+struct KabschMoments : KabschStats {
   Mat3 cov = Mat3::Zero();  // M = sum_p w_p (y_p - ybar)(x_p - xbar)^T
-  double x_var = 0.0;       // sum_p w_p |x_p - xbar|^2
   bool finite = true;
   bool negative_weight = false;
 };
@@ -92,23 +96,28 @@ struct KabschSolution {
   double s;
 };
 
-PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scale, bool allow_reflection) {
+// Scale and translation once the rotation of the covariance is known.
+PROCRUSTES_HD KabschSolution kabsch_finish(const KabschMoments& m, const Polar3& polar, bool with_scale) {
   KabschSolution sol;
-  sol.polar = polar3(m.cov, allow_reflection);
+  sol.polar = polar;
   // Umeyama: s = tr(R^T M) / var(X) = sum(sigma') / var(X); a collapsed X leaves s free: use 1.
-  sol.s = (with_scale && m.x_var > 0.0) ? sol.polar.sigma_p.sum() / m.x_var : 1.0;
-  sol.t = m.y_mean - sol.s * mul(sol.polar.R, m.x_mean);
+  sol.s = (with_scale && m.x_var > 0.0) ? polar.sigma_p.sum() / m.x_var : 1.0;
+  sol.t = m.y_mean - sol.s * mul(polar.R, m.x_mean);
   return sol;
 }
 
-// Gradients of one item. `R`, `s`, `V`, `sigma_p` are the forward's outputs and saved factors.
+PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scale, bool allow_reflection) {
+  return kabsch_finish(m, polar3(m.cov, allow_reflection), with_scale);
+}
+
+// Gradients of one item, in one pass over its points. `R`, `s` are the forward's outputs;
+// `V`, `sigma_p` and `m` are what it saved.
 template <typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
                                         const Mat3& grad_R, const Vec3& grad_t, double grad_s,
                                         const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
-                                        bool with_scale, scalar_t* grad_X, scalar_t* grad_Y,
-                                        scalar_t* grad_w) {
-  const KabschMoments m = kabsch_moments(X, Y, w, P);
+                                        const KabschStats& m, bool with_scale, scalar_t* grad_X,
+                                        scalar_t* grad_Y, scalar_t* grad_w) {
   // t = ybar - s R xbar
   Mat3 grad_R_total = grad_R;
   for (int i = 0; i < 3; ++i)
@@ -127,19 +136,24 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
   const double ax0 = inv_w * grad_x_mean(0), ax1 = inv_w * grad_x_mean(1), ax2 = inv_w * grad_x_mean(2);
   const double ay0 = inv_w * grad_y_mean(0), ay1 = inv_w * grad_y_mean(1), ay2 = inv_w * grad_y_mean(2);
   const double two_gv = 2.0 * grad_var;
+  // Plain locals, so the per-point loop below touches no Eigen object.
+  const double mx0 = m.x_mean(0), mx1 = m.x_mean(1), mx2 = m.x_mean(2);
+  const double my0 = m.y_mean(0), my1 = m.y_mean(1), my2 = m.y_mean(2);
+  const double g00 = G(0, 0), g01 = G(0, 1), g02 = G(0, 2), g10 = G(1, 0), g11 = G(1, 1), g12 = G(1, 2),
+               g20 = G(2, 0), g21 = G(2, 1), g22 = G(2, 2);
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    const double x0 = static_cast<double>(X[3 * p]) - m.x_mean(0), x1 = static_cast<double>(X[3 * p + 1]) - m.x_mean(1),
-                 x2 = static_cast<double>(X[3 * p + 2]) - m.x_mean(2);
-    const double y0 = static_cast<double>(Y[3 * p]) - m.y_mean(0), y1 = static_cast<double>(Y[3 * p + 1]) - m.y_mean(1),
-                 y2 = static_cast<double>(Y[3 * p + 2]) - m.y_mean(2);
+    const double x0 = static_cast<double>(X[3 * p]) - mx0, x1 = static_cast<double>(X[3 * p + 1]) - mx1,
+                 x2 = static_cast<double>(X[3 * p + 2]) - mx2;
+    const double y0 = static_cast<double>(Y[3 * p]) - my0, y1 = static_cast<double>(Y[3 * p + 1]) - my1,
+                 y2 = static_cast<double>(Y[3 * p + 2]) - my2;
     // G^T y and G x: the covariance's gradient pulled back to the centred points.
-    const double gty0 = G(0, 0) * y0 + G(1, 0) * y1 + G(2, 0) * y2;
-    const double gty1 = G(0, 1) * y0 + G(1, 1) * y1 + G(2, 1) * y2;
-    const double gty2 = G(0, 2) * y0 + G(1, 2) * y1 + G(2, 2) * y2;
-    const double gx0 = G(0, 0) * x0 + G(0, 1) * x1 + G(0, 2) * x2;
-    const double gx1 = G(1, 0) * x0 + G(1, 1) * x1 + G(1, 2) * x2;
-    const double gx2 = G(2, 0) * x0 + G(2, 1) * x1 + G(2, 2) * x2;
+    const double gty0 = g00 * y0 + g10 * y1 + g20 * y2;
+    const double gty1 = g01 * y0 + g11 * y1 + g21 * y2;
+    const double gty2 = g02 * y0 + g12 * y1 + g22 * y2;
+    const double gx0 = g00 * x0 + g01 * x1 + g02 * x2;
+    const double gx1 = g10 * x0 + g11 * x1 + g12 * x2;
+    const double gx2 = g20 * x0 + g21 * x1 + g22 * x2;
     grad_X[3 * p] = static_cast<scalar_t>(wp * (gty0 + two_gv * x0 + ax0));
     grad_X[3 * p + 1] = static_cast<scalar_t>(wp * (gty1 + two_gv * x1 + ax1));
     grad_X[3 * p + 2] = static_cast<scalar_t>(wp * (gty2 + two_gv * x2 + ax2));

@@ -8,7 +8,9 @@
 #if defined(__CUDACC__) || defined(__HIPCC__)
 #define PROCRUSTES_HD __host__ __device__ __forceinline__
 #else
-#define PROCRUSTES_HD inline
+// Forced: gcc -O2 declines to inline these small helpers inside the per-point loops, which
+// made them several times slower (measured; docs/cpu.md).
+#define PROCRUSTES_HD inline __attribute__((always_inline))
 #endif
 
 // Eigen's fixed-size types are usable in device code; tell it not to emit host-only asserts.

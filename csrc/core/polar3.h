@@ -28,8 +28,7 @@ struct Polar3 {
   Vec3 sigma_p;  // det-corrected singular values sigma'
 };
 
-PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
-  const SignedSvd3 svd = signed_svd3(M);
+PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
   Mat3 U = svd.U;
   Vec3 sp = svd.sigma;
   if (allow_reflection && sp(2) < 0.0) {
@@ -41,6 +40,18 @@ PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
   out.V = svd.V;
   out.sigma_p = sp;
   return out;
+}
+
+// Polar factors of N matrices at once (N > 1 interleaves the SVDs; see svd3.h).
+template <int N>
+PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&out)[N]) {
+  SignedSvd3 svd[N];
+  signed_svd3<N>(M, svd);
+  for (int l = 0; l < N; ++l) out[l] = polar3_from_svd(svd[l], allow_reflection);
+}
+
+PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
+  return polar3_from_svd(signed_svd3(M), allow_reflection);
 }
 
 PROCRUSTES_HD double damped_reciprocal(double t, double eps) {

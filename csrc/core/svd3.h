@@ -27,13 +27,15 @@ struct Sym3 {
 
 // One Jacobi rotation in the (p, q) plane zeroing a_pq; a_rp, a_rq are the entries coupling
 // the third index r. Uses tan(theta) from one sqrt and one division (the classic formula
-// needs two of each), then cos(theta) from a second sqrt.
+// needs two of each), then cos(theta) from a second sqrt. Branch-free, so several matrices
+// can be rotated side by side; a_pq = 0 gives the identity rotation.
 PROCRUSTES_HD void jacobi_rotate(double& app, double& aqq, double& apq, double& arp, double& arq, Mat3& V, int p,
                                  int q) {
-  if (apq == 0.0) return;
   const double d = 0.5 * (aqq - app);
   const double r = std::sqrt(d * d + apq * apq);
-  const double t = apq / (d >= 0.0 ? d + r : d - r);  // |t| <= 1: the smaller rotation
+  const double den = d + std::copysign(r, d);  // |den| >= r >= |a_pq|: the smaller rotation
+  // den = 0 only when r = 0, i.e. a_pq = 0: then t = 0 / 1.
+  const double t = apq / (den + static_cast<double>(den == 0.0));
   const double c = 1.0 / std::sqrt(1.0 + t * t);
   const double s = t * c;
   app -= t * apq;
@@ -49,20 +51,38 @@ PROCRUSTES_HD void jacobi_rotate(double& app, double& aqq, double& apq, double& 
   }
 }
 
-// Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix: on return the diagonal of S
-// holds the eigenvalues and V the eigenvectors as columns. Convergence is quadratic (3-4
-// sweeps for random input); the cap is reached only by non-finite input, for which the loop
-// exits at once.
-PROCRUSTES_HD void jacobi_eigen_sym3(Sym3& S, Mat3& V) {
-  V.setIdentity();
-  for (int sweep = 0; sweep < 16; ++sweep) {
-    const double off = S.a01 * S.a01 + S.a02 * S.a02 + S.a12 * S.a12;
-    const double diag = S.a00 * S.a00 + S.a11 * S.a11 + S.a22 * S.a22;
-    if (!(off > 1e-34 * diag)) break;  // also exits on NaN and on the zero matrix
-    jacobi_rotate(S.a00, S.a11, S.a01, S.a02, S.a12, V, 0, 1);
-    jacobi_rotate(S.a00, S.a22, S.a02, S.a01, S.a12, V, 0, 2);
-    jacobi_rotate(S.a11, S.a22, S.a12, S.a01, S.a02, V, 1, 2);
-  }
+PROCRUSTES_HD bool jacobi_converged(const Sym3& S) {
+  const double off = S.a01 * S.a01 + S.a02 * S.a02 + S.a12 * S.a12;
+  const double diag = S.a00 * S.a00 + S.a11 * S.a11 + S.a22 * S.a22;
+  return !(off > 1e-34 * diag);  // also true for NaN and for the zero matrix
+}
+
+PROCRUSTES_HD void jacobi_sweep(Sym3& S, Mat3& V) {
+  jacobi_rotate(S.a00, S.a11, S.a01, S.a02, S.a12, V, 0, 1);
+  jacobi_rotate(S.a00, S.a22, S.a02, S.a01, S.a12, V, 0, 2);
+  jacobi_rotate(S.a11, S.a22, S.a12, S.a01, S.a02, V, 1, 2);
+}
+
+// Every matrix first gets kFixedJacobiSweeps sweeps (enough for nearly all input: quadratic
+// convergence from a random start takes 3-4), then more, one matrix at a time, until it has
+// converged. Sweeps past convergence change nothing measurable.
+constexpr int kFixedJacobiSweeps = 4;
+constexpr int kMaxJacobiSweeps = 16;
+
+// Cyclic Jacobi eigen-decomposition of N independent symmetric 3x3 matrices: on return the
+// diagonal of each S holds its eigenvalues and V its eigenvectors as columns. N > 1
+// interleaves the matrices: each rotation is a chain of dependent square roots and divisions,
+// and independent chains side by side keep the CPU's pipelines busy (measured in docs/cpu.md).
+// The sweep count depends on each matrix alone, so a result never depends on its neighbours
+// (bit-identical to N = 1). The GPU uses N = 1.
+template <int N>
+PROCRUSTES_HD void jacobi_eigen_sym3(Sym3 (&S)[N], Mat3 (&V)[N]) {
+  for (int l = 0; l < N; ++l) V[l].setIdentity();
+  for (int sweep = 0; sweep < kFixedJacobiSweeps; ++sweep)
+    for (int l = 0; l < N; ++l) jacobi_sweep(S[l], V[l]);
+  for (int l = 0; l < N; ++l)
+    for (int sweep = kFixedJacobiSweeps; sweep < kMaxJacobiSweeps && !jacobi_converged(S[l]); ++sweep)
+      jacobi_sweep(S[l], V[l]);
 }
 
 PROCRUSTES_HD void swap_columns(Mat3& A, Vec3& ev, int i, int j) {
@@ -92,15 +112,19 @@ PROCRUSTES_HD Vec3 orthogonal_unit(const Vec3& u, const Vec3& b, double scale, c
   return w / w.norm();
 }
 
-// Signed SVD via the eigen-decomposition of M^T M. Squaring the condition number only costs
-// accuracy in V inside near-degenerate singular subspaces, which does not move R = U V^T:
-// U is rebuilt from M V, so it follows whatever basis V picked.
-PROCRUSTES_HD SignedSvd3 signed_svd3(const Mat3& M) {
+PROCRUSTES_HD Sym3 gram(const Mat3& M) {
   const Mat3 MtM = mul_tn(M, M);
-  Sym3 S{MtM(0, 0), MtM(1, 1), MtM(2, 2), MtM(0, 1), MtM(0, 2), MtM(1, 2)};
+  return Sym3{MtM(0, 0), MtM(1, 1), MtM(2, 2), MtM(0, 1), MtM(0, 2), MtM(1, 2)};
+}
+
+// Completes the signed SVD of M from the eigen-decomposition (S, V) of M^T M.
+// Squaring the condition number only costs accuracy in V inside near-degenerate singular
+// subspaces, which does not move R = U V^T: U is rebuilt from M V, so it follows whatever
+// basis V picked.
+PROCRUSTES_HD SignedSvd3 signed_svd3_from_gram_eigen(const Mat3& M, const Sym3& S, const Mat3& V_in) {
   SignedSvd3 out;
   Mat3& V = out.V;
-  jacobi_eigen_sym3(S, V);
+  V = V_in;
   Vec3 ev(S.a00, S.a11, S.a22);  // squared singular values
   if (ev(0) < ev(1)) swap_columns(V, ev, 0, 1);
   if (ev(0) < ev(2)) swap_columns(V, ev, 0, 2);
@@ -118,6 +142,23 @@ PROCRUSTES_HD SignedSvd3 signed_svd3(const Mat3& M) {
   set_column(out.U, 2, u3);
   out.sigma = Vec3(dot3(u1, b1), dot3(u2, column(B, 1)), dot3(u3, column(B, 2)));
   return out;
+}
+
+// Signed SVD of N matrices at once (see jacobi_eigen_sym3 for why N > 1).
+template <int N>
+PROCRUSTES_HD void signed_svd3(const Mat3 (&M)[N], SignedSvd3 (&out)[N]) {
+  Sym3 S[N];
+  Mat3 V[N];
+  for (int l = 0; l < N; ++l) S[l] = gram(M[l]);
+  jacobi_eigen_sym3<N>(S, V);
+  for (int l = 0; l < N; ++l) out[l] = signed_svd3_from_gram_eigen(M[l], S[l], V[l]);
+}
+
+PROCRUSTES_HD SignedSvd3 signed_svd3(const Mat3& M) {
+  const Mat3 Ms[1] = {M};
+  SignedSvd3 out[1];
+  signed_svd3<1>(Ms, out);
+  return out[0];
 }
 
 }  // namespace core

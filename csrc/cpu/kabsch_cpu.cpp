@@ -4,6 +4,7 @@
 #include <c10/util/Optional.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <atomic>
 #include <tuple>
 
@@ -51,7 +52,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> kabsch_cpu(const at::
   at::Tensor R = at::empty({B, 3, 3}, opts);
   at::Tensor t = at::empty({B, 3}, opts);
   at::Tensor s = at::empty({B}, opts);
-  at::Tensor factors = at::empty({B, 4, 3}, opts);
+  at::Tensor factors = at::empty({B, kKabschFactorRows, 3}, opts);
   std::atomic<bool> negative_weight{false};
   AT_DISPATCH_FLOATING_TYPES(ps.X.scalar_type(), op, [&] {
     const scalar_t* x = ps.X.data_ptr<scalar_t>();
@@ -62,22 +63,36 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> kabsch_cpu(const at::
     scalar_t* ss = s.data_ptr<scalar_t>();
     scalar_t* f = factors.data_ptr<scalar_t>();
     at::parallel_for(0, B, kItemsPerTask, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const core::KabschMoments m =
-            core::kabsch_moments(x + 3 * P * b, y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P);
-        if (m.negative_weight) negative_weight.store(true, std::memory_order_relaxed);
-        if (!m.finite) {
-          fill_nan(r + 9 * b, 9);
-          fill_nan(tt + 3 * b, 3);
-          fill_nan(ss + b, 1);
-          fill_nan(f + 12 * b, 12);
-          continue;
+      for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
+        const int n = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
+        core::KabschMoments moments[kLanes];
+        Mat3 cov[kLanes];
+        for (int l = 0; l < kLanes; ++l) {
+          const int64_t b = b0 + l;
+          if (l < n) {
+            moments[l] = core::kabsch_moments(x + 3 * P * b, y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P);
+            if (moments[l].negative_weight) negative_weight.store(true, std::memory_order_relaxed);
+          }
+          // Padding lanes and non-finite items solve the zero matrix (immediate convergence).
+          cov[l] = (l < n && moments[l].finite) ? moments[l].cov : Mat3::Zero();
         }
-        const core::KabschSolution sol = core::kabsch_solve(m, scale, allow_reflection);
-        store_mat3(sol.polar.R, r + 9 * b);
-        store_vec3(sol.t, tt + 3 * b);
-        ss[b] = static_cast<scalar_t>(sol.s);
-        store_factors(sol.polar.V, sol.polar.sigma_p, f + 12 * b);
+        core::Polar3 polar[kLanes];
+        core::polar3<kLanes>(cov, allow_reflection, polar);
+        for (int l = 0; l < n; ++l) {
+          const int64_t b = b0 + l;
+          if (!moments[l].finite) {
+            fill_nan(r + 9 * b, 9);
+            fill_nan(tt + 3 * b, 3);
+            fill_nan(ss + b, 1);
+            fill_nan(f + 3 * kKabschFactorRows * b, 3 * kKabschFactorRows);
+            continue;
+          }
+          const core::KabschSolution sol = core::kabsch_finish(moments[l], polar[l], scale);
+          store_mat3(sol.polar.R, r + 9 * b);
+          store_vec3(sol.t, tt + 3 * b);
+          ss[b] = static_cast<scalar_t>(sol.s);
+          store_kabsch_factors(sol.polar.V, sol.polar.sigma_p, moments[l], f + 3 * kKabschFactorRows * b);
+        }
       }
     });
   });
@@ -97,7 +112,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> kabsch_backward_cpu(
   check_shape(grad_s_in, {B}, op, "grad_s");
   check_shape(R_in, {B, 3, 3}, op, "R");
   check_shape(s_in, {B}, op, "s");
-  check_shape(factors_in, {B, 4, 3}, op, "factors");
+  check_shape(factors_in, {B, kKabschFactorRows, 3}, op, "factors");
   const auto dtype = ps.X.scalar_type();
   const at::Tensor grad_R = grad_R_in.to(dtype).contiguous();
   const at::Tensor grad_t = grad_t_in.to(dtype).contiguous();
@@ -125,12 +140,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> kabsch_backward_cpu(
       for (int64_t b = begin; b < end; ++b) {
         Mat3 V;
         Vec3 sigma_p;
-        load_factors(f + 12 * b, V, sigma_p);
+        core::KabschStats stats;
+        load_kabsch_factors(f + 3 * kKabschFactorRows * b, V, sigma_p, stats);
         const Vec3 g_t(static_cast<double>(gt[3 * b]), static_cast<double>(gt[3 * b + 1]),
                        static_cast<double>(gt[3 * b + 2]));
         core::kabsch_backward_item(x + 3 * P * b, y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P,
                                    load_mat3(gr + 9 * b), g_t, static_cast<double>(gs[b]), load_mat3(r + 9 * b),
-                                   static_cast<double>(sv[b]), V, sigma_p, scale, gx + 3 * P * b,
+                                   static_cast<double>(sv[b]), V, sigma_p, stats, scale, gx + 3 * P * b,
                                    gy + 3 * P * b, gw == nullptr ? nullptr : gw + P * b);
       }
     });

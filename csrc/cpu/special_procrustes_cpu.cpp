@@ -3,6 +3,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <tuple>
 
@@ -27,16 +28,27 @@ std::tuple<at::Tensor, at::Tensor> special_procrustes_cpu(const at::Tensor& M_in
     scalar_t* r = R.data_ptr<scalar_t>();
     scalar_t* f = factors.data_ptr<scalar_t>();
     at::parallel_for(0, B, kItemsPerTask, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const Mat3 A = load_mat3(m + 9 * b);
-        if (!std::isfinite(A.sum())) {
-          fill_nan(r + 9 * b, 9);
-          fill_nan(f + 12 * b, 12);
-          continue;
+      for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
+        const int n = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
+        Mat3 A[kLanes];
+        bool finite[kLanes];
+        for (int l = 0; l < kLanes; ++l) {
+          A[l] = l < n ? load_mat3(m + 9 * (b0 + l)) : Mat3::Zero();
+          finite[l] = std::isfinite(A[l].sum());
+          if (!finite[l]) A[l].setZero();  // keeps the interleaved solve cheap; output is NaN
         }
-        const core::Polar3 polar = core::polar3(A, allow_reflection);
-        store_mat3(polar.R, r + 9 * b);
-        store_factors(polar.V, polar.sigma_p, f + 12 * b);
+        core::Polar3 polar[kLanes];
+        core::polar3<kLanes>(A, allow_reflection, polar);
+        for (int l = 0; l < n; ++l) {
+          const int64_t b = b0 + l;
+          if (!finite[l]) {
+            fill_nan(r + 9 * b, 9);
+            fill_nan(f + 12 * b, 12);
+            continue;
+          }
+          store_mat3(polar[l].R, r + 9 * b);
+          store_factors(polar[l].V, polar[l].sigma_p, f + 12 * b);
+        }
       }
     });
   });

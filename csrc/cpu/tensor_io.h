@@ -5,6 +5,7 @@
 
 #include <limits>
 
+#include "../core/kabsch.h"
 #include "../core/macros.h"
 
 namespace procrustes {
@@ -63,8 +64,34 @@ inline void load_factors(const scalar_t* p, Mat3& V, Vec3& sigma_p) {
   sigma_p = Vec3(static_cast<double>(p[9]), static_cast<double>(p[10]), static_cast<double>(p[11]));
 }
 
+// kabsch's factors (B, 7, 3): rows 0..3 as above, then xbar, ybar and (W, var(X), 0), so the
+// backward needs a single pass over the points.
+constexpr int64_t kKabschFactorRows = 7;
+
+template <typename scalar_t>
+inline void store_kabsch_factors(const Mat3& V, const Vec3& sigma_p, const core::KabschStats& st, scalar_t* p) {
+  store_factors(V, sigma_p, p);
+  store_vec3(st.x_mean, p + 12);
+  store_vec3(st.y_mean, p + 15);
+  p[18] = static_cast<scalar_t>(st.weight_sum);
+  p[19] = static_cast<scalar_t>(st.x_var);
+  p[20] = static_cast<scalar_t>(0);
+}
+
+template <typename scalar_t>
+inline void load_kabsch_factors(const scalar_t* p, Mat3& V, Vec3& sigma_p, core::KabschStats& st) {
+  load_factors(p, V, sigma_p);
+  st.x_mean = Vec3(static_cast<double>(p[12]), static_cast<double>(p[13]), static_cast<double>(p[14]));
+  st.y_mean = Vec3(static_cast<double>(p[15]), static_cast<double>(p[16]), static_cast<double>(p[17]));
+  st.weight_sum = static_cast<double>(p[18]);
+  st.x_var = static_cast<double>(p[19]);
+}
+
 // Items per task: one item costs a few hundred ns, so this amortises the scheduling.
 constexpr int64_t kItemsPerTask = 256;
+
+// Items whose SVDs are interleaved on one core (see csrc/core/svd3.h).
+constexpr int kLanes = 4;
 
 }  // namespace cpu
 }  // namespace procrustes
