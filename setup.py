@@ -46,6 +46,8 @@ def wants_cuda() -> bool:
 
 def extension():
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
+    # -O3, not -O2: at -O2 gcc 12 spills the accumulators of the per-point loops and the
+    # kernels ran 20-25% slower (docs/cpu.md). -g0 drops the debug info Python's CFLAGS add.
     # -fopenmp: torch's CPU wheels use the OpenMP backend, and at::parallel_for is an inline
     # `#pragma omp parallel` in the headers, so without it every launcher runs on one thread.
     cxx_flags = ["-O3", "-g0", "-DNDEBUG", "-fopenmp"]

@@ -22,6 +22,11 @@ TORCH_LIBRARY(procrustes, m) {
       "kabsch_backward(Tensor grad_R, Tensor grad_t, Tensor grad_s, Tensor X, Tensor Y, "
       "Tensor? weights, Tensor R, Tensor s, Tensor factors, bool scale, bool allow_reflection) "
       "-> (Tensor, Tensor, Tensor)");
+  // Returns (aligned, rotations, translations, scales, mean, n_iter, converged). Not
+  // differentiable itself: procrustes/gpa.py builds the backward modes around it.
+  m.def(
+      "gpa(Tensor S, Tensor? weights, float tol, int max_iter, bool scale, bool center, bool init_mean) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 
 // `from procrustes import _C` loads this library, which runs the registrations above. The

@@ -4,8 +4,19 @@ Ops run as C++ kernels registered under ``torch.ops.procrustes`` (pure-PyTorch r
 kernels when the extension is not built; see :func:`backend`).
 """
 from ._backend import backend, extension_error
+from .gpa import GPALayer, GPAResult, gpa
 from .kabsch import KabschResult, align_points, kabsch
 from .polar import special_procrustes
 
-__all__ = ["KabschResult", "align_points", "backend", "extension_error", "kabsch", "special_procrustes"]
+__all__ = [
+    "GPALayer",
+    "GPAResult",
+    "KabschResult",
+    "align_points",
+    "backend",
+    "extension_error",
+    "gpa",
+    "kabsch",
+    "special_procrustes",
+]
 __version__ = "0.1.0"

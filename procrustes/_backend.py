@@ -32,7 +32,7 @@ except ImportError as exc:  # the extension was not built, or was built against 
 
 
 def _register_reference_kernels() -> None:
-    from . import reference
+    from . import reference, reference_gpa
 
     global _fallback_library
     lib = torch.library.Library(_schemas.NAMESPACE, "DEF")
@@ -41,6 +41,7 @@ def _register_reference_kernels() -> None:
         "special_procrustes_backward": reference.special_procrustes_backward_kernel,
         "kabsch": reference.kabsch_kernel,
         "kabsch_backward": reference.kabsch_backward_kernel,
+        "gpa": reference_gpa.gpa_kernel,
     }
     for name, schema in _schemas.SCHEMAS.items():
         lib.define(schema)

@@ -43,6 +43,16 @@ def _kabsch_backward_fake(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, 
     return torch.empty_like(X), torch.empty_like(Y), grad_w
 
 
+@torch.library.register_fake("procrustes::gpa")
+def _gpa_fake(S, weights, tol, max_iter, scale, center, init_mean):
+    torch._check(S.dim() == 4 and S.shape[3] == 3)
+    B, F, P = S.shape[0], S.shape[1], S.shape[2]
+    return (
+        S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F),
+        S.new_empty(B, P, 3), S.new_empty(B, dtype=torch.long), S.new_empty(B, dtype=torch.bool),
+    )  # fmt: skip
+
+
 # ---------------------------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------------------------

@@ -20,4 +20,8 @@ SCHEMAS = {
         "Tensor? weights, Tensor R, Tensor s, Tensor factors, bool scale, bool allow_reflection) "
         "-> (Tensor, Tensor, Tensor)"
     ),
+    "gpa": (
+        "gpa(Tensor S, Tensor? weights, float tol, int max_iter, bool scale, bool center, bool init_mean) "
+        "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)"
+    ),
 }
