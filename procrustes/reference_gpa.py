@@ -93,6 +93,8 @@ def gpa_loop(
             newly = active & (change < tol)
             converged = converged | newly
             active = active & ~newly
+    # a last fit against the final reference (as the kernel does; not counted in n_iter)
+    R, s = fit_frames(X, w, M, norm2, scale, polar)
     Q = R[:, 0].mT  # gauge: frame 1 keeps its orientation
     R = Q[:, None] @ R
     M = M @ Q.mT

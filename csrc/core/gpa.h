@@ -3,7 +3,8 @@
 // Frames are rows of points, x_ip. Each frame is centred on its weighted centroid c_i, then
 //   repeat: R_i = Pi(sum_p w_ip m_p x~_ip^T)            (rotation of frame i onto the reference)
 //           m_p = sum_i w_ip s_i R_i x~_ip / sum_i w_ip  (new reference: weighted mean shape)
-//   until mean_p |m_new - m_old|^2 / 3 < tol (points seen in some frame), or max_iter.
+//   until mean_p |m_new - m_old|^2 / 3 < tol (points seen in some frame), or max_iter,
+// followed by one last fit of every frame to the final reference (not counted in n_iter).
 // With scale, s_i = tr(R_i^T C_i) / |x~_i|^2_w, rescaled jointly so that the total sum of
 // squares of the scaled frames equals that of the inputs (Gower's constraint; without it the
 // scales collapse to zero). Gauge: at the end everything is rotated by R_1^T, so frame 1 is
@@ -212,6 +213,14 @@ PROCRUSTES_HD GpaStatus gpa_sequence(const scalar_t* S, const scalar_t* w, int64
       status.converged = true;
       break;
     }
+  }
+  // A last fit against the final reference, so the outputs are exactly one Procrustes step
+  // from the returned mean (what the one_step backward differentiates).
+  {
+    GpaScratch last = sc;
+    last.M = M;
+    last.M_next = M_next;
+    gpa_fit_frames(w, last, F, P, opt.scale);
   }
   // Gauge: rotate the solution by Q = R_1^T so that frame 1 keeps its orientation.
   const Mat3 Q = load_rotation(sc.R).transpose();
