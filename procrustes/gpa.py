@@ -69,8 +69,7 @@ def _one_step(S, w, fixed_point, scale: bool, center: bool):
     c, X = reference_gpa.centre_frames(S, weights, center)
     norm2 = (weights * X.square().sum(-1)).sum(-1)
     R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
-    aligned = s[..., None, None] * (X @ R.mT)
-    t = -s[..., None] * (R @ c[..., None])[..., 0]
+    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
     return aligned, R, t, s, mean, fixed_point[5], fixed_point[6]
 
 

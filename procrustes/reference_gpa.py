@@ -43,6 +43,13 @@ def fit_frames(X, w, M, norm2, scale: bool, polar):
     return R, gower_rescale(s, norm2)
 
 
+def pose_outputs(X, c, R, s):
+    """aligned = s R x~ and t = -s R c, so that aligned = s R x + t."""
+    aligned = s[..., None, None] * (X @ R.mT)
+    t = -s[..., None] * (R @ c[..., None])[..., 0]
+    return aligned, t
+
+
 def gpa_loop(
     S: torch.Tensor,
     weights: Optional[torch.Tensor] = None,
@@ -98,8 +105,7 @@ def gpa_loop(
     Q = R[:, 0].mT  # gauge: frame 1 keeps its orientation
     R = Q[:, None] @ R
     M = M @ Q.mT
-    aligned = s[..., None, None] * (X @ R.mT)
-    t = -s[..., None] * (R @ c[..., None])[..., 0]
+    aligned, t = pose_outputs(X, c, R, s)
     nan = ~finite
     outs = [aligned, R, t, s, M]
     outs = [torch.where(nan.reshape(-1, *([1] * (o.dim() - 1))), torch.full_like(o, float("nan")), o) for o in outs]
