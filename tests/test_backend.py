@@ -71,6 +71,12 @@ def test_fallback_backend_works_end_to_end():
         assert gradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
         R = procrustes.special_procrustes(torch.zeros(3, 3))
         assert torch.equal(R, torch.eye(3)), R
+        S = torch.randn(2, 4, 6, 3, dtype=torch.float64, generator=g, requires_grad=True)
+        for mode in ("one_step", "unroll", "implicit"):
+            out = procrustes.gpa(S, backward=mode)
+            assert out.converged.all()
+            (grad,) = torch.autograd.grad(out.aligned.square().sum(), S)
+            assert torch.isfinite(grad).all()
         print("fallback ok")
         """
     )
