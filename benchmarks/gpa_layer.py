@@ -39,9 +39,15 @@ at B in {1, 32, 256}, F in {16, 32, 64}, P in {17, 100}, float32 and float64, wi
 
 3. Peak memory, per mode, each in a fresh subprocess (this script with a hidden
    ``--memory-child`` flag): the child imports torch, builds the inputs (and ``X``), runs the same
-   mode once on a tiny input (so lazy one-off initialisation is not counted), then records its
-   current RSS (``/proc/self/statm``), runs the measured call once (forward, plus
-   ``autograd.grad`` for the backward modes) and reads ``resource.getrusage(RUSAGE_SELF).ru_maxrss``.
+   mode once on a tiny input (so lazy one-off initialisation is not counted), returns free heap
+   memory to the system (``malloc_trim(0)``; the child also runs with
+   ``MALLOC_MMAP_THRESHOLD_=65536`` so that glibc serves every large tensor by its own mmap and
+   does not hide an allocation in heap memory freed earlier), resets the kernel's
+   peak-RSS mark (``echo 5 > /proc/self/clear_refs``), records its current RSS, runs the measured
+   call once (forward, plus ``autograd.grad`` for the backward modes) and reads the peak RSS
+   (``VmHWM`` in ``/proc/self/status``). ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` is recorded
+   too but not used: Linux folds the pre-exec peak into it, so a child started from this (large)
+   benchmark process reports the parent's RSS as its own starting peak and hides small calls.
    Peak memory = peak RSS - RSS just before the call: the high-water mark of everything the call
    allocated (intermediates, the autograd graph, outputs and gradients), including allocator
    slack; the inputs are excluded. Resolution is about a page per allocation and glibc's heap
@@ -275,12 +281,32 @@ def run_timings(quick, repeats, min_repeat_s, log=print):
 # ---------------------------------------------------------------------------------------------
 # memory: one fresh subprocess per measurement
 # ---------------------------------------------------------------------------------------------
-def current_rss_bytes():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+def proc_status_bytes(key):
+    """VmRSS (current) or VmHWM (peak since exec or the last reset) of this process, in bytes."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key + ":"))
 
 
-def peak_rss_bytes():
+def reset_peak_rss():
+    """Reset VmHWM to the current RSS (Linux >= 4.0); False where not permitted."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def malloc_trim():
+    """Give free heap memory back to the system (glibc); False where unavailable."""
+    try:
+        import ctypes
+        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
+def ru_maxrss_bytes():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
 
 
@@ -301,15 +327,22 @@ def memory_child(spec):
     S = make_sequences(spec["B"], spec["F"], spec["P"], spec["dtype"])
     X = S.clone().requires_grad_()
     gc.collect()
-    rss_before, peak_before = current_rss_bytes(), peak_rss_bytes()
+    malloc_trim()
+    was_reset = reset_peak_rss()
+    rss_before, peak_before, ru_before = proc_status_bytes("VmRSS"), proc_status_bytes("VmHWM"), ru_maxrss_bytes()
     start = time.perf_counter()
     n_iter = call(S, X)
     elapsed = time.perf_counter() - start
-    peak_after = peak_rss_bytes()
+    peak_after, ru_after = proc_status_bytes("VmHWM"), ru_maxrss_bytes()
     print(json.dumps({"peak_growth_bytes": peak_after - rss_before, "rss_before_bytes": rss_before,
                       "peak_before_bytes": peak_before, "peak_after_bytes": peak_after,
-                      "new_peak_during_call": peak_after > peak_before, "single_call_s": elapsed,
-                      "n_iter_median": median_int(n_iter), "input_bytes": S.numel() * S.element_size()}))
+                      "peak_was_reset": was_reset, "new_peak_during_call": peak_after > peak_before,
+                      "ru_maxrss_before_bytes": ru_before, "ru_maxrss_after_bytes": ru_after,
+                      "single_call_s": elapsed, "n_iter_median": median_int(n_iter),
+                      "input_bytes": S.numel() * S.element_size()}))
+
+
+CHILD_ENV = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}  # fixed threshold: no heap reuse of big tensors
 
 
 def measure_memory(B, F, P, dtype, kind, threads, tol=TOL, max_iter=100, attempts=3):
@@ -317,7 +350,7 @@ def measure_memory(B, F, P, dtype, kind, threads, tol=TOL, max_iter=100, attempt
             "max_iter": max_iter}
     for attempt in range(attempts):
         proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--memory-child", json.dumps(spec)],
-                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=300, env=CHILD_ENV)
         lines = proc.stdout.strip().splitlines()
         if proc.returncode == 0 and lines:
             return {**spec, **json.loads(lines[-1])}
@@ -512,8 +545,10 @@ def render_markdown(payload):
                                          for r, name, e in errors]
 
     lines += ["", "## 3. Peak memory per mode", "",
-              "Peak RSS growth of one call in a fresh subprocess (peak `ru_maxrss` - RSS just before the call; "
-              "inputs excluded; differences under ~1 MB are noise). forward = C++ `gpa` under no_grad; "
+              "Peak RSS growth of one call in a fresh subprocess (peak RSS `VmHWM`, reset just before the call, "
+              "- RSS just before the call; "
+              "inputs excluded; differences under ~1 MB are noise; the single-call time is one cold call under "
+              "MALLOC_MMAP_THRESHOLD_=65536, for orientation only). forward = C++ `gpa` under no_grad; "
               "loop = `gpa_loop` under no_grad (tol); the modes include forward and `autograd.grad`.", "",
               "| dtype | P | F | B | input MB | kind | n_iter median | peak MB | peak / input | single call ms |",
               "|---|---|---|---|---:|---|---:|---:|---:|---:|"]
@@ -537,7 +572,8 @@ def memory_row(m):
     if "error" in m:
         return head + f"- | {m['kind']} | - | error: `{m['error']}` | - | - |"
     peak = m["peak_growth_bytes"]
-    return head + (f"{m['input_bytes'] / 2**20:.2f} | {m['kind']} | {m['n_iter_median']:g} | {fmt_mb(peak)} | "
+    note = "" if m.get("peak_was_reset") else " (peak mark not reset: upper bound)"
+    return head + (f"{m['input_bytes'] / 2**20:.2f} | {m['kind']} | {m['n_iter_median']:g} | {fmt_mb(peak)}{note} | "
                    f"{peak / m['input_bytes']:.1f} | {m['single_call_s'] * 1e3:.1f} |")
 
 

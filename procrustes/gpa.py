@@ -13,10 +13,11 @@ import torch
 from torch import nn
 
 from . import _registration  # noqa: F401  (registers the ops' fake kernels)
-from . import gpa_implicit, reference_gpa
+from . import gpa_implicit, prn, reference_gpa
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
 
-BACKWARD_MODES = ("one_step", "unroll", "implicit")
+BACKWARD_MODES = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
+PRN_MODES = ("prn", "prn_vjp")
 REFERENCES = ("first", "mean")
 
 
@@ -33,7 +34,7 @@ class GPAResult(NamedTuple):
     converged: torch.Tensor  # (...) bool; False if max_iter was reached or the input is not finite
 
 
-def _validate(S, weights, tol, max_iter, reference, backward, scale):
+def _validate(S, weights, tol, max_iter, reference, backward, scale, center=True):
     fn = "gpa"
     check_floating_tensor(S, "S", fn)
     if S.dim() < 3 or S.shape[-1] != 3:
@@ -58,6 +59,10 @@ def _validate(S, weights, tol, max_iter, reference, backward, scale):
         raise ValueError(f"{fn}: backward must be one of {BACKWARD_MODES}; got {backward!r}")
     if backward == "implicit" and scale:
         raise ValueError(f"{fn}: backward='implicit' supports scale=False only")
+    if backward in PRN_MODES and (scale or weights is not None):
+        raise ValueError(f"{fn}: backward={backward!r} (PRN) supports neither weights nor scale=True")
+    if backward in PRN_MODES and not center:
+        raise ValueError(f"{fn}: backward={backward!r} (PRN) needs center=True")
     return broadcast_batch_shapes(fn, **shapes)
 
 
@@ -100,14 +105,17 @@ def gpa(
         backward: ``"one_step"`` (one differentiable step against the detached converged
             reference; cheap, the paper's choice), ``"unroll"`` (exact gradient of the
             iterations as executed; memory grows with n_iter) or ``"implicit"`` (exact gradient
-            of the converged fixed point by the implicit function theorem; scale=False only).
+            of the converged fixed point by the implicit function theorem; scale=False only),
+            ``"prn"`` (PRN's published dense-Jacobian gradient) or ``"prn_vjp"`` (the same
+            derivative without the Jacobian); the PRN modes differentiate ``aligned`` only and
+            support neither weights nor scale (docs/prn.md).
 
     Returns:
         :class:`GPAResult`. Gauge: the free global rotation is fixed by ``rotations[..., 0] = I``
         (frame 1 is never rotated). A non-finite sequence gives NaN outputs and
         ``converged = False`` without touching the others.
     """
-    batch = _validate(S, weights, tol, max_iter, reference, backward, scale)
+    batch = _validate(S, weights, tol, max_iter, reference, backward, scale, center)
     F, P = S.shape[-3], S.shape[-2]
     compute, out_dtype = compute_dtypes(S, weights)
     Sf = S.to(compute).expand(*batch, F, P, 3).reshape(-1, F, P, 3)
@@ -117,6 +125,8 @@ def gpa(
     needs_grad = torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
     if backward == "implicit" and needs_grad:
         outs = gpa_implicit.gpa_implicit(Sf, wf, *args)
+    elif backward in PRN_MODES and needs_grad:
+        outs = prn.gpa_prn(Sf, float(tol), int(max_iter), init_mean, dense=backward == "prn")
     else:
         with torch.no_grad():
             fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *args)
@@ -149,7 +159,7 @@ class GPALayer(nn.Module):
         super().__init__()
         self.options = dict(tol=tol, max_iter=max_iter, scale=scale, center=center, reference=reference,
                             backward=backward)
-        _validate(torch.zeros(1, 3, 3), None, tol, max_iter, reference, backward, scale)
+        _validate(torch.zeros(1, 3, 3), None, tol, max_iter, reference, backward, scale, center)
 
     def result(self, S: torch.Tensor, weights: Optional[torch.Tensor] = None) -> GPAResult:
         return gpa(S, weights, **self.options)

@@ -1,0 +1,116 @@
+"""The PRN gradient (Park, Lee, Kwak, "Procrustean Regression Networks", ECCV 2020).
+
+PRN differentiates the GPA-aligned shapes with respect to the inputs by implicit
+differentiation of the GPA optimality conditions, with the gauge fixed by sum_i omega_i = 0.
+Two implementations of the same math (docs/prn.md):
+
+* ``prn_dense_jacobian``: faithful to the published method and its MATLAB code: the dense
+  (3PF) x (3PF) Jacobian J = (C A^+ B + I) blockdiag_i(T kron R_i), then dL/dS = (dL/dS^)^T J.
+* ``prn_vjp``: the same derivative as a vector-Jacobian product without J: one 3F x 3F solve.
+
+Notation maps to the library's layout as follows: PRN's X~_i (3 x P, columns = points) is our
+aligned frame a_i (P x 3, rows = points), and PRN's column-major vec(X~_i) is the row-major
+flattening of a_i. PRN has no weights and no scale, and always centres the frames.
+"""
+from __future__ import annotations
+
+import torch
+
+from .reference import hat
+
+
+def _gauge_rows(F, dtype, device):
+    return torch.eye(3, dtype=dtype, device=device).repeat(1, F)  # [I I ... I]: sum_i omega_i = 0
+
+
+def prn_matrices(a):
+    """A ((3F+3) x 3F) and B ((3F+3) x 3PF) of the linearised optimality conditions A w = B d,
+    for one sequence of aligned frames a (F, P, 3)."""
+    F, P, _ = a.shape
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    g = a.sum(0, keepdim=True) - a  # g_ip = sum_{k != i} a_kp (PRN's G_i columns)
+    M = torch.einsum("ipx,ipy->ixy", a, g)  # M_i = X~_i G_i^T
+    N = torch.einsum("ipx,kpy->ikxy", a, a)  # N_ik = X~_i X~_k^T
+    trace = lambda X: X.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye  # noqa: E731
+    blocks = N.mT - trace(N)  # off-diagonal blocks N_ik^T - tr(N_ik) I
+    diag = trace(M) - M  # diagonal blocks tr(M_i) I - M_i
+    frame_eye = torch.eye(F, dtype=a.dtype, device=a.device)[:, :, None, None]
+    blocks = frame_eye * diag[:, None] + (1 - frame_eye) * blocks
+    A = torch.cat((blocks.permute(0, 2, 1, 3).reshape(3 * F, 3 * F), _gauge_rows(F, a.dtype, a.device)), 0)
+    # Row block i, columns of d_k at point p: -[g_ip]x if k == i, else +[x~_ip]x.
+    hat_a = hat(a)[:, None].expand(F, F, P, 3, 3)
+    hat_g = hat(g)[:, None].expand(F, F, P, 3, 3)
+    frame_eye5 = frame_eye[..., None]
+    Bb = frame_eye5 * (-hat_g) + (1 - frame_eye5) * hat_a  # (i, k, p, 3, 3)
+    B = Bb.permute(0, 3, 1, 2, 4).reshape(3 * F, 3 * P * F)
+    B = torch.cat((B, B.new_zeros(3, 3 * P * F)), 0)
+    return A, B
+
+
+def prn_dense_jacobian(a, R):
+    """J = d vec(X~) / d vec(X) (3PF x 3PF) for one sequence, built as in PRN's code:
+    J = (C A^+ B + I) blockdiag_i(T kron R_i). Cost O(F^3 P + P^3 F^2), memory O(P^2 F^2)."""
+    F, P, _ = a.shape
+    n = 3 * P * F
+    A, B = prn_matrices(a)
+    A_pinv_B = torch.linalg.lstsq(A, B).solution  # (3F, 3PF); MATLAB's A\B
+    # C: block i stacks -[x~_ip]x, so that vec([w]x X~_i) = C_i w.
+    C = torch.zeros(F, P, 3, F, 3, dtype=a.dtype, device=a.device)
+    idx = torch.arange(F, device=a.device)
+    C[idx, :, :, idx, :] = -hat(a)
+    K = C.reshape(n, 3 * F) @ A_pinv_B + torch.eye(n, dtype=a.dtype, device=a.device)
+    T = torch.eye(P, dtype=a.dtype, device=a.device) - 1.0 / P
+    J = torch.empty_like(K)
+    for i in range(F):  # K @ blockdiag(T kron R_i), one 3P-wide block at a time
+        cols = slice(3 * P * i, 3 * P * (i + 1))
+        J[:, cols] = K[:, cols] @ torch.kron(T, R[i])
+    return J
+
+
+def prn_vjp(a, R, v):
+    """dL/dS from v = dL/d aligned, batched (B, F, P, 3), with no dense J:
+    u_i = sum_p x~_ip x v_ip; w = (A^+)^T u = A (A^T A)^{-1} u;
+    z_ip = g_ip x w_i - sum_{k != i} x~_kp x w_k; dL/dX_i = T (V_i + Z_i) R_i (rows)."""
+    Bn, F, P, _ = a.shape
+    u = torch.linalg.cross(a, v, dim=-1).sum(-2).reshape(Bn, 3 * F)
+    A = torch.stack([prn_matrices(a_b)[0] for a_b in a]) if Bn else a.new_zeros(0, 3 * F + 3, 3 * F)
+    w = (A @ torch.linalg.solve(A.mT @ A, u[..., None]))[..., : 3 * F, 0].reshape(Bn, F, 3)
+    g = a.sum(1, keepdim=True) - a
+    wb = w[:, :, None, :].expand_as(a)
+    a_x_w = torch.linalg.cross(a, wb, dim=-1)
+    z = torch.linalg.cross(g, wb, dim=-1) - (a_x_w.sum(1, keepdim=True) - a_x_w)
+    grad = (v + z) @ R  # rows: R_i^T (v + z)
+    return grad - grad.mean(-2, keepdim=True)  # the centring T
+
+
+class _PRNGradient(torch.autograd.Function):
+    """The gpa op with the PRN gradient of the aligned shapes (dense or VJP)."""
+
+    @staticmethod
+    def forward(ctx, S, tol, max_iter, init_mean, dense):
+        outs = torch.ops.procrustes.gpa(S, None, tol, max_iter, False, True, init_mean)
+        aligned, R = outs[0], outs[1]
+        ctx.dense = dense
+        ctx.save_for_backward(aligned, R)
+        ctx.mark_non_differentiable(*outs[1:])
+        return outs
+
+    @staticmethod
+    def backward(ctx, g_aligned, *unused):
+        aligned, R = ctx.saved_tensors
+        if g_aligned is None:
+            return None, None, None, None, None
+        if ctx.dense:
+            grads = []
+            for a_b, R_b, v_b in zip(aligned, R, g_aligned):
+                J = prn_dense_jacobian(a_b, R_b)
+                grads.append((v_b.reshape(1, -1) @ J).reshape(a_b.shape))
+            g_S = torch.stack(grads) if grads else torch.zeros_like(aligned)
+        else:
+            g_S = prn_vjp(aligned, R, g_aligned)
+        return g_S, None, None, None, None
+
+
+def gpa_prn(S, tol, max_iter, init_mean, dense: bool):
+    """GPA with the PRN gradient through ``aligned`` (the other outputs are constants)."""
+    return _PRNGradient.apply(S, tol, max_iter, init_mean, dense)
