@@ -554,7 +554,8 @@ def render_markdown(payload):
               "|---|---|---|---|---:|---|---:|---:|---:|---:|"]
     for m in payload["memory"]:
         lines.append(memory_row(m))
-    lines += ["", f"### unroll memory vs n_iter (B={B}, F={F}, P={P}, {dtype}; tol=0, max_iter=n_iter)", "",
+    kinds = sorted({m["kind"] for m in payload["memory_vs_n_iter"]}, key=MODES.index)
+    lines += ["", f"### memory vs n_iter: {', '.join(kinds)} (B={B}, F={F}, P={P}, {dtype}; tol=0, max_iter=n_iter)", "",
               "| dtype | P | F | B | input MB | kind | n_iter median | peak MB | peak / input | single call ms |",
               "|---|---|---|---|---:|---|---:|---:|---:|---:|"]
     for m in payload["memory_vs_n_iter"]:

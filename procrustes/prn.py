@@ -23,28 +23,39 @@ def _gauge_rows(F, dtype, device):
     return torch.eye(3, dtype=dtype, device=device).repeat(1, F)  # [I I ... I]: sum_i omega_i = 0
 
 
-def prn_matrices(a):
-    """A ((3F+3) x 3F) and B ((3F+3) x 3PF) of the linearised optimality conditions A w = B d,
-    for one sequence of aligned frames a (F, P, 3)."""
-    F, P, _ = a.shape
+def prn_A(a):
+    """A ((..., 3F+3) x 3F) of the linearised optimality conditions A w = B d, for aligned
+    frames a (..., F, P, 3)."""
+    F = a.shape[-3]
     eye = torch.eye(3, dtype=a.dtype, device=a.device)
-    g = a.sum(0, keepdim=True) - a  # g_ip = sum_{k != i} a_kp (PRN's G_i columns)
-    M = torch.einsum("ipx,ipy->ixy", a, g)  # M_i = X~_i G_i^T
-    N = torch.einsum("ipx,kpy->ikxy", a, a)  # N_ik = X~_i X~_k^T
+    g = a.sum(-3, keepdim=True) - a  # g_ip = sum_{k != i} a_kp (PRN's G_i columns)
+    M = torch.einsum("...ipx,...ipy->...ixy", a, g)  # M_i = X~_i G_i^T
+    N = torch.einsum("...ipx,...kpy->...ikxy", a, a)  # N_ik = X~_i X~_k^T
     trace = lambda X: X.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye  # noqa: E731
-    blocks = N.mT - trace(N)  # off-diagonal blocks N_ik^T - tr(N_ik) I
-    diag = trace(M) - M  # diagonal blocks tr(M_i) I - M_i
     frame_eye = torch.eye(F, dtype=a.dtype, device=a.device)[:, :, None, None]
-    blocks = frame_eye * diag[:, None] + (1 - frame_eye) * blocks
-    A = torch.cat((blocks.permute(0, 2, 1, 3).reshape(3 * F, 3 * F), _gauge_rows(F, a.dtype, a.device)), 0)
-    # Row block i, columns of d_k at point p: -[g_ip]x if k == i, else +[x~_ip]x.
+    # diagonal blocks tr(M_i) I - M_i, off-diagonal blocks N_ik^T - tr(N_ik) I
+    blocks = frame_eye * (trace(M) - M)[..., :, None, :, :] + (1 - frame_eye) * (N.mT - trace(N))
+    A = blocks.transpose(-3, -2).reshape(*a.shape[:-3], 3 * F, 3 * F)
+    gauge = _gauge_rows(F, a.dtype, a.device).expand(*a.shape[:-3], 3, 3 * F)
+    return torch.cat((A, gauge), -2)
+
+
+def prn_B(a):
+    """B ((3F+3) x 3PF) for one sequence a (F, P, 3): in row block i, the columns of d_k at
+    point p hold -[g_ip]x if k == i, else +[x~_ip]x; the gauge rows are zero."""
+    F, P, _ = a.shape
+    g = a.sum(0, keepdim=True) - a
     hat_a = hat(a)[:, None].expand(F, F, P, 3, 3)
     hat_g = hat(g)[:, None].expand(F, F, P, 3, 3)
-    frame_eye5 = frame_eye[..., None]
-    Bb = frame_eye5 * (-hat_g) + (1 - frame_eye5) * hat_a  # (i, k, p, 3, 3)
-    B = Bb.permute(0, 3, 1, 2, 4).reshape(3 * F, 3 * P * F)
-    B = torch.cat((B, B.new_zeros(3, 3 * P * F)), 0)
-    return A, B
+    frame_eye = torch.eye(F, dtype=a.dtype, device=a.device)[:, :, None, None, None]
+    blocks = frame_eye * (-hat_g) + (1 - frame_eye) * hat_a  # (i, k, p, 3, 3)
+    B = blocks.permute(0, 3, 1, 2, 4).reshape(3 * F, 3 * P * F)
+    return torch.cat((B, B.new_zeros(3, 3 * P * F)), 0)
+
+
+def prn_matrices(a):
+    """(A, B) for one sequence of aligned frames a (F, P, 3)."""
+    return prn_A(a), prn_B(a)
 
 
 def prn_dense_jacobian(a, R):
@@ -73,7 +84,7 @@ def prn_vjp(a, R, v):
     z_ip = g_ip x w_i - sum_{k != i} x~_kp x w_k; dL/dX_i = T (V_i + Z_i) R_i (rows)."""
     Bn, F, P, _ = a.shape
     u = torch.linalg.cross(a, v, dim=-1).sum(-2).reshape(Bn, 3 * F)
-    A = torch.stack([prn_matrices(a_b)[0] for a_b in a]) if Bn else a.new_zeros(0, 3 * F + 3, 3 * F)
+    A = prn_A(a)
     w = (A @ torch.linalg.solve(A.mT @ A, u[..., None]))[..., : 3 * F, 0].reshape(Bn, F, 3)
     g = a.sum(1, keepdim=True) - a
     wb = w[:, :, None, :].expand_as(a)
