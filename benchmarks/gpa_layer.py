@@ -16,8 +16,10 @@ at B in {1, 32, 256}, F in {16, 32, 64}, P in {17, 100}, float32 and float64, wi
 1. Forward, under ``torch.no_grad()``:
 
    * ``C++``            -- ``procrustes.gpa(S)``: the fused C++ kernel;
-   * ``loop, same n``   -- ``procrustes.reference_gpa.gpa_loop(S, n_iter=<C++ n_iter>)``: the
-                           pure-PyTorch loop forced to run exactly the iterations the C++ kernel
+   * ``loop, same n``   -- ``procrustes.reference_gpa.gpa_loop(S, n_iter=<C++ n_iter>,
+                           polar=svd_polar)``: the pure-PyTorch loop (batched torch ops and
+                           ``torch.linalg.svd`` for the 3x3 polar factors, no extension code)
+                           forced to run exactly the iterations the C++ kernel
                            ran on each sequence (the like-for-like comparison; the largest
                            |aligned difference| between the two is recorded as a check);
    * ``loop, tol``      -- ``gpa_loop(S, tol=1e-8)``: the loop converging on its own.
@@ -102,8 +104,8 @@ def _import_procrustes(attempts=4, wait_s=30):
     for attempt in range(attempts):
         try:
             import procrustes
-            from procrustes.reference_gpa import gpa_loop
-            return procrustes, gpa_loop
+            from procrustes.reference_gpa import gpa_loop, svd_polar
+            return procrustes, gpa_loop, svd_polar
         except (ImportError, OSError) as error:
             if attempt == attempts - 1:
                 raise
@@ -113,7 +115,7 @@ def _import_procrustes(attempts=4, wait_s=30):
             time.sleep(wait_s)
 
 
-procrustes, gpa_loop = _import_procrustes()
+procrustes, gpa_loop, svd_polar = _import_procrustes()
 
 RESULTS_DIR = REPO_ROOT / "benchmarks" / "results"
 
@@ -184,7 +186,8 @@ def cpp_forward(S, **kw):
 
 def loop_forward(S, n_iter=None, **kw):
     with torch.no_grad():
-        return gpa_loop(S, tol=kw.get("tol", TOL), max_iter=kw.get("max_iter", 100), n_iter=n_iter)
+        return gpa_loop(S, tol=kw.get("tol", TOL), max_iter=kw.get("max_iter", 100), n_iter=n_iter,
+                        polar=svd_polar)
 
 
 def fwd_bwd(X, mode, **kw):

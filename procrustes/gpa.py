@@ -14,6 +14,7 @@ from torch import nn
 
 from . import _registration  # noqa: F401  (registers the ops' fake kernels)
 from . import gpa_implicit, prn, reference_gpa
+from .kabsch import kabsch
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
 
 BACKWARD_MODES = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
@@ -73,7 +74,13 @@ def _one_step(S, w, fixed_point, scale: bool, center: bool):
     weights = torch.ones_like(S[..., 0]) if w is None else w
     c, X = reference_gpa.centre_frames(S, weights, center)
     norm2 = (weights * X.square().sum(-1)).sum(-1)
-    R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
+    if center:
+        # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
+        # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
+        R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=scale)
+        s = reference_gpa.gower_rescale(s, norm2) if scale else s
+    else:
+        R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
     aligned, t = reference_gpa.pose_outputs(X, c, R, s)
     return aligned, R, t, s, mean, fixed_point[5], fixed_point[6]
 

@@ -2,7 +2,7 @@
 
 Implicit function theorem on the stationarity conditions g_i = sum_p w_ip a_ip x m_p = 0 with
 the output gauge (frame 1 never rotated, omega_1 = 0). The vector-Jacobian product solves one
-(3F - 3) x (3F - 3) system per sequence and never forms the (3PF) x (3PF) Jacobian.
+(3F - 3) x (3F - 3) symmetric system per sequence (Cholesky) and never forms the (3PF) x (3PF) Jacobian.
 Derivation: docs/gpa.md, section "implicit".
 """
 from __future__ import annotations
@@ -12,36 +12,60 @@ import torch
 from .reference import _safe_reciprocal, vee
 from .reference_gpa import centre_frames
 
-# Relative Tikhonov damping of the linear solve: negligible for a well-posed fixed point, and
-# keeps gradients finite where a frame's rotation is undetermined (collinear frames).
+# Relative shift of the linear solve: negligible for a well-posed fixed point (and removed by
+# one refinement step), while it keeps gradients finite where a frame's rotation is
+# undetermined (collinear frames), bounded by about 2 / (SOLVE_DAMPING |A|).
 SOLVE_DAMPING = 1e-7
 
 
-def _damped_solve_transposed(A, u):
-    """lambda with A^T lambda = u, as (A A^T + eps^2 I)^{-1} A u, eps relative to |A|."""
-    n = A.shape[-1]
-    eps = SOLVE_DAMPING * A.flatten(-2).norm(dim=-1).clamp_min(torch.finfo(A.dtype).tiny)
-    eye = torch.eye(n, dtype=A.dtype, device=A.device)
-    lhs = A @ A.mT + (eps * eps)[..., None, None] * eye
-    return torch.linalg.solve(lhs, (A @ u[..., None]))[..., 0]
+def _cross(a, b):
+    """a x b over the last dim, broadcasting without materialising expanded copies."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
 
 
-def stationarity_matrix(a, m, w, inv_W_point):
-    """A (B, 3F, 3F): d g_i / d omega_k at the fixed point (rows (i, x), columns (k, y))."""
-    B, F, P, _ = a.shape
-    # D_i = sum_p w_ip [m_p]x [a_ip]x = sum_p w_ip (a_ip m_p^T - (m_p . a_ip) I)
-    outer = torch.einsum("bfp,bfpx,bpy->bfxy", w, a, m)
-    inner = torch.einsum("bfp,bfpx,bpx->bf", w, a, m)
-    eye = torch.eye(3, dtype=a.dtype, device=a.device)
-    D = outer - inner[..., None, None] * eye
-    # sum_p (w_ip w_kp / W_p) [a_ip]x [a_kp]x = sum_p b_kp b_ip^T - (b_ip . b_kp) I, b = w a / sqrt(W)
+def negated_gauge_reduced_system(a, m, w, inv_W_point):
+    """-A^T without frame 1 (the gauge omega_1 = 0), (B, 3F-3, 3F-3), where A = dg/domega:
+
+        A_ik = delta_ik D_i - (sum_p b_kp b_ip^T - (b_ip . b_kp) I),   b_ip = w_ip a_ip / sqrt(W_p),
+        D_i = sum_p w_ip (a_ip m_p^T - (m_p . a_ip) I)
+
+    (from [a]x[b]x = b a^T - (a . b) I). The coupling part is one Gram product of the b's.
+    At a converged fixed point -A^T is symmetric positive definite."""
+    a, w = a[:, 1:], w[:, 1:]
+    B, n_frames, P, _ = a.shape
+    n = 3 * n_frames
     b = (w * inv_W_point.sqrt()[:, None, :])[..., None] * a
-    flat = b.permute(0, 1, 3, 2).reshape(B, 3 * F, P)
-    G = (flat @ flat.mT).reshape(B, F, 3, F, 3)
-    coupling = G.permute(0, 1, 3, 4, 2) - torch.diagonal(G, dim1=2, dim2=4).sum(-1)[..., None, None] * eye
-    frame_eye = torch.eye(F, dtype=a.dtype, device=a.device)
-    blocks = frame_eye[None, :, :, None, None] * D[:, :, None] - coupling
-    return blocks.permute(0, 1, 3, 2, 4).reshape(B, 3 * F, 3 * F)
+    flat = b.transpose(-1, -2).reshape(B, n, P)
+    G = (flat @ flat.mT).view(B, n_frames, 3, n_frames, 3)  # G[i, x, k, y] = sum_p b_ip,x b_kp,y
+    H = G.permute(0, 3, 2, 1, 4).reshape(B, n, n)  # block (i, k): sum_p b_kp b_ip^T
+    H4 = H.view(B, n_frames, 3, n_frames, 3)
+    H4.diagonal(dim1=2, dim2=4).sub_(G.diagonal(dim1=2, dim2=4).sum(-1)[..., None])
+    D = torch.einsum("bfp,bfpx,bpy->bfxy", w, a, m)
+    D.diagonal(dim1=-2, dim2=-1).sub_(torch.einsum("bfp,bfpx,bpx->bf", w, a, m)[..., None])
+    H4.diagonal(dim1=1, dim2=3).sub_(D.permute(0, 3, 2, 1))  # - D_i^T on the diagonal blocks
+    return H
+
+
+def _solve(H, u):
+    """lambda with -H lambda = u (H = -A^T; H is consumed). Shifted by eps I for the Cholesky
+    factorisation (LU takes over for items where it fails: a loosely converged input), then
+    one refinement step against the unshifted system."""
+    eps = SOLVE_DAMPING * H.flatten(-2).norm(dim=-1).clamp_min(torch.finfo(H.dtype).tiny)
+    H.diagonal(dim1=-2, dim2=-1).add_(eps[..., None])  # in place: these matrices are the big ones
+    L, info = torch.linalg.cholesky_ex(H)
+    cholesky_ok = bool((info == 0).all())
+
+    def solve(rhs):  # (H + eps I)^{-1} rhs
+        x = torch.cholesky_solve(rhs[..., None], L)[..., 0]
+        if not cholesky_ok:
+            x = torch.where((info == 0)[..., None], x, torch.linalg.solve(H, rhs))
+        return x
+
+    lam = -solve(u)
+    residual = u + (H @ lam[..., None])[..., 0] - eps[..., None] * lam  # u - A^T lam, unshifted
+    return lam - solve(residual)
 
 
 def implicit_vjp(S, w, a, R, m, g_aligned, g_R, g_t, g_mean, center: bool):
@@ -52,24 +76,23 @@ def implicit_vjp(S, w, a, R, m, g_aligned, g_R, g_t, g_mean, center: bool):
     v = torch.zeros_like(a) if g_aligned is None else g_aligned.clone()
     if g_mean is not None:  # m_p = sum_k w_kp a_kp / W_p
         v = v + (weights * inv_W_point[:, None, :])[..., None] * g_mean[:, None]
-    u = torch.linalg.cross(a, v, dim=-1).sum(-2)  # dL/domega_i through a_ip = R_i x_ip
+    u = _cross(a, v).sum(-2)  # dL/domega_i through a_ip = R_i x_ip
     c, _ = centre_frames(S, weights, center)
     g_c = torch.zeros_like(c)
     if g_R is not None:  # dR_i = [omega_i]x R_i
         u = u + vee(g_R @ R.mT - R @ g_R.mT)
     if g_t is not None and center:  # t_i = -R_i c_i
-        u = u - torch.linalg.cross((R @ c[..., None])[..., 0], g_t, dim=-1)
+        u = u - _cross((R @ c[..., None])[..., 0], g_t)
         g_c = -(R.mT @ g_t[..., None])[..., 0]
     lam = torch.zeros_like(u)
     if F > 1:
-        A = stationarity_matrix(a, m, weights, inv_W_point)
-        lam_rest = _damped_solve_transposed(A[:, 3:, 3:], u.reshape(B, 3 * F)[:, 3:])
+        H = negated_gauge_reduced_system(a, m, weights, inv_W_point)
+        lam_rest = _solve(H, u.reshape(B, 3 * F)[:, 3:])
         lam = torch.cat((torch.zeros_like(u[:, :1]), lam_rest.reshape(B, F - 1, 3)), dim=1)
     # B^T lambda, in O(FP): w_kp (m_p x lambda_k - z_p), z_p = sum_i w_ip a_ip x lambda_i / W_p
-    z = torch.einsum("bfp,bfpx->bpx", weights, torch.linalg.cross(a, lam[:, :, None, :].expand_as(a), dim=-1))
-    z = z * inv_W_point[..., None]
-    m_x_lam = torch.linalg.cross(m[:, None].expand_as(a), lam[:, :, None, :].expand_as(a), dim=-1)
-    Bt_lam = weights[..., None] * (m_x_lam - z[:, None])
+    lam_b = lam[:, :, None, :]
+    z = torch.einsum("bfp,bfpx->bpx", weights, _cross(a, lam_b)) * inv_W_point[..., None]
+    Bt_lam = weights[..., None] * (_cross(m[:, None], lam_b) - z[:, None])
     g_X = torch.einsum("bkji,bkpj->bkpi", R, v - Bt_lam)
     if not center:
         return g_X

@@ -9,12 +9,18 @@ from typing import Callable, Optional
 
 import torch
 
-from .reference import _safe_reciprocal
+from .reference import _safe_reciprocal, special_procrustes_svd
 
 
 def special_polar(C: torch.Tensor) -> torch.Tensor:
     """Batched nearest rotations through the (differentiable) library op."""
     return torch.ops.procrustes.special_procrustes(C.reshape(-1, 3, 3), False)[0].reshape(C.shape)
+
+
+def svd_polar(C: torch.Tensor) -> torch.Tensor:
+    """Batched nearest rotations by torch.linalg.svd: with it the loop is pure PyTorch (the
+    benchmark baseline and an oracle independent of the extension)."""
+    return special_procrustes_svd(C.reshape(-1, 3, 3))[0].reshape(C.shape)
 
 
 def centre_frames(S, w, center: bool):
