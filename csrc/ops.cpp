@@ -27,6 +27,12 @@ TORCH_LIBRARY(procrustes, m) {
   m.def(
       "gpa(Tensor S, Tensor? weights, float tol, int max_iter, bool scale, bool center, bool init_mean) "
       "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  // One Procrustes step of every frame against a fixed (detached) reference: the one_step mode.
+  // Returns (aligned, R, t, factors).
+  m.def("gpa_step(Tensor S, Tensor? weights, Tensor mean) -> (Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "gpa_step_backward(Tensor grad_aligned, Tensor grad_R, Tensor grad_t, Tensor S, Tensor? weights, "
+      "Tensor mean, Tensor R, Tensor factors) -> (Tensor, Tensor)");
 }
 
 // `from procrustes import _C` loads this library, which runs the registrations above. The

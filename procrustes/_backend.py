@@ -42,6 +42,8 @@ def _register_reference_kernels() -> None:
         "kabsch": reference.kabsch_kernel,
         "kabsch_backward": reference.kabsch_backward_kernel,
         "gpa": reference_gpa.gpa_kernel,
+        "gpa_step": reference_gpa.gpa_step_kernel,
+        "gpa_step_backward": reference_gpa.gpa_step_backward_kernel,
     }
     for name, schema in _schemas.SCHEMAS.items():
         lib.define(schema)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from . import _backend  # noqa: F401  (the ops must exist before they can be registered)
-from . import reference
+from . import reference, reference_gpa
 
 _ops = torch.ops.procrustes
 
@@ -51,6 +51,18 @@ def _gpa_fake(S, weights, tol, max_iter, scale, center, init_mean):
         S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F),
         S.new_empty(B, P, 3), S.new_empty(B, dtype=torch.long), S.new_empty(B, dtype=torch.bool),
     )  # fmt: skip
+
+
+@torch.library.register_fake("procrustes::gpa_step")
+def _gpa_step_fake(S, weights, mean):
+    torch._check(S.dim() == 4 and S.shape[3] == 3)
+    B, F, P = S.shape[0], S.shape[1], S.shape[2]
+    return S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F, 6, 3)
+
+
+@torch.library.register_fake("procrustes::gpa_step_backward")
+def _gpa_step_backward_fake(grad_aligned, grad_R, grad_t, S, weights, mean, R, factors):
+    return torch.empty_like(S), (torch.empty_like(weights) if weights is not None else S.new_empty(0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,4 +192,50 @@ def _first_order_grads(outputs, inputs, grad_outputs):
 
 torch.library.register_autograd(
     "procrustes::kabsch_backward", _kabsch_double_backward, setup_context=_kabsch_backward_setup
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# gpa_step (the one_step mode): the reference `mean` is detached by design
+# ---------------------------------------------------------------------------------------------
+def _gpa_step_setup(ctx, inputs, output):
+    S, weights, mean = inputs
+    aligned, R, t, factors = output
+    ctx.save_for_backward(S, weights, mean, R, factors)
+
+
+def _gpa_step_backward(ctx, g_aligned, g_R, g_t, g_factors):
+    S, weights, mean, R, factors = ctx.saved_tensors
+    grad_S, grad_w = _ops.gpa_step_backward(
+        _or_zeros(g_aligned, S), _or_zeros(g_R, R), _or_zeros(g_t, R[..., 0]), S, weights, mean, R, factors
+    )
+    return grad_S, (grad_w if weights is not None else None), None
+
+
+torch.library.register_autograd("procrustes::gpa_step", _gpa_step_backward, setup_context=_gpa_step_setup)
+
+
+def _gpa_step_backward_setup(ctx, inputs, output):
+    g_aligned, g_R, g_t, S, weights, mean, R, factors = inputs
+    ctx.has_weights = weights is not None
+    ctx.save_for_backward(g_aligned, g_R, g_t, S, weights, mean)
+
+
+def _gpa_step_double_backward(ctx, gg_S, gg_w):
+    g_aligned, g_R, g_t, S, weights, mean = ctx.saved_tensors
+    n_fwd = 2 if ctx.has_weights else 1
+
+    def first_order(ga, gr, gt, *fwd_inputs):
+        w = fwd_inputs[1] if ctx.has_weights else None
+        outs = reference_gpa.gpa_step_composite(fwd_inputs[0], w, mean.detach())
+        return _first_order_grads(outs, fwd_inputs, (ga, gr, gt))
+
+    inputs = (g_aligned, g_R, g_t, S) + ((weights,) if ctx.has_weights else ())
+    grads = _differentiate(first_order, inputs, (gg_S, gg_w)[:n_fwd])
+    d_w = grads[4] if ctx.has_weights else None
+    return grads[0], grads[1], grads[2], grads[3], d_w, None, None, None
+
+
+torch.library.register_autograd(
+    "procrustes::gpa_step_backward", _gpa_step_double_backward, setup_context=_gpa_step_backward_setup
 )

@@ -24,4 +24,9 @@ SCHEMAS = {
         "gpa(Tensor S, Tensor? weights, float tol, int max_iter, bool scale, bool center, bool init_mean) "
         "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)"
     ),
+    "gpa_step": "gpa_step(Tensor S, Tensor? weights, Tensor mean) -> (Tensor, Tensor, Tensor, Tensor)",
+    "gpa_step_backward": (
+        "gpa_step_backward(Tensor grad_aligned, Tensor grad_R, Tensor grad_t, Tensor S, Tensor? weights, "
+        "Tensor mean, Tensor R, Tensor factors) -> (Tensor, Tensor)"
+    ),
 }

@@ -322,3 +322,51 @@ class TestRegistration:
         (ga,) = torch.autograd.grad(a.square().sum(), x)
         (gb,) = torch.autograd.grad(b.square().sum(), y)
         torch.testing.assert_close(ga, gb, atol=1e-5, rtol=1e-5)
+
+
+class TestGpaStepOp:
+    """The fused one-step op against its torch twin and the composite formulation."""
+
+    def _inputs(self, seed=40, weighted=True):
+        S = sequences(seed, B=2, F=5, P=7)
+        mean = procrustes.gpa(S).mean
+        w = torch.rand(2, 5, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)) + 0.2
+        return S, (w if weighted else None), mean
+
+    @pytest.mark.parametrize("weighted", [False, True])
+    def test_forward_and_backward_match_torch_twin(self, weighted):
+        S, w, mean = self._inputs(weighted=weighted)
+        aligned, R, t, factors = torch.ops.procrustes.gpa_step(S, w, mean)
+        ref = reference_gpa.gpa_step_kernel(S, w, mean)
+        for a, b in zip((aligned, R, t), ref[:3]):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+        g = torch.Generator().manual_seed(1)
+        grads = (torch.randn(2, 5, 7, 3, dtype=torch.float64, generator=g),
+                 torch.randn(2, 5, 3, 3, dtype=torch.float64, generator=g), torch.randn(2, 5, 3, dtype=torch.float64, generator=g))
+        kernel = torch.ops.procrustes.gpa_step_backward(*grads, S, w, mean, R, factors)
+        twin = reference_gpa.gpa_step_backward_kernel(*grads, S, w, mean, R, factors)
+        Sg = S.clone().requires_grad_()
+        wg = None if w is None else w.clone().requires_grad_()
+        outs = reference_gpa.gpa_step_composite(Sg, wg, mean)
+        composite = torch.autograd.grad(outs, (Sg,) + ((wg,) if w is not None else ()), grads)
+        for k, (a, b) in enumerate(zip(kernel, twin)):
+            if w is None and k == 1:
+                continue
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+            torch.testing.assert_close(a, composite[k], atol=1e-8, rtol=1e-8)
+
+    def test_gradcheck_and_gradgradcheck(self):
+        S, w, mean = self._inputs(seed=41)
+        S, w = S[:1, :3].requires_grad_(), w[:1, :3].requires_grad_()
+        mean = mean[:1]
+
+        def fn(s, ws):
+            return torch.ops.procrustes.gpa_step(s, ws, mean)[:3]
+
+        assert gradcheck(fn, (S, w), fast_mode=True)
+        assert torch.autograd.gradgradcheck(fn, (S, w), fast_mode=True)
+
+    def test_opcheck(self):
+        S, w, mean = self._inputs(seed=42)
+        torch.library.opcheck(torch.ops.procrustes.gpa_step, (S, w, mean))
+        torch.library.opcheck(torch.ops.procrustes.gpa_step, (S.float().requires_grad_(), None, mean.float()))
