@@ -69,6 +69,15 @@ def make_inputs(B, F, P, dtype, seed=0):
     return S.to(dtype), G.to(dtype)
 
 
+PRN_MAX_FLOPS = 3e11  # a PRN dense call above this (minutes on this machine) is skipped
+
+
+def prn_dense_flops(F, P):
+    """Dominant terms per sequence: C (A^+ B) and K blockdiag(T kron R_i): 2 (3PF)^2 3F + 2 (3PF) (3P)^2 F."""
+    n = 3 * P * F
+    return 2 * n * n * 3 * F + 2 * n * (3 * P) ** 2 * F
+
+
 def prn_dense_gb(B, F, P):
     return 3 * (3 * P * F) ** 2 * 8 / 1e9  # per sequence: sequences are processed one at a time
 
@@ -119,8 +128,8 @@ def measure(configs, repeats, budget_s, prn_max_gb, log):
             row = dict(method=method, B=B, F=F, P=P, dtype=str(dtype).replace("torch.", ""), n_iter=n_iter)
             if method == "prn" and prn_dense_gb(B, F, P) > prn_max_gb:
                 row.update(seconds=None, skipped=f"Jacobian memory {prn_dense_gb(B, F, P):.1f} GB per sequence")
-            elif method == "prn" and B * prn_dense_gb(1, F, P) * 0.05 > budget_s * 20:
-                row.update(seconds=None, skipped="too slow for this run")
+            elif method == "prn" and B * prn_dense_flops(F, P) > PRN_MAX_FLOPS:
+                row.update(seconds=None, skipped=f"about {B * prn_dense_flops(F, P) / 1e9:.0f} GFLOP per call")
             else:
                 seconds, n = time_call(method_call(method, S, G), repeats, budget_s)
                 row.update(seconds=seconds, repeats=n)

@@ -71,12 +71,12 @@ def _one_step(S, w, fixed_point, scale: bool, center: bool):
     """One differentiable Procrustes step of every frame against the detached converged
     reference: the paper's one-step gradient. Only the reference is detached."""
     mean = fixed_point[4].detach()
+    if center and not scale:
+        aligned, R, t, _ = torch.ops.procrustes.gpa_step(S, w, mean)  # fused C++ step and backward
+        return aligned, R, t, torch.ones_like(t[..., 0]), mean, fixed_point[5], fixed_point[6]
     weights = torch.ones_like(S[..., 0]) if w is None else w
     c, X = reference_gpa.centre_frames(S, weights, center)
     norm2 = (weights * X.square().sum(-1)).sum(-1)
-    if center and not scale:
-        aligned, R, t, _ = torch.ops.procrustes.gpa_step(S, w, mean)  # fused C++ step and backward
-        return aligned, R, t, torch.ones_like(norm2), mean, fixed_point[5], fixed_point[6]
     if center:
         # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
         # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
