@@ -5,7 +5,8 @@ deformation 0.3), every frame under its own random rotation. Measured per config
 (B sequences, F frames, P points, dtype), median of repeats after a warm-up:
 
 * ``fwd C++``      -- ``procrustes.gpa`` without grad (the fused kernel), tol 1e-8;
-* ``fwd torch``    -- the pure-PyTorch loop ``reference_gpa.gpa_loop``, same tol;
+* ``fwd torch``    -- the pure-PyTorch loop ``reference_gpa.gpa_loop`` with ``torch.linalg.svd``
+  for the polar factors (no extension code), same tol;
 * ``one_step``, ``unroll``, ``implicit``, ``prn_vjp``, ``prn`` (dense, as published) --
   the time of the backward call alone: the forward with grad runs outside the timer, then
   ``torch.autograd.grad`` of a linear loss sum(aligned * G) (so no loss-specific cost is
@@ -108,7 +109,7 @@ def method_call(method, S, G):
     if method == "fwd torch":
         def run():
             with torch.no_grad():
-                reference_gpa.gpa_loop(S)
+                reference_gpa.gpa_loop(S, polar=reference_gpa.svd_polar)
         return run
     x = S.clone().requires_grad_()
     loss = (procrustes.gpa(x, backward=method).aligned * G).sum()
