@@ -96,6 +96,8 @@ import numpy as np
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_env import extension_build, field, git_head, malloc_trim, proc_status_bytes, reset_peak_rss  # noqa: E402,E501
 sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
 
 
@@ -284,29 +286,10 @@ def run_timings(quick, repeats, min_repeat_s, log=print):
 # ---------------------------------------------------------------------------------------------
 # memory: one fresh subprocess per measurement
 # ---------------------------------------------------------------------------------------------
-def proc_status_bytes(key):
-    """VmRSS (current) or VmHWM (peak since exec or the last reset) of this process, in bytes."""
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key + ":"))
 
 
-def reset_peak_rss():
-    """Reset VmHWM to the current RSS (Linux >= 4.0); False where not permitted."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
 
 
-def malloc_trim():
-    """Give free heap memory back to the system (glibc); False where unavailable."""
-    try:
-        import ctypes
-        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
-    except (OSError, AttributeError):
-        return False
 
 
 def ru_maxrss_bytes():
@@ -411,29 +394,10 @@ def check_targets(rows):
 # ---------------------------------------------------------------------------------------------
 # reporting
 # ---------------------------------------------------------------------------------------------
-def field(text, key, default="unknown"):
-    """Value of the first 'key : value' line of text."""
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.strip().startswith(key)),
-                default)
 
 
-def git_head():
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT,
-                             capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
-def extension_build():
-    """Which build of the C++ extension is loaded (it may be rebuilt between runs)."""
-    module = sys.modules.get("procrustes._C")
-    path = Path(getattr(module, "__file__", "") or "")
-    if not path.is_file():
-        return None
-    mtime = datetime.fromtimestamp(path.stat().st_mtime, tz=timezone.utc).isoformat(timespec="seconds")
-    return f"{path.name}, modified {mtime}, sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
 
 
 def environment(command, threads, load_at_start, build_at_start):

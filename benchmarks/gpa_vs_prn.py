@@ -12,9 +12,9 @@ deformation 0.3), every frame under its own random rotation. Measured per config
   ``torch.autograd.grad`` of a linear loss sum(aligned * G) (so no loss-specific cost is
   included) is timed with ``retain_graph``.
 
-Memory: the peak resident-set growth of a fresh subprocess that runs one forward and one
-backward of the method (``--memory``; one size per F at P=17, B=1, plus B=256, F=32), next to
-the dominant term of each cost formula. PRN dense is skipped where its Jacobians would need
+Memory (``--memory``): the peak resident-set growth (VmHWM after a reset, see bench_env.py)
+while a fresh subprocess runs one forward and one backward of the method (one size per F at
+P=17, B=1, plus B=256, F=32), next to the dominant term of each cost formula. PRN dense is skipped where its Jacobians would need
 more than ``--prn-max-gb`` (3 copies of (3PF)^2 float64 per sequence) and marked "skipped".
 
 Run:  python benchmarks/gpa_vs_prn.py [--quick] [--json PATH] [--no-write] [--threads N]
@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -140,19 +139,21 @@ def measure(configs, repeats, budget_s, prn_max_gb, log):
 
 
 def peak_rss_mb(method, B, F, P, dtype):
+    """Peak resident-set growth (MB) of one forward + backward in a fresh process."""
     code = f"""
-import resource, sys, torch
+import sys, torch
 sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
 import procrustes
+from bench_env import peak_rss_growth_bytes
 from gpa_vs_prn import make_inputs, method_call
 torch.set_num_threads(1)
+tiny, tiny_g = make_inputs(1, 4, 5, torch.{dtype})
+method_call({method!r}, tiny, tiny_g)()  # one-off lazy initialisation, not counted
 S, G = make_inputs({B}, {F}, {P}, torch.{dtype})
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-run = method_call({method!r}, S, G)
-run()
-print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024.0)
+print(peak_rss_growth_bytes(lambda: method_call({method!r}, S, G)()) / 2**20)
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}  # no heap reuse of big tensors
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
     if out.returncode != 0:
         return None
     return float(out.stdout.strip().splitlines()[-1])
@@ -187,7 +188,7 @@ def render(rows, slopes, memory, targets, meta):
         fmt = lambda s: "-" if s is None else f"{s:.2f}"  # noqa: E731
         lines.append(f"| {m} | {FORMULAS[m][0]} | {fmt(s32)} | {fmt(s64)} |")
     if memory:
-        lines += ["", "## Peak memory (MB of resident-set growth, fresh process, float64)", "",
+        lines += ["", "## Peak memory (MB of resident-set growth for one forward + backward, fresh process, float64)", "",
                   "| B | F | P | " + " | ".join(memory[0]["by_method"].keys()) + " |",
                   "|---|---|---|" + "---:|" * len(memory[0]["by_method"])]
         for m in memory:

@@ -60,6 +60,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_env import extension_build, field, git_head  # noqa: E402
 sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
 
 import procrustes  # noqa: E402
@@ -273,29 +275,10 @@ def check_target(ratios):
 # ---------------------------------------------------------------------------------------------
 # reporting
 # ---------------------------------------------------------------------------------------------
-def field(text, key, default="unknown"):
-    """Value of the first 'key : value' line of text."""
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.strip().startswith(key)),
-                default)
 
 
-def git_head():
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT,
-                             capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
-def extension_build():
-    """Which build of the C++ extension was loaded (it may be rebuilt between runs)."""
-    module = sys.modules.get("procrustes._C")
-    path = Path(getattr(module, "__file__", "") or "")
-    if not path.is_file():
-        return None
-    mtime = datetime.fromtimestamp(path.stat().st_mtime, tz=timezone.utc).isoformat(timespec="seconds")
-    return f"{path.name}, modified {mtime}, sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
 
 
 def environment(command, load_at_start, build_at_start):
