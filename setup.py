@@ -44,6 +44,18 @@ def wants_cuda() -> bool:
     return torch.cuda.is_available() and cpp_extension.CUDA_HOME is not None
 
 
+def cuda_wheel_include_dirs():
+    """Headers of the CUDA libraries that pip's nvidia-* wheels install beside torch (cuBLAS,
+    cuSPARSE...), which ATen's CUDA headers include but /usr/local/cuda may lack."""
+    import site
+
+    roots = [os.path.join(p, "nvidia") for p in site.getsitepackages() + [site.getusersitepackages()]]
+    found = []
+    for root in roots:
+        found += sorted(glob.glob(os.path.join(root, "*", "include")))
+    return found
+
+
 def extension():
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
     # -O3, not -O2: at -O2 gcc 12 spills the accumulators of the per-point loops and the
@@ -54,12 +66,14 @@ def extension():
     include_dirs = [os.path.join(HERE, "csrc"), eigen_include_dir()]
     cuda_sources = sorted(glob.glob("csrc/cuda/*.cu"))
     if wants_cuda() and cuda_sources:
+        # 20012: Eigen's defaulted constructors carry __host__ __device__ annotations nvcc ignores.
+        nvcc_flags = ["-O2", "-DNDEBUG", "--expt-relaxed-constexpr", "-diag-suppress", "20012"]
         return cpp_extension.CUDAExtension(
             "procrustes._C",
             sources + cuda_sources,
-            include_dirs=include_dirs,
+            include_dirs=include_dirs + cuda_wheel_include_dirs(),
             define_macros=[("PROCRUSTES_WITH_CUDA", "1")],
-            extra_compile_args={"cxx": cxx_flags, "nvcc": ["-O2", "-DNDEBUG", "--expt-relaxed-constexpr"]},
+            extra_compile_args={"cxx": cxx_flags, "nvcc": nvcc_flags},
             extra_link_args=["-fopenmp"],
         )
     return cpp_extension.CppExtension(

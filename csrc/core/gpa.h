@@ -56,127 +56,187 @@ PROCRUSTES_HD Mat3 load_rotation(const double* r) {
   return R;
 }
 
-// One rotation (and scale) fit of every frame to the reference in scratch.M; the 3x3 SVDs of
-// kGpaLanes frames are interleaved (see svd3.h).
+template <typename scalar_t>
+PROCRUSTES_HD double gpa_weight(const scalar_t* w, int64_t P, int64_t i, int64_t p) {
+  return w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]);
+}
+
+// ---------------------------------------------------------------------------------------------
+// The building blocks, one frame or one point each, so that the CPU driver below runs them in
+// loops and the CUDA driver (csrc/cuda) spreads them over the threads of a block.
+// ---------------------------------------------------------------------------------------------
+
+// Centres frame i into sc.X and records c_i and |x~_i|^2_w; returns a sum that is non-finite
+// iff the frame's points or weights are.
+template <typename scalar_t>
+PROCRUSTES_HD double gpa_centre_frame(const scalar_t* S, const scalar_t* w, int64_t P, bool center, int64_t i,
+                                      const GpaScratch& sc) {
+  double W = 0.0, s0 = 0.0, s1 = 0.0, s2 = 0.0;
+  for (int64_t p = 0; p < P; ++p) {
+    const double wp = gpa_weight(w, P, i, p);
+    const scalar_t* x = S + 3 * (P * i + p);
+    W += wp;
+    s0 += wp * static_cast<double>(x[0]);
+    s1 += wp * static_cast<double>(x[1]);
+    s2 += wp * static_cast<double>(x[2]);
+  }
+  const double inv = (center && W > 0.0) ? 1.0 / W : 0.0;
+  sc.c[3 * i] = s0 * inv, sc.c[3 * i + 1] = s1 * inv, sc.c[3 * i + 2] = s2 * inv;
+  double n2 = 0.0;
+  for (int64_t p = 0; p < P; ++p) {
+    const double wp = gpa_weight(w, P, i, p);
+    for (int k = 0; k < 3; ++k) {
+      const double v = static_cast<double>(S[3 * (P * i + p) + k]) - sc.c[3 * i + k];
+      sc.X[3 * (P * i + p) + k] = v;
+      n2 += wp * v * v;
+    }
+  }
+  sc.norm2[i] = n2;
+  return W + n2 + sc.c[3 * i] + sc.c[3 * i + 1] + sc.c[3 * i + 2];
+}
+
+// W_p and the initial reference at point p (frame 1, or the weighted mean of the frames).
+template <typename scalar_t>
+PROCRUSTES_HD void gpa_init_point(const scalar_t* w, int64_t F, int64_t P, bool init_mean, int64_t p,
+                                  const GpaScratch& sc) {
+  double W = 0.0, a0 = 0.0, a1 = 0.0, a2 = 0.0;
+  for (int64_t i = 0; i < F; ++i) {
+    const double wp = gpa_weight(w, P, i, p);
+    const double* x = sc.X + 3 * (P * i + p);
+    W += wp;
+    a0 += wp * x[0], a1 += wp * x[1], a2 += wp * x[2];
+  }
+  sc.W_point[p] = W;
+  const double inv = W > 0.0 ? 1.0 / W : 0.0;
+  for (int k = 0; k < 3; ++k) sc.M[3 * p + k] = init_mean ? (k == 0 ? a0 : k == 1 ? a1 : a2) * inv : sc.X[3 * p + k];
+}
+
+// sum_p w_ip m_p x~_ip^T for frame i against the reference sc.M.
+template <typename scalar_t>
+PROCRUSTES_HD Mat3 gpa_frame_covariance(const scalar_t* w, int64_t P, int64_t i, const GpaScratch& sc) {
+  double c00 = 0, c01 = 0, c02 = 0, c10 = 0, c11 = 0, c12 = 0, c20 = 0, c21 = 0, c22 = 0;
+  const double* x = sc.X + 3 * P * i;
+  for (int64_t p = 0; p < P; ++p) {
+    const double wp = gpa_weight(w, P, i, p);
+    const double m0 = wp * sc.M[3 * p], m1 = wp * sc.M[3 * p + 1], m2 = wp * sc.M[3 * p + 2];
+    const double x0 = x[3 * p], x1 = x[3 * p + 1], x2 = x[3 * p + 2];
+    c00 += m0 * x0, c01 += m0 * x1, c02 += m0 * x2;
+    c10 += m1 * x0, c11 += m1 * x1, c12 += m1 * x2;
+    c20 += m2 * x0, c21 += m2 * x1, c22 += m2 * x2;
+  }
+  Mat3 C;
+  C << c00, c01, c02, c10, c11, c12, c20, c21, c22;
+  return C;
+}
+
+// Records the fit of frame i: R_i and the (not yet Gower-normalised) scale.
+PROCRUSTES_HD void gpa_store_fit(const Polar3& polar, bool scale, int64_t i, const GpaScratch& sc) {
+  for (int k = 0; k < 9; ++k) sc.R[9 * i + k] = polar.R(k / 3, k % 3);
+  sc.s[i] = (scale && sc.norm2[i] > 0.0) ? polar.sigma_p.sum() / sc.norm2[i] : 1.0;
+}
+
+// Gower's constraint: the common factor that makes sum_i s_i^2 |x~_i|^2 = sum_i |x~_i|^2.
+PROCRUSTES_HD double gower_factor(double sum_norm2, double sum_scaled_norm2) {
+  return sum_scaled_norm2 > 0.0 ? std::sqrt(sum_norm2 / sum_scaled_norm2) : 1.0;
+}
+
+// New reference at point p into sc.M_next; returns its squared change, or -1 for a point absent
+// from every frame (which keeps its value).
+template <typename scalar_t>
+PROCRUSTES_HD double gpa_update_point(const scalar_t* w, int64_t F, int64_t P, int64_t p, const GpaScratch& sc) {
+  if (!(sc.W_point[p] > 0.0)) {
+    for (int k = 0; k < 3; ++k) sc.M_next[3 * p + k] = sc.M[3 * p + k];
+    return -1.0;
+  }
+  double a0 = 0.0, a1 = 0.0, a2 = 0.0;
+  for (int64_t i = 0; i < F; ++i) {
+    const double ws = sc.s[i] * gpa_weight(w, P, i, p);
+    const double* r = sc.R + 9 * i;
+    const double* x = sc.X + 3 * (P * i + p);
+    a0 += ws * (r[0] * x[0] + r[1] * x[1] + r[2] * x[2]);
+    a1 += ws * (r[3] * x[0] + r[4] * x[1] + r[5] * x[2]);
+    a2 += ws * (r[6] * x[0] + r[7] * x[1] + r[8] * x[2]);
+  }
+  const double inv = 1.0 / sc.W_point[p];
+  double change = 0.0;
+  const double next[3] = {a0 * inv, a1 * inv, a2 * inv};
+  for (int k = 0; k < 3; ++k) {
+    const double d = next[k] - sc.M[3 * p + k];
+    change += d * d;
+    sc.M_next[3 * p + k] = next[k];
+  }
+  return change;
+}
+
+// Outputs of frame i in the gauge Q: R_i' = Q R_i, aligned = s_i R_i' x~_i, t_i = -s_i R_i' c_i.
+template <typename scalar_t>
+PROCRUSTES_HD void gpa_write_frame(const Mat3& Q, int64_t P, int64_t i, const GpaScratch& sc, scalar_t* aligned,
+                                   scalar_t* rotations, scalar_t* translations, scalar_t* scales) {
+  const Mat3 Ri = mul(Q, load_rotation(sc.R + 9 * i));
+  const double si = sc.s[i];
+  for (int k = 0; k < 9; ++k) rotations[9 * i + k] = static_cast<scalar_t>(Ri(k / 3, k % 3));
+  scales[i] = static_cast<scalar_t>(si);
+  const Vec3 ti = -si * mul(Ri, Vec3(sc.c[3 * i], sc.c[3 * i + 1], sc.c[3 * i + 2]));
+  for (int k = 0; k < 3; ++k) translations[3 * i + k] = static_cast<scalar_t>(ti(k));
+  const double* x = sc.X + 3 * P * i;
+  for (int64_t p = 0; p < P; ++p) {
+    const Vec3 a = si * mul(Ri, Vec3(x[3 * p], x[3 * p + 1], x[3 * p + 2]));
+    for (int k = 0; k < 3; ++k) aligned[3 * (P * i + p) + k] = static_cast<scalar_t>(a(k));
+  }
+}
+
+template <typename scalar_t>
+PROCRUSTES_HD void gpa_write_point(const Mat3& Q, const double* M, int64_t p, scalar_t* mean) {
+  const Vec3 m = mul(Q, Vec3(M[3 * p], M[3 * p + 1], M[3 * p + 2]));
+  for (int k = 0; k < 3; ++k) mean[3 * p + k] = static_cast<scalar_t>(m(k));
+}
+
+template <typename scalar_t>
+PROCRUSTES_HD void gpa_fill_nan(int64_t F, int64_t P, scalar_t* aligned, scalar_t* rotations, scalar_t* translations,
+                                scalar_t* scales, scalar_t* mean) {
+  const scalar_t nan = std::numeric_limits<scalar_t>::quiet_NaN();
+  for (int64_t k = 0; k < 3 * F * P; ++k) aligned[k] = nan;
+  for (int64_t k = 0; k < 9 * F; ++k) rotations[k] = nan;
+  for (int64_t k = 0; k < 3 * F; ++k) translations[k] = nan;
+  for (int64_t k = 0; k < F; ++k) scales[k] = nan;
+  for (int64_t k = 0; k < 3 * P; ++k) mean[k] = nan;
+}
+
+// ---------------------------------------------------------------------------------------------
+// CPU driver: one sequence on one thread, the frame SVDs interleaved kGpaLanes at a time.
+// ---------------------------------------------------------------------------------------------
 template <typename scalar_t>
 PROCRUSTES_HD void gpa_fit_frames(const scalar_t* w, const GpaScratch& sc, int64_t F, int64_t P, bool scale) {
   for (int64_t i0 = 0; i0 < F; i0 += kGpaLanes) {
     Mat3 C[kGpaLanes];
-    for (int l = 0; l < kGpaLanes; ++l) {
-      const int64_t i = i0 + l;
-      double c00 = 0, c01 = 0, c02 = 0, c10 = 0, c11 = 0, c12 = 0, c20 = 0, c21 = 0, c22 = 0;
-      if (i < F) {
-        const double* x = sc.X + 3 * P * i;
-        for (int64_t p = 0; p < P; ++p) {
-          const double wp = w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]);
-          const double m0 = wp * sc.M[3 * p], m1 = wp * sc.M[3 * p + 1], m2 = wp * sc.M[3 * p + 2];
-          const double x0 = x[3 * p], x1 = x[3 * p + 1], x2 = x[3 * p + 2];
-          c00 += m0 * x0, c01 += m0 * x1, c02 += m0 * x2;
-          c10 += m1 * x0, c11 += m1 * x1, c12 += m1 * x2;
-          c20 += m2 * x0, c21 += m2 * x1, c22 += m2 * x2;
-        }
-      }
-      C[l] << c00, c01, c02, c10, c11, c12, c20, c21, c22;
-    }
+    for (int l = 0; l < kGpaLanes; ++l) C[l] = i0 + l < F ? gpa_frame_covariance(w, P, i0 + l, sc) : Mat3::Zero();
     Polar3 polar[kGpaLanes];
     polar3<kGpaLanes>(C, false, polar);
-    for (int l = 0; l < kGpaLanes && i0 + l < F; ++l) {
-      const int64_t i = i0 + l;
-      for (int k = 0; k < 9; ++k) sc.R[9 * i + k] = polar[l].R(k / 3, k % 3);
-      sc.s[i] = (scale && sc.norm2[i] > 0.0) ? polar[l].sigma_p.sum() / sc.norm2[i] : 1.0;
-    }
+    for (int l = 0; l < kGpaLanes && i0 + l < F; ++l) gpa_store_fit(polar[l], scale, i0 + l, sc);
   }
   if (scale) {
-    // Gower's constraint: sum_i s_i^2 |x~_i|^2 = sum_i |x~_i|^2.
     double before = 0.0, after = 0.0;
     for (int64_t i = 0; i < F; ++i) {
       before += sc.norm2[i];
       after += sc.s[i] * sc.s[i] * sc.norm2[i];
     }
-    const double k = after > 0.0 ? std::sqrt(before / after) : 1.0;
+    const double k = gower_factor(before, after);
     for (int64_t i = 0; i < F; ++i) sc.s[i] *= k;
   }
 }
 
-// New reference from the current fits; returns the mean squared change per coordinate.
 template <typename scalar_t>
 PROCRUSTES_HD double gpa_update_reference(const scalar_t* w, const GpaScratch& sc, int64_t F, int64_t P) {
-  for (int64_t k = 0; k < 3 * P; ++k) sc.M_next[k] = 0.0;
-  for (int64_t i = 0; i < F; ++i) {
-    const Mat3 R = load_rotation(sc.R + 9 * i);
-    const double* x = sc.X + 3 * P * i;
-    for (int64_t p = 0; p < P; ++p) {
-      const double ws = sc.s[i] * (w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]));
-      const double x0 = x[3 * p], x1 = x[3 * p + 1], x2 = x[3 * p + 2];
-      sc.M_next[3 * p] += ws * (R(0, 0) * x0 + R(0, 1) * x1 + R(0, 2) * x2);
-      sc.M_next[3 * p + 1] += ws * (R(1, 0) * x0 + R(1, 1) * x1 + R(1, 2) * x2);
-      sc.M_next[3 * p + 2] += ws * (R(2, 0) * x0 + R(2, 1) * x1 + R(2, 2) * x2);
-    }
-  }
   double change = 0.0;
   int64_t seen = 0;
   for (int64_t p = 0; p < P; ++p) {
-    if (!(sc.W_point[p] > 0.0)) {  // a point absent from every frame keeps its value
-      for (int k = 0; k < 3; ++k) sc.M_next[3 * p + k] = sc.M[3 * p + k];
-      continue;
-    }
-    ++seen;
-    for (int k = 0; k < 3; ++k) {
-      sc.M_next[3 * p + k] /= sc.W_point[p];
-      const double d = sc.M_next[3 * p + k] - sc.M[3 * p + k];
-      change += d * d;
+    const double d = gpa_update_point(w, F, P, p, sc);
+    if (d >= 0.0) {
+      change += d;
+      ++seen;
     }
   }
   return seen > 0 ? change / (3.0 * static_cast<double>(seen)) : 0.0;
-}
-
-template <typename scalar_t>
-PROCRUSTES_HD bool gpa_centre_frames(const scalar_t* S, const scalar_t* w, int64_t F, int64_t P, bool center,
-                                     const GpaScratch& sc) {
-  double total = 0.0;
-  for (int64_t p = 0; p < P; ++p) sc.W_point[p] = 0.0;
-  for (int64_t i = 0; i < F; ++i) {
-    double W = 0.0, s0 = 0.0, s1 = 0.0, s2 = 0.0;
-    for (int64_t p = 0; p < P; ++p) {
-      const double wp = w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]);
-      const scalar_t* x = S + 3 * (P * i + p);
-      W += wp;
-      s0 += wp * static_cast<double>(x[0]);
-      s1 += wp * static_cast<double>(x[1]);
-      s2 += wp * static_cast<double>(x[2]);
-      sc.W_point[p] += wp;
-    }
-    const double inv = (center && W > 0.0) ? 1.0 / W : 0.0;
-    sc.c[3 * i] = s0 * inv, sc.c[3 * i + 1] = s1 * inv, sc.c[3 * i + 2] = s2 * inv;
-    double n2 = 0.0;
-    for (int64_t p = 0; p < P; ++p) {
-      const double wp = w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]);
-      for (int k = 0; k < 3; ++k) {
-        const double v = static_cast<double>(S[3 * (P * i + p) + k]) - sc.c[3 * i + k];
-        sc.X[3 * (P * i + p) + k] = v;
-        n2 += wp * v * v;
-      }
-    }
-    sc.norm2[i] = n2;
-    total += W + n2 + sc.c[3 * i] + sc.c[3 * i + 1] + sc.c[3 * i + 2];
-  }
-  return std::isfinite(total);
-}
-
-template <typename scalar_t>
-PROCRUSTES_HD void gpa_init_reference(const scalar_t* w, int64_t F, int64_t P, bool init_mean, const GpaScratch& sc) {
-  for (int64_t p = 0; p < P; ++p) {
-    for (int k = 0; k < 3; ++k) {
-      if (!init_mean) {
-        sc.M[3 * p + k] = sc.X[3 * p + k];  // frame 1
-        continue;
-      }
-      double acc = 0.0;
-      for (int64_t i = 0; i < F; ++i)
-        acc += (w == nullptr ? 1.0 : static_cast<double>(w[P * i + p])) * sc.X[3 * (P * i + p) + k];
-      sc.M[3 * p + k] = sc.W_point[p] > 0.0 ? acc / sc.W_point[p] : 0.0;
-    }
-  }
 }
 
 // Runs GPA on one sequence and writes its outputs: aligned (F, P, 3), rotations (F, 3, 3),
@@ -187,27 +247,20 @@ PROCRUSTES_HD GpaStatus gpa_sequence(const scalar_t* S, const scalar_t* w, int64
                                      scalar_t* rotations, scalar_t* translations, scalar_t* scales,
                                      scalar_t* mean) {
   GpaStatus status;
-  if (!gpa_centre_frames(S, w, F, P, opt.center, sc)) {
-    const scalar_t nan = std::numeric_limits<scalar_t>::quiet_NaN();
-    for (int64_t k = 0; k < 3 * F * P; ++k) aligned[k] = nan;
-    for (int64_t k = 0; k < 9 * F; ++k) rotations[k] = nan;
-    for (int64_t k = 0; k < 3 * F; ++k) translations[k] = nan;
-    for (int64_t k = 0; k < F; ++k) scales[k] = nan;
-    for (int64_t k = 0; k < 3 * P; ++k) mean[k] = nan;
+  double total = 0.0;
+  for (int64_t i = 0; i < F; ++i) total += gpa_centre_frame(S, w, P, opt.center, i, sc);
+  if (!std::isfinite(total)) {
+    gpa_fill_nan(F, P, aligned, rotations, translations, scales, mean);
     return status;  // n_iter 0, not converged
   }
-  gpa_init_reference(w, F, P, opt.init_mean, sc);
-  double* M = sc.M;
-  double* M_next = sc.M_next;
+  for (int64_t p = 0; p < P; ++p) gpa_init_point(w, F, P, opt.init_mean, p, sc);
+  GpaScratch cur = sc;
   for (int64_t it = 1; it <= opt.max_iter; ++it) {
-    GpaScratch cur = sc;
-    cur.M = M;
-    cur.M_next = M_next;
     gpa_fit_frames(w, cur, F, P, opt.scale);
     const double change = gpa_update_reference(w, cur, F, P);
-    double* tmp = M;
-    M = M_next;
-    M_next = tmp;
+    double* tmp = cur.M;
+    cur.M = cur.M_next;
+    cur.M_next = tmp;
     status.n_iter = it;
     if (change < opt.tol) {
       status.converged = true;
@@ -216,32 +269,11 @@ PROCRUSTES_HD GpaStatus gpa_sequence(const scalar_t* S, const scalar_t* w, int64
   }
   // A last fit against the final reference, so the outputs are exactly one Procrustes step
   // from the returned mean (what the one_step backward differentiates).
-  {
-    GpaScratch last = sc;
-    last.M = M;
-    last.M_next = M_next;
-    gpa_fit_frames(w, last, F, P, opt.scale);
-  }
+  gpa_fit_frames(w, cur, F, P, opt.scale);
   // Gauge: rotate the solution by Q = R_1^T so that frame 1 keeps its orientation.
-  const Mat3 Q = load_rotation(sc.R).transpose();
-  for (int64_t i = 0; i < F; ++i) {
-    const Mat3 Ri = mul(Q, load_rotation(sc.R + 9 * i));
-    const double si = sc.s[i];
-    for (int k = 0; k < 9; ++k) rotations[9 * i + k] = static_cast<scalar_t>(Ri(k / 3, k % 3));
-    scales[i] = static_cast<scalar_t>(si);
-    const Vec3 ci(sc.c[3 * i], sc.c[3 * i + 1], sc.c[3 * i + 2]);
-    const Vec3 ti = -si * mul(Ri, ci);
-    for (int k = 0; k < 3; ++k) translations[3 * i + k] = static_cast<scalar_t>(ti(k));
-    const double* x = sc.X + 3 * P * i;
-    for (int64_t p = 0; p < P; ++p) {
-      const Vec3 a = si * mul(Ri, Vec3(x[3 * p], x[3 * p + 1], x[3 * p + 2]));
-      for (int k = 0; k < 3; ++k) aligned[3 * (P * i + p) + k] = static_cast<scalar_t>(a(k));
-    }
-  }
-  for (int64_t p = 0; p < P; ++p) {
-    const Vec3 m = mul(Q, Vec3(M[3 * p], M[3 * p + 1], M[3 * p + 2]));
-    for (int k = 0; k < 3; ++k) mean[3 * p + k] = static_cast<scalar_t>(m(k));
-  }
+  const Mat3 Q = load_rotation(cur.R).transpose();
+  for (int64_t i = 0; i < F; ++i) gpa_write_frame(Q, P, i, cur, aligned, rotations, translations, scales);
+  for (int64_t p = 0; p < P; ++p) gpa_write_point(Q, cur.M, p, mean);
   return status;
 }
 
