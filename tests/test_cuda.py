@@ -1,0 +1,114 @@
+"""CUDA kernels: parity with the CPU kernels, gradients, no host sync, CUDA graphs, NaN
+isolation. Every test skips cleanly on a machine without a CUDA device."""
+import pytest
+import torch
+
+import procrustes
+from helpers import random_rotations, well_conditioned
+from test_degenerate import MATRIX_FAMILIES, POINT_FAMILIES
+from test_gpa import sequences
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+cuda = torch.device("cuda")
+
+
+def test_every_op_has_a_cuda_kernel():
+    from procrustes import _schemas
+
+    for name in _schemas.SCHEMAS:
+        assert torch._C._dispatch_has_kernel_for_dispatch_key(f"procrustes::{name}", "CUDA"), name
+
+
+@pytest.mark.parametrize("allow_reflection", [False, True])
+def test_special_procrustes_parity_including_degenerate_families(allow_reflection):
+    M = torch.cat([torch.randn(500, 3, 3, dtype=torch.float64)] + [m[None] for m in MATRIX_FAMILIES.values()]).float()
+    cpu = procrustes.special_procrustes(M, allow_reflection=allow_reflection)
+    gpu = procrustes.special_procrustes(M.to(cuda), allow_reflection=allow_reflection).cpu()
+    torch.testing.assert_close(gpu, cpu, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_kabsch_parity_including_degenerate_families(scale):
+    for X, Y in POINT_FAMILIES.values():
+        for dtype in (torch.float32, torch.float64):
+            a = procrustes.kabsch(X.to(dtype), Y.to(dtype), scale=scale)
+            b = procrustes.kabsch(X.to(dtype).to(cuda), Y.to(dtype).to(cuda), scale=scale)
+            torch.testing.assert_close(b.rotation.cpu(), a.rotation, atol=1e-5, rtol=0)
+    X, Y = torch.randn(300, 17, 3), torch.randn(300, 17, 3)
+    w = torch.rand(300, 17)
+    for a, b in zip(procrustes.kabsch(X, Y, w, scale=scale), procrustes.kabsch(X.to(cuda), Y.to(cuda), w.to(cuda), scale=scale)):
+        torch.testing.assert_close(b.cpu(), a, atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_gpa_parity(scale):
+    S = sequences(3, B=8, F=16, P=17).float()
+    w = torch.rand(8, 16, 17) + 0.1
+    a = procrustes.gpa(S, w, scale=scale)
+    b = procrustes.gpa(S.to(cuda), w.to(cuda), scale=scale)
+    torch.testing.assert_close(b.rotations.cpu(), a.rotations, atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.aligned.cpu(), a.aligned, atol=1e-4, rtol=1e-5)
+    assert torch.equal(b.n_iter.cpu(), a.n_iter) and torch.equal(b.converged.cpu(), a.converged)
+
+
+def test_gradcheck_on_cuda_float64():
+    M = well_conditioned(3).to(cuda).requires_grad_()
+    assert torch.autograd.gradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
+    assert torch.autograd.gradgradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
+    X = torch.randn(2, 6, 3, dtype=torch.float64, device=cuda, requires_grad=True)
+    Y = (X.detach() @ random_rotations(1)[0].to(cuda).mT + 0.3 * torch.randn_like(X)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x, y: tuple(procrustes.kabsch(x, y, scale=True)), (X, Y), fast_mode=True)
+    S = sequences(4, B=1, F=3, P=5).to(cuda).requires_grad_()
+    mean = procrustes.gpa(S.detach()).mean
+    assert torch.autograd.gradcheck(lambda s: torch.ops.procrustes.gpa_step(s, None, mean)[:3], (S,), fast_mode=True)
+    assert torch.autograd.gradcheck(lambda s: procrustes.gpa(s, tol=0.0, max_iter=3, backward="unroll").aligned, (S,),
+                                    fast_mode=True)
+
+
+def test_no_host_sync_in_the_ops():
+    S = sequences(5, B=4, F=8, P=9).float().to(cuda).requires_grad_()
+    X, Y = torch.randn(64, 17, 3, device=cuda, requires_grad=True), torch.randn(64, 17, 3, device=cuda)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        R, t, s = procrustes.kabsch(X, Y)
+        aligned = procrustes.GPALayer()(S)
+        torch.autograd.grad(R.sum() + t.sum() + aligned.square().sum(), (X, S))
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+
+
+def test_cuda_graph_capture_of_gpa_layer_forward_and_backward():
+    layer = procrustes.GPALayer()
+    static_S = sequences(6, B=4, F=8, P=9).float().to(cuda).requires_grad_()
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        for _ in range(2):  # warm-up outside the graph
+            torch.autograd.grad(layer(static_S).square().sum(), static_S)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        static_out = layer(static_S)
+        (static_grad,) = torch.autograd.grad(static_out.square().sum(), static_S)
+    new = sequences(7, B=4, F=8, P=9).float().to(cuda)
+    with torch.no_grad():
+        static_S.copy_(new)
+    graph.replay()
+    x = new.clone().requires_grad_()
+    expected = layer(x)
+    (expected_grad,) = torch.autograd.grad(expected.square().sum(), x)
+    torch.testing.assert_close(static_out, expected)
+    torch.testing.assert_close(static_grad, expected_grad)
+
+
+def test_nan_isolation_between_items():
+    M = torch.randn(10, 3, 3, device=cuda)
+    M[3, 1, 1] = float("nan")
+    R = procrustes.special_procrustes(M)
+    assert torch.isnan(R[3]).all() and torch.isfinite(R[[0, 1, 2, 4, 5, 6, 7, 8, 9]]).all()
+    S = sequences(8, B=3, F=5, P=6).float().to(cuda)
+    S[1, 2, 3, 0] = float("nan")
+    out = procrustes.gpa(S)
+    assert torch.isnan(out.aligned[1]).all() and not out.converged[1].item()
+    torch.testing.assert_close(out.aligned[[0, 2]], procrustes.gpa(S[[0, 2]]).aligned)
