@@ -19,17 +19,28 @@ def test_every_op_has_a_cuda_kernel():
         assert torch._C._dispatch_has_kernel_for_dispatch_key(f"procrustes::{name}", "CUDA"), name
 
 
+# Families whose nearest rotation is unique, so CPU and GPU must agree on it; in the others
+# (rank <= 1, sigma'_2 + sigma'_3 = 0) any rounding may pick another valid rotation.
+UNIQUE_MATRICES = ("zero", "identity", "rank_two", "nearly_repeated", "triple_repeated")
+UNIQUE_POINT_SETS = ("identical_cube", "rotated_cube", "coplanar", "all_coincident", "mirror_image")
+
+
 @pytest.mark.parametrize("allow_reflection", [False, True])
 def test_special_procrustes_parity_including_degenerate_families(allow_reflection):
-    M = torch.cat([torch.randn(500, 3, 3, dtype=torch.float64)] + [m[None] for m in MATRIX_FAMILIES.values()]).float()
+    unique = [MATRIX_FAMILIES[k][None] for k in UNIQUE_MATRICES]
+    M = torch.cat([torch.randn(500, 3, 3, dtype=torch.float64)] + unique).float()
     cpu = procrustes.special_procrustes(M, allow_reflection=allow_reflection)
     gpu = procrustes.special_procrustes(M.to(cuda), allow_reflection=allow_reflection).cpu()
     torch.testing.assert_close(gpu, cpu, atol=1e-5, rtol=0)
+    others = torch.stack([m for k, m in MATRIX_FAMILIES.items() if k not in UNIQUE_MATRICES]).float().to(cuda)
+    R = procrustes.special_procrustes(others, allow_reflection=allow_reflection).double()
+    torch.testing.assert_close(R.mT @ R, torch.eye(3, dtype=torch.float64, device=cuda).expand_as(R), atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("scale", [False, True])
 def test_kabsch_parity_including_degenerate_families(scale):
-    for X, Y in POINT_FAMILIES.values():
+    for name in UNIQUE_POINT_SETS:
+        X, Y = POINT_FAMILIES[name]
         for dtype in (torch.float32, torch.float64):
             a = procrustes.kabsch(X.to(dtype), Y.to(dtype), scale=scale)
             b = procrustes.kabsch(X.to(dtype).to(cuda), Y.to(dtype).to(cuda), scale=scale)
