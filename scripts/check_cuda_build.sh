@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # Compile check of the CUDA build on a machine without a GPU (run by .ci/run after the tests).
 #
-# 1. a separate venv (CUDA_VENV, default .venv-cuda) with torch==2.14.1, whose cu130 build lies
-#    on this machine's disk;
+# 1. a separate venv with torch==2.14.1, whose cu130 build lies on this machine's disk (CUDA_VENV,
+#    default ~/.cache/procrustes/venv-cuda: 5.5 GB, so it is shared by every clone and CI run);
 # 2. builds the extension with FORCE_CUDA=1 into a temporary folder (the tree's CPU build is
 #    left alone);
 # 3. imports it from a copy of the package and asserts that every op has a CUDA kernel.
 # Takes about 2-3 minutes here (most of it the ~60 s nvcc/g++ build and the venv's first install).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=${CUDA_VENV:-.venv-cuda}
+VENV=${CUDA_VENV:-$HOME/.cache/procrustes/venv-cuda}
 export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 export FORCE_CUDA=1 MAX_JOBS=${MAX_JOBS:-2}
@@ -17,7 +17,7 @@ if [ ! -x "$CUDA_HOME/bin/nvcc" ]; then
   echo "check_cuda_build: no nvcc at $CUDA_HOME/bin/nvcc" >&2
   exit 1
 fi
-test -x "$VENV/bin/python" || python3 -m venv "$VENV"
+test -x "$VENV/bin/python" || { mkdir -p "$(dirname "$VENV")"; python3 -m venv "$VENV"; }
 "$VENV/bin/python" -c "import torch" 2>/dev/null || "$VENV/bin/python" -m pip install -q "${CUDA_TORCH_SPEC:-torch==2.14.1}"
 "$VENV/bin/python" -m pip install -q numpy setuptools wheel ninja
 work=$(mktemp -d)
