@@ -1,0 +1,38 @@
+"""A plain `.npz` sequence: W (F, P, 2), optional S (F, P, 3) and mask (F, P)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .sequence import DataError, Sequence
+
+
+def load_npz(path, *, camera_frame: bool = True) -> Sequence:
+    """Loads W, S and mask. With ``camera_frame`` and an ``S_cam`` entry (the bundled Akhter
+    copies), S is taken in the camera frame of W."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise DataError(f"{path}: not a readable .npz file ({exc})") from exc
+    if "W" not in data:
+        raise DataError(f"{path}: entry 'W' missing (found {sorted(data.files)})")
+    W = data["W"].astype(np.float64)
+    mask = data["mask"] if "mask" in data else np.ones(W.shape[:2], bool)
+    S = None
+    if camera_frame and "S_cam" in data:
+        S = data["S_cam"].astype(np.float64)
+    elif "S" in data:
+        S = data["S"].astype(np.float64)
+    cameras = data["R"].astype(np.float64) if "R" in data and data["R"].shape[1:] == (2, 3) else None
+    return Sequence(path.stem, W, mask, S, cameras)
+
+
+def save_npz(sequence: Sequence, path) -> None:
+    arrays = {"W": sequence.W, "mask": sequence.mask}
+    if sequence.S is not None:
+        arrays["S"] = sequence.S
+    np.savez(path, **arrays)

@@ -1,0 +1,61 @@
+"""Cutting sequences into training windows of F frames, normalised.
+
+Normalisation (per window): every frame is centred on the mean of its visible 2-D points
+(the 3-D ground truth on its own visible 3-D centroid), then the whole window, 2-D and 3-D
+alike, is divided by one scale: the RMS of the centred visible 2-D points over the window.
+One scale per window keeps the frames' relative sizes (it is one deforming body) and keeps
+W and S in the same units; ``scale`` is returned to undo it. The visibility mask travels with
+every window and is what the GPA layer receives as its weights.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .sequence import DataError, Sequence
+
+
+@dataclass
+class Windows:
+    W: torch.Tensor  # (N, F, P, 2) normalised observations
+    mask: torch.Tensor  # (N, F, P) visibility as 0/1 weights
+    S: Optional[torch.Tensor]  # (N, F, P, 3) normalised ground truth, if known
+    scale: torch.Tensor  # (N,) the factor the window was divided by
+    start: torch.Tensor  # (N,) first frame of each window in its sequence
+    name: str
+
+    def __len__(self) -> int:
+        return self.W.shape[0]
+
+
+def _centre(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    m = mask[..., None].astype(np.float64)
+    count = np.maximum(m.sum(-2, keepdims=True), 1.0)
+    return (x - (x * m).sum(-2, keepdims=True) / count) * m
+
+
+def make_windows(sequence: Sequence, length: int = 32, stride: Optional[int] = None, dtype=torch.float32) -> Windows:
+    """Windows of ``length`` frames every ``stride`` frames (default: ``length``, no overlap).
+    A sequence shorter than ``length`` is an error."""
+    stride = length if stride is None else stride
+    if length < 1 or stride < 1:
+        raise ValueError(f"make_windows: length and stride must be >= 1; got {length}, {stride}")
+    F = sequence.n_frames
+    if F < length:
+        raise DataError(f"{sequence.name}: {F} frames, fewer than one window of {length}")
+    starts = np.arange(0, F - length + 1, stride)
+    idx = starts[:, None] + np.arange(length)[None]
+    mask = sequence.mask[idx]
+    W = _centre(sequence.W[idx], mask)
+    counts = np.maximum(mask.sum((-2, -1)), 1)
+    scale = np.sqrt((W**2).sum((-3, -2, -1)) / counts)
+    scale = np.where(scale > 0, scale, 1.0)
+    W = W / scale[:, None, None, None]
+    S = None
+    if sequence.S is not None:
+        S = torch.as_tensor(_centre(sequence.S[idx], mask) / scale[:, None, None, None], dtype=dtype)
+    return Windows(torch.as_tensor(W, dtype=dtype), torch.as_tensor(mask, dtype=dtype), S,
+                   torch.as_tensor(scale, dtype=dtype), torch.as_tensor(starts), sequence.name)

@@ -1,0 +1,134 @@
+"""nrsfm_models.data: loaders against the bundled .npz copies and the data README's facts,
+the C3DPO JSON format, synthetic cameras and windowing."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nrsfm_models.data import (load_akhter_mat, load_bvh, load_c3dpo_json, load_npz, make_windows,
+                               orthographic_cameras, save_npz)
+from nrsfm_models.data.sequence import DataError, Sequence
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "data"
+SHARED_NPZ = REPO.parent / "shared" / "data" / "npz"
+AKHTER_COUNTS = {"drink": (1102, 41), "pickup": (357, 41), "stretch": (370, 41), "yoga": (307, 41), "dance": (264, 75)}
+
+
+@pytest.mark.parametrize("name", sorted(AKHTER_COUNTS))
+def test_akhter_mat_matches_bundled_npz_and_readme_facts(name):
+    seq = load_akhter_mat(DATA / "akhter2008" / f"{name}.mat")
+    ref = load_npz(DATA / "npz" / f"akhter_{name}.npz")
+    assert (seq.n_frames, seq.n_points) == AKHTER_COUNTS[name]
+    np.testing.assert_array_equal(seq.W, ref.W)
+    np.testing.assert_allclose(seq.S, ref.S, atol=1e-12)
+    np.testing.assert_allclose(seq.S[..., :2], seq.W, atol=1e-9)  # W = R S per frame
+    np.testing.assert_allclose(seq.extras["S_world"].mean(axis=1), 0.0, atol=1e-6 * np.abs(seq.extras["S_world"]).max())
+    assert seq.mask.all()
+
+
+@pytest.mark.skipif(not SHARED_NPZ.is_dir(), reason="needs ../shared/data/npz (not on a user's machine)")
+@pytest.mark.parametrize("name", sorted(AKHTER_COUNTS))
+def test_akhter_mat_matches_shared_npz(name):
+    seq = load_akhter_mat(DATA / "akhter2008" / f"{name}.mat")
+    ref = np.load(SHARED_NPZ / f"akhter_{name}.npz")
+    np.testing.assert_array_equal(seq.W, ref["W"])
+    np.testing.assert_allclose(seq.S, ref["S_cam"], atol=1e-12)
+
+
+@pytest.mark.parametrize("name,frames", [("131_01", 995), ("131_02", 1248)])
+def test_bvh_forward_kinematics_matches_npz(name, frames):
+    pos, names, skeleton = load_bvh(DATA / "cmu_mocap_bvh" / f"scaled_{name}.bvh")
+    ref = np.load(DATA / "npz" / f"cmu_{name}.npz")
+    assert pos.shape == (frames, 31, 3) and names == list(ref["joint_names"])
+    np.testing.assert_allclose(pos, ref["S"], atol=1e-9)
+    with_ends, _, _ = load_bvh(DATA / "cmu_mocap_bvh" / f"scaled_{name}.bvh", end_sites=True)
+    assert with_ends.shape[1] == 38
+    parents = skeleton.parents
+    bones = np.linalg.norm(with_ends[:, 1:] - with_ends[:, parents[1:]], axis=-1)
+    np.testing.assert_allclose(bones, bones[:1].repeat(frames, 0), atol=1e-12)  # rigid bones
+
+
+def test_bvh_joint_subset_and_errors(tmp_path):
+    pos, names, _ = load_bvh(DATA / "cmu_mocap_bvh" / "scaled_131_01.bvh", joints=["Head", "Hips"])
+    assert names == ["Head", "Hips"] and pos.shape == (995, 2, 3)
+    with pytest.raises(DataError, match="unknown joints"):
+        load_bvh(DATA / "cmu_mocap_bvh" / "scaled_131_01.bvh", joints=["Tail"])
+    bad = tmp_path / "bad.bvh"
+    bad.write_text("not a bvh")
+    with pytest.raises(DataError, match="not a BVH file"):
+        load_bvh(bad)
+    with pytest.raises(DataError, match="no such file"):
+        load_bvh(tmp_path / "missing.bvh")
+
+
+def test_c3dpo_json_groups_orders_and_checks(tmp_path):
+    rng = np.random.default_rng(0)
+    entries = []
+    for action in ("Walking", "Eating"):
+        for frame in rng.permutation(5):
+            kp3 = rng.normal(size=(3, 17))
+            entries.append({"kp_loc": kp3[:2].tolist(), "kp_vis": [1.0] * 16 + [0.0], "kp_loc_3d": kp3.tolist(),
+                            "h36m_info": {"subject": "S9", "action": action, "camera": 1, "frame": int(frame) * 5}})
+    path = tmp_path / "h36m_small.json"
+    path.write_text(json.dumps({"data": entries}))
+    sequences = load_c3dpo_json(path)
+    assert len(sequences) == 2
+    for seq in sequences:
+        assert seq.W.shape == (5, 17, 2) and seq.S.shape == (5, 17, 3) and not seq.mask[:, -1].any()
+        np.testing.assert_array_equal(seq.S[..., :2], seq.W)
+    walking = next(s for s in sequences if "Walking" in s.name)
+    by_frame = {e["h36m_info"]["frame"]: np.asarray(e["kp_loc"]).T for e in entries if e["h36m_info"]["action"] == "Walking"}
+    np.testing.assert_array_equal(walking.W, np.stack([by_frame[f] for f in sorted(by_frame)]))  # ordered by frame
+    entries[3]["kp_loc"] = entries[3]["kp_loc"][:1]
+    path.write_text(json.dumps(entries))
+    with pytest.raises(DataError, match="entry 3: expected kp_loc"):
+        load_c3dpo_json(path)
+    path.write_text("{broken")
+    with pytest.raises(DataError, match="not valid JSON"):
+        load_c3dpo_json(path)
+
+
+def test_npz_roundtrip_and_errors(tmp_path):
+    seq = Sequence("x", np.random.rand(4, 5, 2), np.ones((4, 5), bool), np.random.rand(4, 5, 3))
+    save_npz(seq, tmp_path / "x.npz")
+    back = load_npz(tmp_path / "x.npz")
+    np.testing.assert_array_equal(back.W, seq.W)
+    np.testing.assert_array_equal(back.S, seq.S)
+    (tmp_path / "bad.npz").write_bytes(b"garbage")
+    with pytest.raises(DataError, match="not a readable .npz"):
+        load_npz(tmp_path / "bad.npz")
+    with pytest.raises(DataError, match="mask must have shape"):
+        Sequence("y", np.zeros((4, 5, 2)), np.ones((4, 6), bool))
+
+
+@pytest.mark.parametrize("mode", ["random", "trajectory"])
+def test_synthetic_cameras_are_seeded_rotations(mode):
+    R = orthographic_cameras(50, mode=mode, seed=3)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.eye(3)[None].repeat(50, 0), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(R, orthographic_cameras(50, mode=mode, seed=3))
+    if mode == "trajectory":  # smooth: 1 degree between frames
+        step = np.arccos(np.clip((np.einsum("fij,fij->f", R[1:], R[:-1]) - 1) / 2, -1, 1))
+        np.testing.assert_allclose(np.rad2deg(step), 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="mode must be"):
+        orthographic_cameras(3, mode="spiral")
+
+
+def test_windows_shapes_normalisation_and_masks():
+    seq = load_npz(DATA / "npz" / "akhter_yoga.npz")
+    seq.mask[5, 3] = False
+    w = make_windows(seq, length=32, stride=16)
+    assert len(w) == (307 - 32) // 16 + 1 and w.W.shape == (len(w), 32, 41, 2) and w.S.shape == (len(w), 32, 41, 3)
+    assert w.mask[0, 5, 3] == 0 and torch.equal(w.start[:3], torch.tensor([0, 16, 32]))
+    m = w.mask[..., None]
+    centroid = (w.W * m).sum(-2) / m.sum(-2)
+    torch.testing.assert_close(centroid, torch.zeros_like(centroid), atol=1e-5, rtol=0)
+    rms = torch.sqrt((w.W.square() * m).sum((-3, -2, -1)) / w.mask.sum((-2, -1)))
+    torch.testing.assert_close(rms, torch.ones_like(rms), atol=1e-5, rtol=0)
+    assert (w.W[0, 5, 3] == 0).all()  # invisible points carry nothing
+    np.testing.assert_allclose(w.S[..., :2].numpy(), w.W.numpy(), atol=1e-5)  # still W = S[..., :2]
+    with pytest.raises(DataError, match="fewer than one window"):
+        make_windows(seq, length=400)
