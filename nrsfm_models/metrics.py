@@ -1,0 +1,84 @@
+"""Evaluation metrics. Every number the project reports carries the name of its metric; the
+families are never mixed (docs/results.md). Shapes: (F, P, 3) per sequence, points as rows;
+an optional mask (F, P) selects the visible points (default: all).
+
+* ``mpjpe_best_flip``: C3DPO-style MPJPE: per frame, prediction and ground truth centred on
+  their (visible) centroid, mean point error for z and for -z, the better of the two; no
+  rotation or scale alignment; mean over frames.
+* ``stress``: C3DPO's Stress: mean over point pairs j < k of | |g_j - g_k| - |p_j - p_k| |
+  (the code's convention, not the paper's halved one), mean over frames.
+* ``e3d``: per-frame normalised Frobenius error |S^_f - S_f|_F / |S_f|_F, mean over frames, with
+  the alignment named: ``"none"``, ``"flip"`` (better of z / -z) or ``"rotation"`` (per-frame
+  optimal SO(3) rotation, no scale).
+* ``akhter_error``: the Akhter/Dai metric (``compareStructs``): GT divided by s (mean over the
+  3F coordinate rows of the population std across points) and re-centred per row, the
+  prediction divided by s; one global orthonormal 3x3 (least squares, then U V^T, reflections
+  allowed) aligns the whole predicted sequence; mean point error, mean over frames.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+import procrustes
+
+FLIP_Z = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+
+
+def _prepare(pred, gt, mask):
+    pred, gt = torch.as_tensor(pred, dtype=torch.float64), torch.as_tensor(gt, dtype=torch.float64)
+    if pred.shape != gt.shape or pred.shape[-1] != 3:
+        raise ValueError(f"metrics: pred and gt must have one shape (F, P, 3); got {tuple(pred.shape)} and {tuple(gt.shape)}")
+    m = torch.ones(pred.shape[:-1], dtype=torch.float64) if mask is None else torch.as_tensor(mask, dtype=torch.float64)
+    return pred, gt, m
+
+
+def _centre(x, m):
+    return x - (x * m[..., None]).sum(-2, keepdim=True) / m.sum(-1, keepdim=True)[..., None].clamp(min=1)
+
+
+def mpjpe_best_flip(pred, gt, mask: Optional[torch.Tensor] = None) -> float:
+    pred, gt, m = _prepare(pred, gt, mask)
+    p, g = _centre(pred, m), _centre(gt, m)
+    err = [((q - g).norm(dim=-1) * m).sum(-1) / m.sum(-1).clamp(min=1) for q in (p, p * FLIP_Z)]
+    return torch.minimum(*err).mean().item()
+
+
+def stress(pred, gt, mask: Optional[torch.Tensor] = None) -> float:
+    pred, gt, m = _prepare(pred, gt, mask)
+    P = pred.shape[-2]
+    j, k = torch.triu_indices(P, P, offset=1)
+    dp = (pred[..., j, :] - pred[..., k, :]).norm(dim=-1)
+    dg = (gt[..., j, :] - gt[..., k, :]).norm(dim=-1)
+    pair_mask = m[..., j] * m[..., k]
+    return ((dp - dg).abs() * pair_mask).sum(-1).div(pair_mask.sum(-1).clamp(min=1)).mean().item()
+
+
+def e3d(pred, gt, align: str = "none", mask: Optional[torch.Tensor] = None) -> float:
+    pred, gt, m = _prepare(pred, gt, mask)
+    w = m[..., None]
+    norm = (gt * w).flatten(-2).norm(dim=-1)
+    if align == "none":
+        return (((pred - gt) * w).flatten(-2).norm(dim=-1) / norm).mean().item()
+    if align == "flip":
+        errs = [(((q - gt) * w).flatten(-2).norm(dim=-1)) for q in (pred, pred * FLIP_Z)]
+        return (torch.minimum(*errs) / norm).mean().item()
+    if align == "rotation":
+        R = procrustes.special_procrustes((gt * w).mT @ pred)  # maximises tr((pred R^T)^T gt) per frame
+        aligned = pred @ R.mT
+        return (((aligned - gt) * w).flatten(-2).norm(dim=-1) / norm).mean().item()
+    raise ValueError(f"e3d: align must be 'none', 'flip' or 'rotation'; got {align!r}")
+
+
+def akhter_error(pred, gt) -> float:
+    pred, gt, _ = _prepare(pred, gt, None)
+    rows = gt.permute(0, 2, 1)  # (F, 3, P): the 3F coordinate rows
+    s = rows.std(dim=-1, unbiased=False).mean()
+    g = (rows - rows.mean(dim=-1, keepdim=True)) / s
+    p = pred.permute(0, 2, 1) / s
+    G, Pm = g.permute(1, 0, 2).reshape(3, -1), p.permute(1, 0, 2).reshape(3, -1)
+    Y = torch.linalg.lstsq(Pm.T, G.T).solution.T  # G ~ Y Pm
+    U, _, Vh = torch.linalg.svd(Y)
+    aligned = (U @ Vh) @ p  # (F, 3, P)
+    return (aligned - g).norm(dim=1).mean().item()
