@@ -1,5 +1,6 @@
 # Two entry points, each doing all of its own set-up on a fresh Debian machine:
-#   make demo   - the main job (for now a short demo of the ops)
+#   make demo   - the main job: a short tour of the ops, then the NRSfM demo (trains the full
+#                 model and two ablations on a bundled real sequence, about 1.5 minutes)
 #   make test   - the test suite
 # Variables: VENV (default .venv), PYTHON (interpreter that creates it, default python3),
 # TORCH_SPEC (default torch==2.13.0, the CPU wheel; set TORCH_SPEC= to keep the torch already
@@ -22,6 +23,7 @@ SOURCES := $(shell find csrc -name '*.h' -o -name '*.cpp' -o -name '*.cu') setup
 
 demo: $(BUILD_STAMP)
 	$(PY) -m procrustes.demo
+	$(PY) -m nrsfm_models demo
 
 test: $(BUILD_STAMP)
 	$(PY) -m pytest tests

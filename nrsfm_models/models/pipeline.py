@@ -1,0 +1,40 @@
+"""The full network: per-frame predictor, context layer, and (in training) the GPA layer."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import nn
+
+import procrustes
+
+from .context import ContextLayer
+from .predictor import C3DPOPredictor
+
+
+class NRSfMNet(nn.Module):
+    """``forward(W, mask)`` with W (B, F, P, 2) normalised windows and mask (B, F, P) returns a
+    dict: ``shape`` S~ (B, F, P, 3) in each frame's canonical frame, ``rotation`` (B, F, 3, 3),
+    ``camera_shape`` = S~ R^T (the reconstruction in the camera frame), and, when the GPA layer
+    is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights."""
+
+    def __init__(self, n_points: int, *, n_basis: int = 10, use_context: bool = True, use_gpa: bool = True,
+                 all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024):
+        super().__init__()
+        self.predictor = C3DPOPredictor(n_points, n_basis, width)
+        self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
+        self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
+        self.gpa_backward = gpa_backward
+
+    def forward(self, W: torch.Tensor, mask: torch.Tensor, with_gpa: Optional[bool] = None):
+        B, F, P, _ = W.shape
+        shape, R = self.predictor(W.reshape(B * F, P, 2), mask.reshape(B * F, P))
+        shape, R = shape.view(B, F, P, 3), R.view(B, F, 3, 3)
+        if self.context is not None:
+            shape = self.context(shape)
+        out = {"shape": shape, "rotation": R, "camera_shape": shape @ R.mT}
+        use_gpa = (self.training if with_gpa is None else with_gpa) and self.gpa is not None
+        if use_gpa:
+            weights = None if self.gpa_backward.startswith("prn") else mask
+            out["aligned"] = self.gpa(shape, weights)
+        return out

@@ -1,0 +1,67 @@
+"""nrsfm_models: Toeplitz operator paths, predictor, context layer, pipeline, loss, training."""
+import json
+
+import pytest
+import torch
+
+from nrsfm_models.losses import nrsfm_loss, nuclear_norm
+from nrsfm_models.models import C3DPOPredictor, ContextLayer, NRSfMNet, Tno
+from nrsfm_models.training import TrainConfig, load_model, train
+
+
+def test_toeplitz_fft_equals_dense():
+    torch.manual_seed(0)
+    tno = Tno(12).double()
+    x = torch.randn(3, 32, 12, dtype=torch.float64)
+    torch.testing.assert_close(tno.fft(x), tno.dense(x), atol=1e-10, rtol=1e-10)
+
+
+def test_all_one_series_is_order_blind():
+    torch.manual_seed(0)
+    tno = Tno(4).double()
+    x = torch.randn(2, 10, 4, dtype=torch.float64)
+    ones = torch.ones(10, dtype=torch.float64)
+    y = tno.dense(x, ones)
+    torch.testing.assert_close(y, y[:, :1].expand_as(y))  # every frame sees t_0 * sum_j x_j
+    perm = torch.randperm(10)
+    torch.testing.assert_close(tno.dense(x[:, perm], ones), y)
+
+
+def test_predictor_outputs_and_input_check():
+    net = C3DPOPredictor(17, n_basis=5, width=64, n_blocks=2)
+    shape, R = net(torch.randn(8, 17, 2), torch.ones(8, 17))
+    assert shape.shape == (8, 17, 3)
+    torch.testing.assert_close(R @ R.mT, torch.eye(3).expand(8, 3, 3), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match=r"keypoints must have shape \(N, 17, 2\)"):
+        net(torch.randn(8, 16, 2), torch.ones(8, 16))
+
+
+def test_context_layer_starts_as_identity():
+    layer = ContextLayer(9)
+    S = torch.randn(2, 16, 9, 3)
+    torch.testing.assert_close(layer(S), S)
+
+
+def test_pipeline_gpa_only_in_training_and_loss_terms():
+    net = NRSfMNet(11, width=64)
+    W, mask = torch.randn(2, 8, 11, 2), torch.ones(2, 8, 11)
+    out = net(W, mask)
+    assert "aligned" in out and out["aligned"].shape == (2, 8, 11, 3)
+    terms = nrsfm_loss(out, W, mask)
+    assert set(terms) == {"loss", "reprojection", "nuclear"} and torch.isfinite(terms["loss"])
+    net.eval()
+    assert "aligned" not in net(W, mask)  # inference works without the GPA layer
+    assert nuclear_norm(torch.zeros(1, 4, 3, 3)) == 0
+
+
+def test_training_is_seeded_deterministic_and_reloadable(tmp_path):
+    cfg = TrainConfig(sequence="data/npz/akhter_yoga.npz", steps=6, batch=4, width=32, out_dir=str(tmp_path / "a"),
+                      log_every=100)
+    first = train(cfg, progress=False)
+    second = train(TrainConfig(**{**cfg.__dict__, "out_dir": str(tmp_path / "b")}), progress=False)
+    assert (tmp_path / "a" / "log.csv").read_text().splitlines()[1:][-1].split(",")[:3] == \
+        (tmp_path / "b" / "log.csv").read_text().splitlines()[1:][-1].split(",")[:3]
+    assert first["mpjpe_best_flip"] == second["mpjpe_best_flip"]
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["steps"] == 6
+    model = load_model(cfg, tmp_path / "a" / "model.pt", 41)
+    assert isinstance(model, NRSfMNet)
