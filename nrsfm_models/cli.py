@@ -2,6 +2,7 @@
 
 ``train --config FILE.json [--set key=value ...]`` trains one configuration (TrainConfig fields)
 and writes config.json, log.csv, model.pt and metrics.json to its out_dir.
+``ablate`` trains the paper's ablation rows on bundled sequences and writes docs/results.md.
 ``demo`` is the main job: it trains the full model, the model without the GPA layer and the bare
 predictor on a bundled real sequence and prints their metrics side by side.
 """
@@ -61,6 +62,45 @@ def demo(steps: int, sequence: str, out_dir: str) -> None:
     (Path(out_dir) / "demo_metrics.md").write_text(table + "\n")
 
 
+ABLATIONS = {
+    "Ours (full)": {},
+    "all-one series vector": {"all_one_series": True},
+    "w/o GPA layer": {"use_gpa": False},
+    "w/o context layer": {"use_context": False},
+    "w/o nuclear norm": {"use_nuclear": False},
+    "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
+    "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
+}
+ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
+
+
+def ablate(steps: int, sequences, out_dir: str, results_md: Path) -> None:
+    """Trains every ablation row on every sequence with one budget; writes a markdown table."""
+    rows = {}
+    for seq in sequences:
+        for name, overrides in ABLATIONS.items():
+            slug = f"{Path(seq).stem}_{len(rows)}"
+            cfg = replace(TrainConfig(sequence=seq, steps=steps, out_dir=str(Path(out_dir) / slug)), **overrides)
+            print(f"- {Path(seq).stem}: {name}", flush=True)
+            rows[(Path(seq).stem, name)] = train(cfg, progress=False)
+    lines = ["# Ablations (paper Table 3 rows), measured", "",
+             f"`python -m nrsfm_models ablate --steps {steps}`: every row trained for {steps} steps (batch 16 windows of "
+             "32 frames, stride 8, Adam 1e-3, width 256, seed 0) on one sequence, on 2 CPU cores. Metrics on the "
+             "training sequence (NRSfM is unsupervised: the sequence is both train and test set, as in the "
+             "classical protocol). MPJPE (best flip) and Stress in normalised units (per-window RMS 1); "
+             "Akhter/Dai metric on the whole sequence in original units. Lower is better.", ""]
+    for seq in sequences:
+        stem = Path(seq).stem
+        lines += [f"## {stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |", "|---|---:|---:|---:|---:|"]
+        for name in ABLATIONS:
+            r = rows[(stem, name)]
+            lines.append(f"| {name} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['akhter_error']:.4f} | "
+                         f"{r['train_seconds']:.0f} |")
+        lines.append("")
+    results_md.write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="nrsfm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -71,8 +111,15 @@ def main(argv=None) -> None:
     d.add_argument("--steps", type=int, default=600)
     d.add_argument("--sequence", default="data/npz/akhter_drink.npz")
     d.add_argument("--out-dir", default="runs/demo")
+    a = sub.add_parser("ablate", help="the paper's ablation rows on bundled sequences")
+    a.add_argument("--steps", type=int, default=400)
+    a.add_argument("--sequences", nargs="+", default=list(ABLATION_SEQUENCES))
+    a.add_argument("--out-dir", default="runs/ablate")
+    a.add_argument("--results", default=str(ROOT / "docs" / "results.md"))
     args = parser.parse_args(argv)
-    if args.command == "train":
+    if args.command == "ablate":
+        ablate(args.steps, args.sequences, args.out_dir, Path(args.results))
+    elif args.command == "train":
         cfg = config_from_args(args)
         print(json.dumps(asdict(cfg), indent=2))
         print(json.dumps(train(cfg), indent=2))

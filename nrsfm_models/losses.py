@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+import procrustes
+
 
 def reprojection_error(W: torch.Tensor, mask: torch.Tensor, camera_shape: torch.Tensor) -> torch.Tensor:
     err = (W - camera_shape[..., :2]).norm(dim=-1)
@@ -20,11 +22,25 @@ def nuclear_norm(aligned: torch.Tensor) -> torch.Tensor:
     return torch.linalg.matrix_norm(aligned.reshape(B, F, 3 * P), ord="nuc").mean() / F
 
 
+def mean_shape_loss(shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The paper's "Ours Mean" loss as printed: sum_i |(tr R^_i - 1) / 2| with R^_i the rotation of
+    frame i onto the plain mean shape of its window (Kabsch), averaged over windows. As printed it
+    drives |cos theta_i| to 0; its intended sign is ambiguous (reference notes)."""
+    mean = ((shape * mask[..., None]).sum(1) / mask.sum(1)[..., None].clamp(min=1))[:, None].expand_as(shape)
+    R = procrustes.kabsch(shape, mean, mask).rotation
+    return ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).abs().sum(-1).mean()
+
+
 def nrsfm_loss(out: dict, W: torch.Tensor, mask: torch.Tensor, alpha: float = 9.0, beta: float = 0.1,
-               use_nuclear: bool = True) -> dict:
+               use_nuclear: bool = True, mean_loss_weight: float = 0.0) -> dict:
+    """alpha * reprojection + beta * nuclear norm (of the GPA-aligned shapes when the GPA layer
+    ran, else of the unaligned ones, as in the paper's "w/o GPA" row) [+ the mean-shape loss]."""
     terms = {"reprojection": reprojection_error(W, mask, out["camera_shape"])}
     terms["loss"] = alpha * terms["reprojection"]
-    if use_nuclear and "aligned" in out:
-        terms["nuclear"] = nuclear_norm(out["aligned"])
+    if use_nuclear:
+        terms["nuclear"] = nuclear_norm(out["aligned"] if "aligned" in out else out["shape"])
         terms["loss"] = terms["loss"] + beta * terms["nuclear"]
+    if mean_loss_weight:
+        terms["mean_shape"] = mean_shape_loss(out["shape"], mask)
+        terms["loss"] = terms["loss"] + mean_loss_weight * terms["mean_shape"]
     return terms

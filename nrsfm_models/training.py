@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from . import metrics
-from .data import load_akhter_mat, load_npz, make_windows
+from .data import load_akhter_mat, load_npz, make_windows, mocap_sequence
 from .data.windows import Windows
 from .losses import nrsfm_loss
 from .models import NRSfMNet
@@ -34,6 +34,7 @@ class TrainConfig:
     use_nuclear: bool = True
     all_one_series: bool = False
     gpa_backward: str = "one_step"
+    mean_loss_weight: float = 0.0
     n_basis: int = 10
     width: int = 256
     out_dir: str = "runs/demo"
@@ -50,22 +51,35 @@ def load_sequence(path: str):
     p = Path(path)
     if not p.exists() and not p.is_absolute() and (ROOT / p).exists():
         p = ROOT / p
+    if p.suffix == ".bvh":
+        return mocap_sequence(p, every=4)  # 120 fps -> 30 fps, trajectory cameras (cameras.py)
     return load_akhter_mat(p) if p.suffix == ".mat" else load_npz(p)
 
 
-def evaluate(model: NRSfMNet, windows: Windows) -> dict:
+def reconstruct(model: NRSfMNet, windows: Windows) -> torch.Tensor:
     """C3DPO protocol: the reconstruction in the camera frame, with the input xy of visible points
-    in place of the reprojected ones; metrics in the windows' normalised units."""
+    in place of the reprojected ones (normalised units, like the windows)."""
     model.eval()
     with torch.no_grad():
         out = model(windows.W, windows.mask, with_gpa=False)
     recon = out["camera_shape"].clone()
     recon[..., :2] = torch.where(windows.mask[..., None] > 0, windows.W, recon[..., :2])
-    pred = recon.flatten(0, 1)
-    gt = windows.S.flatten(0, 1)
-    mask = windows.mask.flatten(0, 1)
-    return {"mpjpe_best_flip": metrics.mpjpe_best_flip(pred, gt, mask), "stress": metrics.stress(pred, gt, mask),
-            "e3d_flip": metrics.e3d(pred, gt, "flip", mask)}
+    return recon
+
+
+def evaluate(model: NRSfMNet, windows: Windows, sequence_windows: Optional[Windows] = None) -> dict:
+    """Per-frame metrics over ``windows`` (normalised units), and the Akhter/Dai metric over the
+    whole sequence rebuilt from the non-overlapping ``sequence_windows`` (original units)."""
+    pred = reconstruct(model, windows).flatten(0, 1)
+    gt, mask = windows.S.flatten(0, 1), windows.mask.flatten(0, 1)
+    result = {"mpjpe_best_flip": metrics.mpjpe_best_flip(pred, gt, mask), "stress": metrics.stress(pred, gt, mask),
+              "e3d_flip": metrics.e3d(pred, gt, "flip", mask)}
+    if sequence_windows is not None:
+        scale = sequence_windows.scale[:, None, None, None]
+        full_pred = (reconstruct(model, sequence_windows) * scale).flatten(0, 1)
+        full_gt = (sequence_windows.S * scale).flatten(0, 1)
+        result["akhter_error"] = metrics.akhter_error(full_pred, full_gt)
+    return result
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -83,7 +97,8 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    windows = make_windows(load_sequence(cfg.sequence), cfg.window, cfg.stride)
+    sequence = load_sequence(cfg.sequence)
+    windows = make_windows(sequence, cfg.window, cfg.stride)
     model = NRSfMNet(windows.W.shape[2], n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
                      all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -97,7 +112,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
             model.train()
             idx = torch.randint(len(windows), (cfg.batch,), generator=generator)
             terms = nrsfm_loss(model(windows.W[idx], windows.mask[idx]), windows.W[idx], windows.mask[idx],
-                               cfg.alpha, cfg.beta, cfg.use_nuclear)
+                               cfg.alpha, cfg.beta, cfg.use_nuclear, cfg.mean_loss_weight)
             optimizer.zero_grad()
             terms["loss"].backward()
             optimizer.step()
@@ -107,7 +122,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
                 print(f"  step {step:4d}/{cfg.steps}  loss {terms['loss'].item():.4f}  "
                       f"reproj {terms['reprojection'].item():.4f}", flush=True)
     torch.save(model.state_dict(), out_dir / "model.pt")
-    result = evaluate(model, windows)
+    result = evaluate(model, windows, make_windows(sequence, cfg.window, cfg.window))
     result["train_seconds"] = time.perf_counter() - started
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

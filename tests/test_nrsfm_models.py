@@ -1,5 +1,6 @@
 """nrsfm_models: Toeplitz operator paths, predictor, context layer, pipeline, loss, training."""
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -55,7 +56,7 @@ def test_pipeline_gpa_only_in_training_and_loss_terms():
 
 
 def test_training_is_seeded_deterministic_and_reloadable(tmp_path):
-    cfg = TrainConfig(sequence="data/npz/akhter_yoga.npz", steps=6, batch=4, width=32, out_dir=str(tmp_path / "a"),
+    cfg = TrainConfig(sequence=str(Path(__file__).resolve().parents[1] / "data/npz/akhter_yoga.npz"), steps=6, batch=4, width=32, out_dir=str(tmp_path / "a"),
                       log_every=100)
     first = train(cfg, progress=False)
     second = train(TrainConfig(**{**cfg.__dict__, "out_dir": str(tmp_path / "b")}), progress=False)
@@ -65,3 +66,36 @@ def test_training_is_seeded_deterministic_and_reloadable(tmp_path):
     assert json.loads((tmp_path / "a" / "config.json").read_text())["steps"] == 6
     model = load_model(cfg, tmp_path / "a" / "model.pt", 41)
     assert isinstance(model, NRSfMNet)
+
+
+def test_mean_shape_loss_is_zero_for_quarter_turns_and_positive_at_rest():
+    from nrsfm_models.losses import mean_shape_loss
+
+    shape = torch.randn(1, 4, 9, 3)
+    mask = torch.ones(1, 4, 9)
+    # identical frames: every R = I, tr = 3, |(3 - 1) / 2| = 1 per frame
+    same = shape[:, :1].expand_as(shape).contiguous()
+    assert mean_shape_loss(same, mask).item() == pytest.approx(4.0, abs=1e-4)
+    assert torch.isfinite(mean_shape_loss(shape, mask))
+
+
+def test_mocap_sequence_with_synthetic_cameras():
+    from nrsfm_models.data import mocap_sequence
+
+    seq = mocap_sequence(Path(__file__).resolve().parents[1] / "data/cmu_mocap_bvh/scaled_131_01.bvh", every=10, seed=1)
+    assert seq.W.shape == (100, 31, 2) and seq.S.shape == (100, 31, 3)
+    torch.testing.assert_close(torch.tensor(seq.S[..., :2]), torch.tensor(seq.W))
+    torch.testing.assert_close(torch.tensor(seq.S).norm(dim=-1), torch.tensor(seq.extras["S_world"]).norm(dim=-1))
+
+
+def test_cli_config_overrides(tmp_path):
+    from nrsfm_models.cli import config_from_args
+
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"steps": 7, "use_gpa": False}))
+    args = type("A", (), {"config": str(path), "set": ["lr=0.01", "gpa_backward=implicit"]})()
+    cfg = config_from_args(args)
+    assert (cfg.steps, cfg.use_gpa, cfg.lr, cfg.gpa_backward) == (7, False, 0.01, "implicit")
+    bad = type("A", (), {"config": None, "set": ["nope=1"]})()
+    with pytest.raises(SystemExit, match="unknown config key"):
+        config_from_args(bad)

@@ -3,11 +3,12 @@ from .akhter import load_akhter_mat
 from .bvh import BvhSkeleton, load_bvh
 from .c3dpo_json import load_c3dpo_json
 from .cameras import orthographic_cameras
+from .mocap import mocap_sequence
 from .npz import load_npz, save_npz
 from .sequence import Sequence
 from .windows import Windows, make_windows
 
 __all__ = [
     "BvhSkeleton", "Sequence", "Windows", "load_akhter_mat", "load_bvh", "load_c3dpo_json", "load_npz",
-    "make_windows", "orthographic_cameras", "save_npz",
+    "make_windows", "mocap_sequence", "orthographic_cameras", "save_npz",
 ]
