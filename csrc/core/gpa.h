@@ -43,6 +43,22 @@ struct GpaScratch {
   double* c;       // F*3    centroids
 };
 
+// Layout of a sequence's scratch inside one block of gpa_scratch_doubles(F, P) doubles.
+PROCRUSTES_HD int64_t gpa_scratch_doubles(int64_t F, int64_t P) { return 3 * F * P + 7 * P + 14 * F; }
+
+PROCRUSTES_HD GpaScratch gpa_scratch_at(double* base, int64_t F, int64_t P) {
+  GpaScratch sc;
+  sc.X = base;
+  sc.M = sc.X + 3 * F * P;
+  sc.M_next = sc.M + 3 * P;
+  sc.W_point = sc.M_next + 3 * P;
+  sc.R = sc.W_point + P;
+  sc.s = sc.R + 9 * F;
+  sc.norm2 = sc.s + F;
+  sc.c = sc.norm2 + F;
+  return sc;
+}
+
 struct GpaStatus {
   int64_t n_iter = 0;
   bool converged = false;

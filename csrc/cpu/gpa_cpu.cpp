@@ -61,16 +61,8 @@ GpaOutputs gpa_cpu(const at::Tensor& S_in, const c10::optional<at::Tensor>& w_in
     bool* c_ptr = converged.data_ptr<bool>();
     // One sequence is tens of microseconds of work: hand them out one by one.
     at::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
-      std::vector<double> buffer(3 * F * P + 6 * P + P + 9 * F + F + F + 3 * F);
-      core::GpaScratch sc;
-      sc.X = buffer.data();
-      sc.M = sc.X + 3 * F * P;
-      sc.M_next = sc.M + 3 * P;
-      sc.W_point = sc.M_next + 3 * P;
-      sc.R = sc.W_point + P;
-      sc.s = sc.R + 9 * F;
-      sc.norm2 = sc.s + F;
-      sc.c = sc.norm2 + F;
+      std::vector<double> buffer(core::gpa_scratch_doubles(F, P));
+      const core::GpaScratch sc = core::gpa_scratch_at(buffer.data(), F, P);
       for (int64_t b = begin; b < end; ++b) {
         const scalar_t* w = w_ptr == nullptr ? nullptr : w_ptr + F * P * b;
         if (w != nullptr) {

@@ -244,23 +244,6 @@ __device__ double block_sum(double v, double* buffer) {
   return total;
 }
 
-__host__ __device__ int64_t gpa_scratch_doubles(int64_t F, int64_t P) {
-  return 3 * F * P + 3 * P + 3 * P + P + 9 * F + F + F + 3 * F;
-}
-
-__device__ core::GpaScratch gpa_scratch_at(double* base, int64_t F, int64_t P) {
-  core::GpaScratch sc;
-  sc.X = base;
-  sc.M = sc.X + 3 * F * P;
-  sc.M_next = sc.M + 3 * P;
-  sc.W_point = sc.M_next + 3 * P;
-  sc.R = sc.W_point + P;
-  sc.s = sc.R + 9 * F;
-  sc.norm2 = sc.s + F;
-  sc.c = sc.norm2 + F;
-  return sc;
-}
-
 template <typename T>
 __device__ void gpa_fit_frames_block(const T* w, const core::GpaScratch& sc, int64_t F, int64_t P, bool scale,
                                      double* buffer) {
@@ -294,7 +277,7 @@ __global__ void gpa_kernel(const T* S, const T* w, int64_t F, int64_t P, core::G
   T* tb = translations + 3 * F * b;
   T* sb = scales + F * b;
   T* mb = mean + 3 * P * b;
-  core::GpaScratch sc = gpa_scratch_at(scratch + gpa_scratch_doubles(F, P) * b, F, P);
+  core::GpaScratch sc = core::gpa_scratch_at(scratch + core::gpa_scratch_doubles(F, P) * b, F, P);
 
   double local = 0.0;
   for (int64_t i = threadIdx.x; i < F; i += blockDim.x) local += core::gpa_centre_frame(Sb, wb, P, opt.center, i, sc);
@@ -360,7 +343,7 @@ GpaOutputs gpa_cuda(const at::Tensor& S_in, const c10::optional<at::Tensor>& w_i
   at::Tensor translations = at::empty({B, F, 3}, opts), scales = at::empty({B, F}, opts), mean = at::empty({B, P, 3}, opts);
   at::Tensor n_iter = at::empty({B}, opts.dtype(at::kLong)), converged = at::empty({B}, opts.dtype(at::kBool));
   if (B == 0) return {aligned, rotations, translations, scales, mean, n_iter, converged};
-  at::Tensor scratch = at::empty({B, gpa_scratch_doubles(F, P)}, opts.dtype(at::kDouble));
+  at::Tensor scratch = at::empty({B, core::gpa_scratch_doubles(F, P)}, opts.dtype(at::kDouble));
   core::GpaOptions options;
   options.tol = tol, options.max_iter = max_iter, options.scale = scale, options.center = center;
   options.init_mean = init_mean;
