@@ -39,6 +39,7 @@ class TrainConfig:
     width: int = 256
     out_dir: str = "runs/demo"
     log_every: int = 25
+    plots: bool = True
     extras: dict = field(default_factory=dict)
 
 
@@ -122,8 +123,15 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
                 print(f"  step {step:4d}/{cfg.steps}  loss {terms['loss'].item():.4f}  "
                       f"reproj {terms['reprojection'].item():.4f}", flush=True)
     torch.save(model.state_dict(), out_dir / "model.pt")
-    result = evaluate(model, windows, make_windows(sequence, cfg.window, cfg.window))
+    sequence_windows = make_windows(sequence, cfg.window, cfg.window)
+    result = evaluate(model, windows, sequence_windows)
     result["train_seconds"] = time.perf_counter() - started
+    if cfg.plots:
+        from .plots import plot_losses, plot_reconstructions
+
+        plot_losses(log_path, out_dir / "loss.png")
+        plot_reconstructions(sequence_windows.S[0].numpy(), reconstruct(model, sequence_windows)[0].numpy(),
+                             out_dir / "reconstruction.png")
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
 
