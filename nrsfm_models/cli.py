@@ -41,6 +41,8 @@ def config_from_args(args) -> TrainConfig:
 DEMO_RUNS = {
     "full model (context + GPA + nuclear)": {},
     "without GPA layer": {"use_gpa": False},
+    "C3DPO baseline (predictor + canonicalisation loss)": {"use_gpa": False, "use_context": False,
+                                                           "use_nuclear": False, "use_canonicalization": True},
     "predictor only (no context, no GPA)": {"use_gpa": False, "use_context": False, "use_nuclear": False},
 }
 
@@ -69,6 +71,7 @@ ABLATIONS = {
     "w/o context layer": {"use_context": False},
     "w/o nuclear norm": {"use_nuclear": False},
     "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
+    "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
     "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
 }
 ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")

@@ -43,4 +43,7 @@ def nrsfm_loss(out: dict, W: torch.Tensor, mask: torch.Tensor, alpha: float = 9.
     if mean_loss_weight:
         terms["mean_shape"] = mean_shape_loss(out["shape"], mask)
         terms["loss"] = terms["loss"] + mean_loss_weight * terms["mean_shape"]
+    if "canonicalization" in out:  # C3DPO weighs it 1, like the reprojection term
+        terms["canonicalization"] = out["canonicalization"]
+        terms["loss"] = terms["loss"] + terms["canonicalization"]
     return terms

@@ -35,6 +35,7 @@ class TrainConfig:
     all_one_series: bool = False
     gpa_backward: str = "one_step"
     mean_loss_weight: float = 0.0
+    use_canonicalization: bool = False
     n_basis: int = 10
     width: int = 256
     out_dir: str = "runs/demo"
@@ -100,8 +101,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
     (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     sequence = load_sequence(cfg.sequence)
     windows = make_windows(sequence, cfg.window, cfg.stride)
-    model = NRSfMNet(windows.W.shape[2], n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
-                     all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width)
+    model = build_model(cfg, windows.W.shape[2])
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     log_path = out_dir / "log.csv"
@@ -136,8 +136,13 @@ def _train(cfg: TrainConfig, progress: bool) -> dict:
     return result
 
 
+def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:
+    return NRSfMNet(n_points, n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
+                    all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width,
+                    use_canonicalization=cfg.use_canonicalization)
+
+
 def load_model(cfg: TrainConfig, path, n_points: int) -> NRSfMNet:
-    model = NRSfMNet(n_points, n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
-                     all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width)
+    model = build_model(cfg, n_points)
     model.load_state_dict(torch.load(path, weights_only=True))
     return model

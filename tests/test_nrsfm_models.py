@@ -99,3 +99,25 @@ def test_cli_config_overrides(tmp_path):
     bad = type("A", (), {"config": None, "set": ["nope=1"]})()
     with pytest.raises(SystemExit, match="unknown config key"):
         config_from_args(bad)
+
+
+def test_canonicalization_net_shares_the_basis_and_trains_both_sides():
+    net = NRSfMNet(9, width=64, use_gpa=False, use_canonicalization=True)
+    assert net.canonicalization.shape_basis is net.predictor.shape_basis
+    W, mask = torch.randn(2, 8, 9, 2), torch.ones(2, 8, 9)
+    out = net(W, mask)
+    terms = nrsfm_loss(out, W, mask)
+    assert "canonicalization" in terms and torch.isfinite(terms["canonicalization"])
+    terms["loss"].backward()
+    assert net.canonicalization.coefficients.weight.grad.abs().sum() > 0
+    assert net.predictor.coefficients.weight.grad.abs().sum() > 0  # the gradient reaches X too
+    net.eval()
+    assert "canonicalization" not in net(W, mask)
+
+
+def test_pseudo_huber_matches_c3dpo_formula():
+    from nrsfm_models.models.canonical import pseudo_huber
+
+    d2 = torch.tensor([0.0, 1e-4, 1.0])
+    expected = 0.01 * (torch.sqrt(1 + d2 / 1e-4 + 1e-4) - 1)
+    torch.testing.assert_close(pseudo_huber(d2), expected)

@@ -8,6 +8,7 @@ from torch import nn
 
 import procrustes
 
+from .canonical import CanonicalizationNet
 from .context import ContextLayer
 from .predictor import C3DPOPredictor
 
@@ -19,9 +20,13 @@ class NRSfMNet(nn.Module):
     is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights."""
 
     def __init__(self, n_points: int, *, n_basis: int = 10, use_context: bool = True, use_gpa: bool = True,
-                 all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024):
+                 all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024,
+                 use_canonicalization: bool = False):
         super().__init__()
         self.predictor = C3DPOPredictor(n_points, n_basis, width)
+        # C3DPO's psi, sharing the predictor's shape basis ("Ours Canonical" and the C3DPO baseline)
+        self.canonicalization = (CanonicalizationNet(n_points, self.predictor.shape_basis, width=min(width, 256))
+                                 if use_canonicalization else None)
         self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
@@ -37,4 +42,6 @@ class NRSfMNet(nn.Module):
         if use_gpa:
             weights = None if self.gpa_backward.startswith("prn") else mask
             out["aligned"] = self.gpa(shape, weights)
+        if self.training and self.canonicalization is not None:
+            out["canonicalization"] = self.canonicalization.loss(shape.reshape(B * F, P, 3))
         return out
