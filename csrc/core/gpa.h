@@ -17,6 +17,7 @@
 
 #include "macros.h"
 #include "mat3.h"
+#include "points.h"
 #include "polar3.h"
 
 namespace procrustes {
@@ -74,7 +75,7 @@ PROCRUSTES_HD Mat3 load_rotation(const double* r) {
 
 template <typename scalar_t>
 PROCRUSTES_HD double gpa_weight(const scalar_t* w, int64_t P, int64_t i, int64_t p) {
-  return w == nullptr ? 1.0 : static_cast<double>(w[P * i + p]);
+  return load_weight(w, P * i + p);
 }
 
 // ---------------------------------------------------------------------------------------------

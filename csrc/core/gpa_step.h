@@ -16,15 +16,11 @@
 
 #include "macros.h"
 #include "mat3.h"
+#include "points.h"
 #include "polar3.h"
 
 namespace procrustes {
 namespace core {
-
-template <typename scalar_t>
-PROCRUSTES_HD double step_weight(const scalar_t* w, int64_t p) {
-  return w == nullptr ? 1.0 : static_cast<double>(w[p]);
-}
 
 // Weighted centroid (0 for an empty frame), its weight sum, and the covariance with m.
 template <typename scalar_t>
@@ -33,7 +29,7 @@ PROCRUSTES_HD Mat3 gpa_step_covariance(const scalar_t* X, const scalar_t* w, con
   double s0 = 0, s1 = 0, s2 = 0;
   W = 0.0;
   for (int64_t p = 0; p < P; ++p) {
-    const double wp = step_weight(w, p);
+    const double wp = load_weight(w, p);
     W += wp;
     s0 += wp * static_cast<double>(X[3 * p]);
     s1 += wp * static_cast<double>(X[3 * p + 1]);
@@ -43,7 +39,7 @@ PROCRUSTES_HD Mat3 gpa_step_covariance(const scalar_t* X, const scalar_t* w, con
   c = Vec3(s0 * inv, s1 * inv, s2 * inv);
   double c00 = 0, c01 = 0, c02 = 0, c10 = 0, c11 = 0, c12 = 0, c20 = 0, c21 = 0, c22 = 0;
   for (int64_t p = 0; p < P; ++p) {
-    const double wp = step_weight(w, p);
+    const double wp = load_weight(w, p);
     const double x0 = static_cast<double>(X[3 * p]) - c(0), x1 = static_cast<double>(X[3 * p + 1]) - c(1),
                  x2 = static_cast<double>(X[3 * p + 2]) - c(2);
     const double m0 = wp * static_cast<double>(m[3 * p]), m1 = wp * static_cast<double>(m[3 * p + 1]),
@@ -92,7 +88,7 @@ PROCRUSTES_HD void gpa_step_backward_frame(const scalar_t* X, const scalar_t* w,
   // First pass: dL/dx~ (kept in grad_X) and its sum.
   Vec3 sum_gx = Vec3::Zero();
   for (int64_t p = 0; p < P; ++p) {
-    const double wp = step_weight(w, p);
+    const double wp = load_weight(w, p);
     const Vec3 v(static_cast<double>(grad_aligned[3 * p]), static_cast<double>(grad_aligned[3 * p + 1]),
                  static_cast<double>(grad_aligned[3 * p + 2]));
     const Vec3 mp(static_cast<double>(m[3 * p]), static_cast<double>(m[3 * p + 1]), static_cast<double>(m[3 * p + 2]));
@@ -108,7 +104,7 @@ PROCRUSTES_HD void gpa_step_backward_frame(const scalar_t* X, const scalar_t* w,
   const Vec3 h = -mul_t(R, grad_t) - sum_gx;
   const double inv_W = W > 0.0 ? 1.0 / W : 0.0;
   for (int64_t p = 0; p < P; ++p) {
-    const double wp = step_weight(w, p);
+    const double wp = load_weight(w, p);
     for (int k = 0; k < 3; ++k)
       grad_X[3 * p + k] = static_cast<scalar_t>(static_cast<double>(grad_X[3 * p + k]) + wp * inv_W * h(k));
     if (grad_w != nullptr) {

@@ -11,6 +11,7 @@
 
 #include "macros.h"
 #include "mat3.h"
+#include "points.h"
 #include "polar3.h"
 
 namespace procrustes {
@@ -29,16 +30,6 @@ struct KabschMoments : KabschStats {
   bool finite = true;
   bool negative_weight = false;
 };
-
-template <typename scalar_t>
-PROCRUSTES_HD Vec3 load_point(const scalar_t* p) {
-  return Vec3(static_cast<double>(p[0]), static_cast<double>(p[1]), static_cast<double>(p[2]));
-}
-
-template <typename scalar_t>
-PROCRUSTES_HD double load_weight(const scalar_t* w, int64_t p) {
-  return w == nullptr ? 1.0 : static_cast<double>(w[p]);
-}
 
 // Two passes (means, then centred moments): a single raw-moment pass would cancel
 // catastrophically for point sets far from the origin. Scalar accumulators, because this loop
