@@ -73,3 +73,36 @@ def peak_rss_growth_bytes(call):
     before = proc_status_bytes("VmRSS")
     call()
     return proc_status_bytes("VmHWM") - before
+
+
+def run_environment(command, load_at_start, build_at_start, **extra):
+    """What a results file records about the run: machine, versions, load, and the extension
+    build (flagging a rebuild during the run). ``extra`` adds the script's own fields."""
+    import os
+    import platform
+
+    import numpy as np
+    import torch
+
+    import procrustes
+
+    cpuinfo = Path("/proc/cpuinfo")
+    env = {
+        "command": command,
+        "cpu": field(cpuinfo.read_text(), "model name") if cpuinfo.exists() else platform.processor(),
+        "os_cpu_count": os.cpu_count(),
+        "aten_parallel_backend": field(torch.__config__.parallel_info(), "ATen parallel backend"),
+        "load_average_1min_at_start": load_at_start,
+        "load_average_1min_at_end": os.getloadavg()[0],
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "procrustes": procrustes.__version__,
+        "procrustes_backend": procrustes.backend(),
+        "procrustes_extension": build_at_start,
+        "procrustes_extension_rebuilt_during_run": extension_build() != build_at_start,
+    }
+    env.update(extra)
+    env["git_head"] = git_head()
+    return env

@@ -79,17 +79,14 @@ from __future__ import annotations
 
 import argparse
 import gc
-import hashlib
 import json
 import math
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -97,7 +94,7 @@ import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import extension_build, field, git_head, malloc_trim, proc_status_bytes, reset_peak_rss  # noqa: E402,E501
+from bench_env import extension_build, malloc_trim, proc_status_bytes, reset_peak_rss, run_environment  # noqa: E402,E501
 sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
 
 
@@ -401,25 +398,7 @@ def check_targets(rows):
 
 
 def environment(command, threads, load_at_start, build_at_start):
-    cpuinfo = Path("/proc/cpuinfo")
-    return {
-        "command": command,
-        "cpu": field(cpuinfo.read_text(), "model name") if cpuinfo.exists() else platform.processor(),
-        "os_cpu_count": os.cpu_count(),
-        "torch_threads": threads,
-        "aten_parallel_backend": field(torch.__config__.parallel_info(), "ATen parallel backend"),
-        "load_average_1min_at_start": load_at_start,
-        "load_average_1min_at_end": os.getloadavg()[0],
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "procrustes": procrustes.__version__,
-        "procrustes_backend": procrustes.backend(),
-        "procrustes_extension": build_at_start,
-        "procrustes_extension_rebuilt_during_run": extension_build() != build_at_start,
-        "git_head": git_head(),
-    }
+    return run_environment(command, load_at_start, build_at_start, torch_threads=threads)
 
 
 def fmt_x(value):

@@ -40,17 +40,13 @@ By default results go to ``benchmarks/results/procrustes_throughput.{md,json,png
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +57,7 @@ from scipy.spatial.transform import Rotation
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import extension_build, field, git_head  # noqa: E402
+from bench_env import extension_build, run_environment  # noqa: E402
 sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
 
 import procrustes  # noqa: E402
@@ -282,27 +278,8 @@ def check_target(ratios):
 
 
 def environment(command, load_at_start, build_at_start):
-    cpuinfo = Path("/proc/cpuinfo")
-    return {
-        "command": command,
-        "cpu": field(cpuinfo.read_text(), "model name") if cpuinfo.exists() else platform.processor(),
-        "os_cpu_count": os.cpu_count(),
-        "torch_default_threads": DEFAULT_THREADS,
-        "aten_parallel_backend": field(torch.__config__.parallel_info(), "ATen parallel backend"),
-        "load_average_1min_at_start": load_at_start,
-        "load_average_1min_at_end": os.getloadavg()[0],
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "procrustes": procrustes.__version__,
-        "procrustes_backend": procrustes.backend(),
-        "procrustes_extension": build_at_start,
-        "procrustes_extension_rebuilt_during_run": extension_build() != build_at_start,
-        "roma": getattr(roma, "__version__", "unknown"),
-        "scipy": scipy.__version__,
-        "numpy": np.__version__,
-        "git_head": git_head(),
-    }
+    return run_environment(command, load_at_start, build_at_start, torch_default_threads=DEFAULT_THREADS,
+                           roma=getattr(roma, "__version__", "unknown"), scipy=scipy.__version__)
 
 
 def fmt_b(B):

@@ -55,7 +55,7 @@ def demo(steps: int, sequence: str, out_dir: str) -> None:
         slug = name.split(" (")[0].replace(" ", "_")
         cfg = replace(TrainConfig(sequence=str(ROOT / sequence), steps=steps, out_dir=str(Path(out_dir) / slug)), **overrides)
         rows[name] = train(cfg)
-    header = f"| model | MPJPE (best flip) | Stress | e3D (flip) | train s |"
+    header = "| model | MPJPE (best flip) | Stress | e3D (flip) | train s |"
     lines = [header, "|---|---:|---:|---:|---:|"] + [
         f"| {n} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['e3d_flip']:.4f} | {r['train_seconds']:.0f} |"
         for n, r in rows.items()]

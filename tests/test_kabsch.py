@@ -1,5 +1,4 @@
 """kabsch / align_points: optimality, weights, scale, invariances, parity, gradients, input checks."""
-import numpy as np
 import pytest
 import torch
 from hypothesis import given
