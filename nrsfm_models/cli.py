@@ -1,107 +1,61 @@
-"""Command line: ``python -m nrsfm_models {train,demo}``.
+"""Command line: ``nrsfm`` (or ``python -m nrsfm_models``) with subcommands
 
-``train --config FILE.json [--set key=value ...]`` trains one configuration (TrainConfig fields)
-and writes config.json, log.csv, model.pt and metrics.json to its out_dir.
-``ablate`` trains the paper's ablation rows on bundled sequences and writes docs/results.md.
-``demo`` is the main job: it trains the full model, the model without the GPA layer and the bare
-predictor on a bundled real sequence and prints their metrics side by side.
+  train    train one configuration: ``--config FILE.json``, ``--set key=value`` overrides,
+           ``--resume`` (continue from the run folder's checkpoint), ``--until STEP``;
+           runs unchanged under ``torchrun --nproc_per_node N`` (gloo on CPU, nccl on GPU)
+  eval     score a run folder's model on its sequences (or on ``--sequence``), write plots
+  demo     the main job: the full model against the C3DPO baseline and "without GPA" on a
+           bundled real sequence, a metrics table and the plots
+  ablate   the paper's ablation rows (Table 3) on bundled sequences
+  accuracy the full model and the C3DPO baseline on the five Akhter sequences against BMM
+  results  accuracy + ablate, written to docs/results.md (the one command behind that file)
 """
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict, fields, replace
+import sys
+from dataclasses import asdict, replace
 from pathlib import Path
 
-from .training import TrainConfig, train
+from . import experiments
+from .config import TrainConfig, config_from_dict, load_config, parse_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def config_from_args(args) -> TrainConfig:
-    cfg = TrainConfig()
-    if args.config:
-        cfg = replace(cfg, **json.loads(Path(args.config).read_text()))
-    names = {f.name for f in fields(TrainConfig)}
-    for item in args.set or []:
-        key, _, value = item.partition("=")
-        if key not in names:
-            raise SystemExit(f"unknown config key {key!r}; known: {sorted(names)}")
-        cfg = replace(cfg, **{key: _parse_value(value)})
-    return cfg
+    cfg = load_config(args.config) if args.config else TrainConfig()
+    try:
+        return config_from_dict(parse_overrides(args.set), cfg)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
 
 
-DEMO_RUNS = {
-    "full model (context + GPA + nuclear)": {},
-    "without GPA layer": {"use_gpa": False},
-    "C3DPO baseline (predictor + canonicalisation loss)": {"use_gpa": False, "use_context": False,
-                                                           "use_nuclear": False, "use_canonicalization": True},
-    "predictor only (no context, no GPA)": {"use_gpa": False, "use_context": False, "use_nuclear": False},
-}
+def _train(args) -> None:
+    from .training import train
+
+    cfg = config_from_args(args)
+    result = train(cfg, progress=not args.quiet, resume=args.resume, until=args.until)
+    if result:
+        print(json.dumps({k: v for k, v in result.items() if k not in ("per_sequence",)}, indent=2))
 
 
-def demo(steps: int, sequence: str, out_dir: str) -> None:
-    print(f"NRSfM demo: {sequence}, {steps} training steps per model (CPU); metrics in normalised units")
-    rows = {}
-    for name, overrides in DEMO_RUNS.items():
-        print(f"- {name}")
-        slug = name.split(" (")[0].replace(" ", "_")
-        cfg = replace(TrainConfig(sequence=str(ROOT / sequence), steps=steps, out_dir=str(Path(out_dir) / slug)), **overrides)
-        rows[name] = train(cfg)
-    header = "| model | MPJPE (best flip) | Stress | e3D (flip) | train s |"
-    lines = [header, "|---|---:|---:|---:|---:|"] + [
-        f"| {n} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['e3d_flip']:.4f} | {r['train_seconds']:.0f} |"
-        for n, r in rows.items()]
-    table = "\n".join(lines)
-    print("\n" + table)
-    (Path(out_dir) / "demo_metrics.md").write_text(table + "\n")
+def _eval(args) -> None:
+    from .evaluation import evaluate, reference_scores
+    from .training import load_run, load_sequence, write_plots
 
-
-ABLATIONS = {
-    "Ours (full)": {},
-    "all-one series vector": {"all_one_series": True},
-    "w/o GPA layer": {"use_gpa": False},
-    "w/o context layer": {"use_context": False},
-    "w/o nuclear norm": {"use_nuclear": False},
-    "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
-    "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
-    "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
-}
-ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
-
-
-def ablate(steps: int, sequences, out_dir: str, results_md: Path) -> None:
-    """Trains every ablation row on every sequence with one budget; writes a markdown table."""
-    rows = {}
-    for seq in sequences:
-        for name, overrides in ABLATIONS.items():
-            slug = f"{Path(seq).stem}_{len(rows)}"
-            cfg = replace(TrainConfig(sequence=seq, steps=steps, out_dir=str(Path(out_dir) / slug)), **overrides)
-            print(f"- {Path(seq).stem}: {name}", flush=True)
-            rows[(Path(seq).stem, name)] = train(cfg, progress=False)
-    lines = ["# Ablations (paper Table 3 rows), measured", "",
-             f"`python -m nrsfm_models ablate --steps {steps}`: every row trained for {steps} steps (batch 16 windows of "
-             "32 frames, stride 8, Adam 1e-3, width 256, seed 0) on one sequence, on 2 CPU cores. Metrics on the "
-             "training sequence (NRSfM is unsupervised: the sequence is both train and test set, as in the "
-             "classical protocol). MPJPE (best flip) and Stress in normalised units (per-window RMS 1); "
-             "Akhter/Dai metric on the whole sequence in original units. Lower is better.", ""]
-    for seq in sequences:
-        stem = Path(seq).stem
-        lines += [f"## {stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |", "|---|---:|---:|---:|---:|"]
-        for name in ABLATIONS:
-            r = rows[(stem, name)]
-            lines.append(f"| {name} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['akhter_error']:.4f} | "
-                         f"{r['train_seconds']:.0f} |")
-        lines.append("")
-    results_md.write_text("\n".join(lines))
-    print("\n".join(lines))
+    cfg, model = load_run(args.run)
+    paths = args.sequence or cfg.sequence_paths()
+    sequences = [load_sequence(p) for p in paths]
+    result = {"per_sequence": evaluate(model, sequences, cfg.window),
+              "reference": {s.name: reference_scores(s) for s in sequences if reference_scores(s)}}
+    out = Path(args.out or args.run)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval_metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    if not args.no_plots:
+        write_plots(model, sequences[0], cfg.window, out)
+    print(experiments.metrics_table(result["per_sequence"]))
 
 
 def main(argv=None) -> None:
@@ -110,25 +64,40 @@ def main(argv=None) -> None:
     t = sub.add_parser("train", help="train one configuration")
     t.add_argument("--config", help="JSON file of TrainConfig fields")
     t.add_argument("--set", action="append", help="override one field, e.g. --set steps=500")
-    d = sub.add_parser("demo", help="the main job: full model vs ablations on a real sequence")
-    d.add_argument("--steps", type=int, default=600)
+    t.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
+    t.add_argument("--until", type=int, help="stop (with a checkpoint) after this step")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    e = sub.add_parser("eval", help="score a trained run")
+    e.add_argument("run", help="a run folder (config.json + model.pt or checkpoint.pt)")
+    e.add_argument("--sequence", nargs="+", help="sequences to score instead of the run's own")
+    e.add_argument("--out", help="folder for eval_metrics.json and the plots (default: the run folder)")
+    e.add_argument("--no-plots", action="store_true")
+    d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
+    d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
     d.add_argument("--sequence", default="data/npz/akhter_drink.npz")
     d.add_argument("--out-dir", default="runs/demo")
-    a = sub.add_parser("ablate", help="the paper's ablation rows on bundled sequences")
-    a.add_argument("--steps", type=int, default=400)
-    a.add_argument("--sequences", nargs="+", default=list(ABLATION_SEQUENCES))
-    a.add_argument("--out-dir", default="runs/ablate")
-    a.add_argument("--results", default=str(ROOT / "docs" / "results.md"))
+    for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
+                                  ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
+                                  ("results", "accuracy + ablate into docs/results.md", None)):
+        a = sub.add_parser(name, help=helptext)
+        if steps is not None:
+            a.add_argument("--steps", type=int, default=steps)
+        a.add_argument("--out-dir", default=f"runs/{name}")
+        a.add_argument("--results", default=str(ROOT / "docs" / "results.md"))
     args = parser.parse_args(argv)
-    if args.command == "ablate":
-        ablate(args.steps, args.sequences, args.out_dir, Path(args.results))
-    elif args.command == "train":
-        cfg = config_from_args(args)
-        print(json.dumps(asdict(cfg), indent=2))
-        print(json.dumps(train(cfg), indent=2))
+    if args.command == "train":
+        _train(args)
+    elif args.command == "eval":
+        _eval(args)
+    elif args.command == "demo":
+        experiments.demo(args.steps, args.sequence, args.out_dir)
+    elif args.command == "ablate":
+        print(experiments.ablate(args.steps, args.out_dir))
+    elif args.command == "accuracy":
+        print(experiments.accuracy(args.steps, args.out_dir))
     else:
-        demo(args.steps, args.sequence, args.out_dir)
+        experiments.write_results(args.out_dir, Path(args.results))
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

@@ -2,7 +2,7 @@
 sequence (alpha = 9, beta = 0.1).
 
 Documented choices (the paper leaves them open): the reprojection term is the mean over visible
-points of the Euclidean 2-D error |w_p - (R_f S~_f)_p[:2]|; the nuclear norm is that of each
+points of each window of the Euclidean 2-D error |w_p - (R_f S~_f)_p[:2]|, averaged over windows; the nuclear norm is that of each
 window's F x 3P matrix of aligned shapes, divided by F, averaged over the batch.
 """
 from __future__ import annotations
@@ -13,8 +13,10 @@ import procrustes
 
 
 def reprojection_error(W: torch.Tensor, mask: torch.Tensor, camera_shape: torch.Tensor) -> torch.Tensor:
+    """Mean over each window's visible points, then over windows: a mean of per-window terms,
+    so that a batch split over processes averages back to the same loss and gradient."""
     err = (W - camera_shape[..., :2]).norm(dim=-1)
-    return (err * mask).sum() / mask.sum().clamp(min=1)
+    return ((err * mask).sum((-2, -1)) / mask.sum((-2, -1)).clamp(min=1)).mean()
 
 
 def nuclear_norm(aligned: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,8 @@ from .sequence import DataError, Sequence
 
 def load_npz(path, *, camera_frame: bool = True) -> Sequence:
     """Loads W, S and mask. With ``camera_frame`` and an ``S_cam`` entry (the bundled Akhter
-    copies), S is taken in the camera frame of W."""
+    copies), S is taken in the camera frame of W and the world-frame S is kept in
+    ``extras["S_world"]``, beside Akhter et al.'s ``S_akhter_recon`` where the file has it."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -28,7 +29,12 @@ def load_npz(path, *, camera_frame: bool = True) -> Sequence:
     elif "S" in data:
         S = data["S"].astype(np.float64)
     cameras = data["R"].astype(np.float64) if "R" in data and data["R"].shape[1:] == (2, 3) else None
-    return Sequence(path.stem, W, mask, S, cameras)
+    extras = {}
+    if "S_cam" in data and "S" in data:
+        extras["S_world"] = data["S"].astype(np.float64)
+    if "S_akhter_recon" in data:  # Akhter et al.'s own reconstruction, world frame
+        extras["S_akhter_recon"] = data["S_akhter_recon"].astype(np.float64)
+    return Sequence(path.stem, W, mask, S, cameras, extras)
 
 
 def save_npz(sequence: Sequence, path) -> None:

@@ -59,3 +59,14 @@ def make_windows(sequence: Sequence, length: int = 32, stride: Optional[int] = N
         S = torch.as_tensor(_centre(sequence.S[idx], mask) / scale[:, None, None, None], dtype=dtype)
     return Windows(torch.as_tensor(W, dtype=dtype), torch.as_tensor(mask, dtype=dtype), S,
                    torch.as_tensor(scale, dtype=dtype), torch.as_tensor(starts), sequence.name)
+
+
+def concat_windows(parts: list) -> Windows:
+    """The windows of several sequences as one training set; they must share the point count."""
+    counts = {w.name: w.W.shape[2] for w in parts}
+    if len(set(counts.values())) > 1:
+        raise DataError(f"sequences trained together must have one number of points; got {counts}")
+    S = None if any(w.S is None for w in parts) else torch.cat([w.S for w in parts])
+    return Windows(torch.cat([w.W for w in parts]), torch.cat([w.mask for w in parts]), S,
+                   torch.cat([w.scale for w in parts]), torch.cat([w.start for w in parts]),
+                   "+".join(w.name for w in parts))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .batchnorm import GlobalBatchNorm1d
 from .predictor import Bottleneck, rodrigues
 
 
@@ -24,7 +25,7 @@ class CanonicalizationNet(nn.Module):
                  n_rotations: int = 4):
         super().__init__()
         self.n_points, self.n_rotations = n_points, n_rotations
-        self.trunk = nn.Sequential(nn.Linear(3 * n_points, width), nn.BatchNorm1d(width), nn.ReLU(),
+        self.trunk = nn.Sequential(nn.Linear(3 * n_points, width), GlobalBatchNorm1d(width), nn.ReLU(),
                                    *[Bottleneck(width, max(width // 4, 16)) for _ in range(n_blocks)])
         self.coefficients = nn.Linear(width, shape_basis.in_features)
         self.shape_basis = shape_basis  # shared with the predictor (not a copy)
@@ -33,12 +34,21 @@ class CanonicalizationNet(nn.Module):
         """shapes (N, P, 3) -> canonical shapes (N, P, 3) through the shared basis."""
         return self.shape_basis(self.coefficients(self.trunk(shapes.flatten(1)))).view(-1, self.n_points, 3)
 
-    def loss(self, canonical: torch.Tensor, generator: torch.Generator = None) -> torch.Tensor:
-        """canonical (N, P, 3): the shapes that should be invariant."""
+    def loss(self, canonical: torch.Tensor, rotations: torch.Tensor = None) -> torch.Tensor:
+        """canonical (N, P, 3): the shapes that should be invariant; rotations (N, n_rotations, 3, 3),
+        drawn here when not given (the trainer draws them for the global batch, so that a
+        distributed run sees the same ones as a single process)."""
         N = canonical.shape[0]
-        axis = torch.randn(N * self.n_rotations, 3, generator=generator).to(canonical)
-        angle = torch.rand(N * self.n_rotations, 1, generator=generator).to(canonical) * torch.pi
-        R = rodrigues(axis / axis.norm(dim=-1, keepdim=True) * angle)
+        if rotations is None:
+            rotations = random_rotations(N, self.n_rotations)
+        R = rotations.to(canonical).reshape(N * self.n_rotations, 3, 3)
         X = canonical.repeat_interleave(self.n_rotations, 0)
         recovered = self(X @ R.mT)
         return pseudo_huber((recovered - X).square().sum(-1)).mean()
+
+
+def random_rotations(n: int, per_sample: int = 4, generator: torch.Generator = None) -> torch.Tensor:
+    """(n, per_sample, 3, 3) rotations about a uniformly random axis by an angle uniform in [0, pi]."""
+    axis = torch.randn(n, per_sample, 3, generator=generator)
+    angle = torch.rand(n, per_sample, 1, generator=generator) * torch.pi
+    return rodrigues(axis / axis.norm(dim=-1, keepdim=True) * angle)

@@ -17,7 +17,9 @@ class NRSfMNet(nn.Module):
     """``forward(W, mask)`` with W (B, F, P, 2) normalised windows and mask (B, F, P) returns a
     dict: ``shape`` S~ (B, F, P, 3) in each frame's canonical frame, ``rotation`` (B, F, 3, 3),
     ``camera_shape`` = S~ R^T (the reconstruction in the camera frame), and, when the GPA layer
-    is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights."""
+    is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights.
+    ``canonical_rotations`` (B, F, n, 3, 3), optional, are the random rotations of the
+    canonicalisation loss (drawn inside when not given)."""
 
     def __init__(self, n_points: int, *, n_basis: int = 10, use_context: bool = True, use_gpa: bool = True,
                  all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024,
@@ -31,7 +33,8 @@ class NRSfMNet(nn.Module):
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
 
-    def forward(self, W: torch.Tensor, mask: torch.Tensor, with_gpa: Optional[bool] = None):
+    def forward(self, W: torch.Tensor, mask: torch.Tensor, with_gpa: Optional[bool] = None,
+                canonical_rotations: Optional[torch.Tensor] = None):
         B, F, P, _ = W.shape
         shape, R = self.predictor(W.reshape(B * F, P, 2), mask.reshape(B * F, P))
         shape, R = shape.view(B, F, P, 3), R.view(B, F, 3, 3)
@@ -43,5 +46,7 @@ class NRSfMNet(nn.Module):
             weights = None if self.gpa_backward.startswith("prn") else mask
             out["aligned"] = self.gpa(shape, weights)
         if self.training and self.canonicalization is not None:
-            out["canonicalization"] = self.canonicalization.loss(shape.reshape(B * F, P, 3))
+            out["canonicalization"] = self.canonicalization.loss(
+                shape.reshape(B * F, P, 3),
+                None if canonical_rotations is None else canonical_rotations.reshape(B * F, -1, 3, 3))
         return out

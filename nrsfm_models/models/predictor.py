@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .batchnorm import GlobalBatchNorm1d
+
 
 def hat(w: torch.Tensor) -> torch.Tensor:
     z = torch.zeros_like(w[..., 0])
@@ -28,9 +30,9 @@ class Bottleneck(nn.Module):
     def __init__(self, width: int = 1024, inner: int = 256):
         super().__init__()
         self.body = nn.Sequential(
-            nn.Linear(width, inner), nn.BatchNorm1d(inner), nn.ReLU(),
-            nn.Linear(inner, inner), nn.BatchNorm1d(inner), nn.ReLU(),
-            nn.Linear(inner, width), nn.BatchNorm1d(width),
+            nn.Linear(width, inner), GlobalBatchNorm1d(inner), nn.ReLU(),
+            nn.Linear(inner, inner), GlobalBatchNorm1d(inner), nn.ReLU(),
+            nn.Linear(inner, width), GlobalBatchNorm1d(width),
         )  # fmt: skip
 
     def forward(self, x):
@@ -41,7 +43,7 @@ class C3DPOPredictor(nn.Module):
     def __init__(self, n_points: int, n_basis: int = 10, width: int = 1024, n_blocks: int = 6):
         super().__init__()
         self.n_points = n_points
-        self.trunk = nn.Sequential(nn.Linear(3 * n_points, width), nn.BatchNorm1d(width), nn.ReLU(),
+        self.trunk = nn.Sequential(nn.Linear(3 * n_points, width), GlobalBatchNorm1d(width), nn.ReLU(),
                                    *[Bottleneck(width) for _ in range(n_blocks)])
         self.coefficients = nn.Linear(width, n_basis)
         self.shape_basis = nn.Linear(n_basis, 3 * n_points)  # weight: basis, bias: mean shape

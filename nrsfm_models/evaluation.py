@@ -1,0 +1,102 @@
+"""Reconstructing whole sequences with a trained model, and scoring them.
+
+Protocol (C3DPO's): the reconstruction lives in the camera frame, R_f S~_f, with the observed xy
+of visible points in place of the reprojected ones; the model runs without the GPA layer. A
+sequence is cut into non-overlapping windows plus, when the frame count is not a multiple of
+the window, one last window ending at the final frame, of which only the uncovered frames are
+kept: every frame is scored exactly once.
+
+Units: MPJPE and Stress in the normalised units of each frame's window (RMS of the visible 2-D
+points 1), comparable across sequences; e3D and the Akhter/Dai metric are scale-free and are
+computed in the data's own units. Every key names its metric (metrics.py).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import metrics
+from .data import Sequence, make_windows
+
+
+def reconstruct(model, W: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(N, F, P, 2) windows -> (N, F, P, 3) camera-frame reconstructions (C3DPO protocol)."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            out = model(W, mask, with_gpa=False)
+    finally:
+        model.train(was_training)
+    recon = out["camera_shape"].clone()
+    recon[..., :2] = torch.where(mask[..., None] > 0, W, recon[..., :2])
+    return recon
+
+
+def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -> dict:
+    """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
+    ``mask`` (F, P)."""
+    F = sequence.n_frames
+    windows = make_windows(sequence, window, window)
+    starts, frames = list(windows.start.tolist()), [windows.start[i] + torch.arange(window) for i in range(len(windows))]
+    W, mask, S, scale = windows.W, windows.mask, windows.S, windows.scale
+    covered = starts[-1] + window
+    if covered < F:  # one more window that ends at the last frame
+        last = Sequence(sequence.name, sequence.W[F - window:], sequence.mask[F - window:],
+                        None if sequence.S is None else sequence.S[F - window:])
+        tail = make_windows(last, window, window)
+        W, mask, scale = torch.cat([W, tail.W]), torch.cat([mask, tail.mask]), torch.cat([scale, tail.scale])
+        S = None if S is None else torch.cat([S, tail.S])
+        frames.append(torch.arange(F - window, F))
+    recon = reconstruct(model, W.to(device), mask.to(device)).cpu()
+    pred = torch.zeros(F, *recon.shape[2:], dtype=recon.dtype)
+    gt = None if S is None else torch.zeros_like(pred)
+    frame_scale, frame_mask = torch.zeros(F, dtype=scale.dtype), torch.zeros(F, recon.shape[2], dtype=mask.dtype)
+    for i in reversed(range(len(frames))):  # earlier windows overwrite the tail's overlap
+        pred[frames[i]] = recon[i]
+        frame_scale[frames[i]] = scale[i]
+        frame_mask[frames[i]] = mask[i]
+        if gt is not None:
+            gt[frames[i]] = S[i]
+    return {"pred": pred, "gt": gt, "scale": frame_scale, "mask": frame_mask}
+
+
+def score(recon: dict, sequence: Sequence) -> dict:
+    """All metrics of one reconstructed sequence (needs ground truth)."""
+    pred, gt, mask = recon["pred"], recon["gt"], recon["mask"]
+    scale = recon["scale"][:, None, None].double()
+    pred_units, gt_units = pred.double() * scale, gt.double() * scale
+    result = {
+        "mpjpe_best_flip": metrics.mpjpe_best_flip(pred, gt, mask),
+        "stress": metrics.stress(pred, gt, mask),
+        "e3d_none": metrics.e3d(pred_units, gt_units, "none", mask),
+        "e3d_flip": metrics.e3d(pred_units, gt_units, "flip", mask),
+        "e3d_rotation": metrics.e3d(pred_units, gt_units, "rotation", mask),
+    }
+    if bool((mask > 0).all()):  # the Akhter/Dai metric has no notion of missing points
+        result["akhter_error"] = metrics.akhter_error(pred_units, gt_units)
+    return result
+
+
+def reference_scores(sequence: Sequence) -> dict:
+    """The same metrics for Akhter et al.'s own reconstruction (``Shat``) where the file has one;
+    Shat lives in the world frame, so it is scored against the world-frame ground truth."""
+    shat, world = sequence.extras.get("S_akhter_recon"), sequence.extras.get("S_world")
+    if shat is None or world is None:
+        return {}
+    return {"akhter_recon_e3d_none": metrics.e3d(shat, world, "none"),
+            "akhter_recon_e3d_rotation": metrics.e3d(shat, world, "rotation"),
+            "akhter_recon_akhter_error": metrics.akhter_error(shat, world)}
+
+
+def evaluate(model, sequences, window: int, device="cpu") -> dict:
+    """{sequence name: metrics}, plus "mean" over sequences when there are several."""
+    results = {}
+    for seq in sequences:
+        if seq.S is None:
+            continue
+        results[seq.name] = score(reconstruct_sequence(model, seq, window, device), seq)
+    if len(results) > 1:
+        keys = set.intersection(*(set(r) for r in results.values()))
+        results["mean"] = {k: float(np.mean([r[k] for r in results.values()])) for k in sorted(keys)}
+    return results

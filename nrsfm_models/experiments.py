@@ -1,0 +1,142 @@
+"""The project's fixed experiments: the demo (the main job), the ablation table, the accuracy
+table against BMM, and docs/results.md built from the last two. Each experiment is a list of
+TrainConfig variants trained with one budget; every table names its metrics and budget."""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from .config import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
+
+# The budget every experiment shares unless it says otherwise: 16 windows of 32 frames, stride 8,
+# Adam 1e-3 with a x0.1 step at 80 % of the run.
+BASE = TrainConfig(lr_milestones=[0.8], log_every=100)
+
+C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
+DEMO_RUNS = {
+    "full model (context + GPA + nuclear)": {},
+    "C3DPO baseline (predictor + canonicalisation loss)": C3DPO_BASELINE,
+    "without GPA layer": {"use_gpa": False},
+}
+ABLATIONS = {
+    "Ours (full)": {},
+    "all-one series vector": {"all_one_series": True},
+    "w/o GPA layer": {"use_gpa": False},
+    "w/o context layer": {"use_context": False},
+    "w/o nuclear norm": {"use_nuclear": False},
+    "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
+    "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
+    "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
+    "C3DPO baseline (no context, no GPA)": C3DPO_BASELINE,
+}
+ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
+AKHTER = ("drink", "pickup", "yoga", "stretch", "dance")
+BMM = {"drink": 0.0266, "pickup": 0.1731, "yoga": 0.1150, "stretch": 0.1034, "dance": 0.1864}  # Dai et al. 2012
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text.split(" (")[0]).strip("_").lower()
+
+
+def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: bool = True) -> dict:
+    from .training import train
+
+    cfg = replace(BASE, sequence=sequence, steps=steps, out_dir=str(out_dir), **overrides)
+    return train(cfg, progress=progress)
+
+
+def metrics_table(per_sequence: dict) -> str:
+    keys = ("mpjpe_best_flip", "stress", "e3d_flip", "e3d_rotation", "akhter_error")
+    lines = ["| sequence | MPJPE (best flip) | Stress | e3D (flip) | e3D (rotation) | Akhter/Dai |", "|---|---:|---:|---:|---:|---:|"]
+    for name, r in per_sequence.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4f}" if k in r else "n/a" for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def demo(steps: int, sequence: str, out_dir: str) -> dict:
+    print(f"NRSfM demo: {sequence}, {steps} training steps per model on {torch.get_num_threads()} CPU threads; "
+          "MPJPE and Stress in normalised units (per-window RMS 1), e3D and Akhter/Dai scale-free")
+    rows = {}
+    for name, overrides in DEMO_RUNS.items():
+        print(f"- {name}", flush=True)
+        rows[name] = run(overrides, sequence, steps, Path(out_dir) / _slug(name))
+    lines = ["| model | MPJPE (best flip) | Stress | e3D (flip) | Akhter/Dai | train s |", "|---|---:|---:|---:|---:|---:|"]
+    lines += [f"| {n} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['e3d_flip']:.4f} | {r['akhter_error']:.4f} "
+              f"| {r['train_seconds']:.0f} |" for n, r in rows.items()]
+    table = "\n".join(lines)
+    print("\n" + table)
+    print(f"\nplots: {Path(out_dir) / _slug(next(iter(DEMO_RUNS)))}/loss.png, reconstruction.png")
+    (Path(out_dir) / "demo_metrics.md").write_text(table + "\n")
+    return rows
+
+
+def _budget(steps: int) -> str:
+    return (f"{steps} steps, batch {BASE.batch} windows of {BASE.window} frames (stride {BASE.stride}), Adam lr "
+            f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
+            f"seed {BASE.seed}, {torch.get_num_threads()} CPU threads ({platform.processor() or platform.machine()})")
+
+
+def ablate(steps: int, out_dir: str) -> str:
+    sections = [f"Budget per row: {_budget(steps)}. MPJPE (best flip) and Stress in normalised units (per-window "
+                "RMS of the 2-D points 1); Akhter/Dai metric scale-free. Every row is scored on its training sequence "
+                "(NRSfM is unsupervised; the classical protocol).", ""]
+    for seq in ABLATION_SEQUENCES:
+        stem = Path(seq).stem
+        lines = [f"### {stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |", "|---|---:|---:|---:|---:|"]
+        for name, overrides in ABLATIONS.items():
+            print(f"- {stem}: {name}", flush=True)
+            r = run(overrides, seq, steps, Path(out_dir) / stem / _slug(name), progress=False)
+            lines.append(f"| {name} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['akhter_error']:.4f} | "
+                         f"{r['train_seconds']:.0f} |")
+        sections += lines + [""]
+    return "\n".join(sections)
+
+
+def accuracy(steps: int, out_dir: str) -> str:
+    lines = [f"Budget per model and sequence: {_budget(steps)}. Akhter/Dai metric (GT std normalisation, one global "
+             "orthonormal alignment per sequence), our reconstructions in the camera frame against the camera-frame "
+             "ground truth. e3D (rotation): per-frame normalised Frobenius error after the best per-frame rotation; "
+             "Akhter et al.'s `Shat` is scored against the world-frame ground truth it lives in.", "",
+             "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM, Akhter/Dai | Akhter `Shat`, Akhter/Dai "
+             "| ours, e3D (rotation) | C3DPO, e3D (rotation) | `Shat`, e3D (rotation) | beats BMM | train s (ours) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
+    for name in AKHTER:
+        seq = f"data/npz/akhter_{name}.npz"
+        print(f"- {name}: full model", flush=True)
+        ours = run({}, seq, steps, Path(out_dir) / name / "full", progress=False)
+        print(f"- {name}: C3DPO baseline", flush=True)
+        base = run(C3DPO_BASELINE, seq, steps, Path(out_dir) / name / "c3dpo", progress=False)
+        ref = next(iter(ours["reference"].values()))
+        best = min(ours["akhter_error"], base["akhter_error"])
+        lines.append(f"| {name} | {ours['akhter_error']:.4f} | {base['akhter_error']:.4f} | {BMM[name]:.4f} | "
+                     f"{ref['akhter_recon_akhter_error']:.4f} | {ours['e3d_rotation']:.4f} | {base['e3d_rotation']:.4f} | "
+                     f"{ref['akhter_recon_e3d_rotation']:.4f} | {'yes' if ours['akhter_error'] < BMM[name] else 'no'}"
+                     f"{' (C3DPO: yes)' if best < BMM[name] <= ours['akhter_error'] else ''} | {ours['train_seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+START, END = "<!-- generated by `python -m nrsfm_models results`: start -->", "<!-- generated: end -->"
+
+
+def write_results(out_dir: str, results_md: Path) -> None:
+    """Reruns both tables and replaces the generated block of ``results_md``; the analysis around
+    it is kept."""
+    started = time.perf_counter()
+    block = ["## Accuracy against BMM (Akhter sequences)", "", accuracy(ACCURACY_STEPS, str(Path(out_dir) / "accuracy")), "",
+             "## Ablations (paper Table 3 rows)", "", ablate(ABLATION_STEPS, str(Path(out_dir) / "ablate")),
+             f"Total time for this block: {(time.perf_counter() - started) / 60:.0f} min."]
+    text = results_md.read_text() if results_md.is_file() else f"# Results\n\n{START}\n{END}\n"
+    if START not in text or END not in text:
+        text = text.rstrip() + f"\n\n{START}\n{END}\n"
+    head, rest = text.split(START, 1)
+    tail = rest.split(END, 1)[1]
+    results_md.write_text(head + START + "\n" + "\n".join(block) + "\n" + END + tail)
+    print(json.dumps({"written": str(results_md), "minutes": (time.perf_counter() - started) / 60}))

@@ -1,0 +1,212 @@
+"""nrsfm_models training infrastructure: configs, resume, distributed equivalence, evaluation, CLI."""
+import csv
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nrsfm_models.config import TrainConfig, config_from_dict, load_config, parse_overrides
+from nrsfm_models.data import Sequence, concat_windows, make_windows
+from nrsfm_models.data.sequence import DataError
+from nrsfm_models.evaluation import reconstruct_sequence
+from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
+from nrsfm_models.progress import ProgressBar
+from nrsfm_models.training import learning_rate, load_run, rotate_inplane, train
+
+ROOT = Path(__file__).resolve().parents[1]
+YOGA = str(ROOT / "data/npz/akhter_yoga.npz")
+TINY = dict(sequence=YOGA, steps=8, batch=4, width=32, log_every=100, plots=False)
+
+
+def losses(run_dir: Path) -> list:
+    with (run_dir / "log.csv").open() as f:
+        return [float(r["loss"]) for r in csv.DictReader(f)]
+
+
+def test_config_validation_and_files(tmp_path):
+    with pytest.raises(ValueError, match="gpa_backward must be one of"):
+        TrainConfig(gpa_backward="exact")
+    with pytest.raises(ValueError, match="batch must be a positive integer"):
+        TrainConfig(batch=0)
+    with pytest.raises(ValueError, match="lr_milestones"):
+        TrainConfig(lr_milestones=[1.5])
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['stepz'\]"):
+        config_from_dict({"stepz": 3})
+    (tmp_path / "bad.json").write_text("{steps: 3")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_config(tmp_path / "bad.json")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_config(tmp_path / "missing.json")
+    assert parse_overrides(["steps=5", "use_gpa=false", "sequence=a.npz", "lr_milestones=[0.5]"]) == \
+        {"steps": 5, "use_gpa": False, "sequence": "a.npz", "lr_milestones": [0.5]}
+    with pytest.raises(ValueError, match="key=value"):
+        parse_overrides(["steps"])
+
+
+def test_learning_rate_steps_down_at_the_milestones():
+    cfg = TrainConfig(steps=100, lr=1.0, lr_milestones=[0.5, 0.8], lr_gamma=0.1)
+    assert [learning_rate(cfg, s) for s in (1, 50, 51, 80, 81, 100)] == pytest.approx([1, 1, 0.1, 0.1, 0.01, 0.01])
+
+
+def test_inplane_rotation_keeps_distances_and_masked_zeros():
+    W = torch.randn(2, 5, 7, 2)
+    W[0, 0, 3] = 0
+    angles = torch.rand(2, 5)
+    rotated = rotate_inplane(W, angles)
+    torch.testing.assert_close(rotated.norm(dim=-1), W.norm(dim=-1))
+    assert rotated[0, 0, 3].abs().sum() == 0
+    torch.testing.assert_close(rotate_inplane(rotated, -angles), W)
+
+
+def test_global_batchnorm_is_plain_batchnorm_in_one_process():
+    torch.manual_seed(0)
+    ours, plain = GlobalBatchNorm1d(6), torch.nn.BatchNorm1d(6)
+    plain.load_state_dict(ours.state_dict())
+    x = torch.randn(10, 6)
+    torch.testing.assert_close(ours(x), plain(x), rtol=0, atol=0)
+    torch.testing.assert_close(ours.running_var, plain.running_var, rtol=0, atol=0)
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    cfg = TrainConfig(**TINY, checkpoint_every=3, use_canonicalization=True, augment_inplane=0.39,
+                      lr_milestones=[0.5], out_dir=str(tmp_path / "whole"))
+    whole = train(cfg, progress=False)
+    split = replace(cfg, out_dir=str(tmp_path / "split"))
+    assert train(split, progress=False, until=5) == {"stopped_at": 5}
+    assert len(losses(tmp_path / "split")) == 5
+    resumed = train(split, progress=False, resume=True)
+    assert losses(tmp_path / "split") == losses(tmp_path / "whole")  # bit-exact, every step
+    assert resumed["mpjpe_best_flip"] == whole["mpjpe_best_flip"]
+    a = torch.load(tmp_path / "whole" / "model.pt", weights_only=True)
+    b = torch.load(tmp_path / "split" / "model.pt", weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match=r"differs from the checkpoint's in \['lr'\]"):
+        train(replace(split, lr=0.5), progress=False, resume=True)
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(replace(cfg, out_dir=str(tmp_path / "none")), progress=False, resume=True)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    cfg = TrainConfig(**TINY, out_dir=str(tmp_path / "run"))
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        train(cfg, progress=False, resume=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_gloo_processes_follow_the_one_process_trajectory(tmp_path):
+    """torchrun, 2 CPU processes with gloo and half the batch each, against 1 process with the
+    whole batch. Batch-norm statistics span both ranks, so step 1 agrees to float rounding and
+    the trajectory stays within what float32 rounding (amplified by Adam) moves it: the same
+    spread as running the single process with a different thread count."""
+    overrides = ["steps=8", "batch=4", "width=32", "log_every=100", "plots=false", f"sequence={YOGA}",
+                 "use_canonicalization=true", "augment_inplane=0.3"]
+    single = replace(TrainConfig(), **parse_overrides(overrides), out_dir=str(tmp_path / "one"))
+    train(single, progress=False)
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "nrsfm_models", "train", "--quiet",
+           *[a for o in overrides for a in ("--set", o)], "--set", f"out_dir={tmp_path / 'two'}"]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    one, two = losses(tmp_path / "one"), losses(tmp_path / "two")
+    assert len(one) == len(two) == 8
+    assert two[0] == pytest.approx(one[0], rel=1e-6)
+    np.testing.assert_allclose(two, one, rtol=3e-3)
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["batch"] == 4
+
+
+def test_batch_must_split_evenly_over_processes():
+    from nrsfm_models.distributed import Context
+
+    assert Context(rank=1, world=2).shard(8) == slice(4, 8)
+    with pytest.raises(ValueError, match=r"batch \(5\) must be divisible by the number of processes \(2\)"):
+        Context(rank=0, world=2).shard(5)
+
+
+def test_sequence_reconstruction_scores_every_frame_once():
+    rng = np.random.default_rng(0)
+    S = rng.normal(size=(45, 6, 3))
+    seq = Sequence("toy", S[..., :2].copy(), np.ones((45, 6), bool), S)
+
+    class Oracle(torch.nn.Module):  # returns the windows' own ground truth, in order
+        def forward(self, W, mask, with_gpa=None):
+            shape = torch.cat([W, self.depth[self.i:self.i + len(W)]], -1)
+            return {"camera_shape": shape}
+
+    oracle = Oracle()
+    windows = make_windows(seq, 16, 16)
+    tail = make_windows(Sequence("t", seq.W[-16:], seq.mask[-16:], seq.S[-16:]), 16, 16)
+    oracle.depth, oracle.i = torch.cat([windows.S, tail.S])[..., 2:], 0
+    recon = reconstruct_sequence(oracle, seq, 16)
+    assert recon["pred"].shape == (45, 6, 3)
+    torch.testing.assert_close(recon["pred"], recon["gt"])
+    unscaled = recon["gt"].double() * recon["scale"][:, None, None].double()
+    centred = S - S.mean(1, keepdims=True)
+    np.testing.assert_allclose(unscaled.numpy(), centred, atol=1e-5)
+
+
+def test_windows_of_different_point_counts_cannot_train_together():
+    a = Sequence("a", np.zeros((40, 5, 2)), np.ones((40, 5), bool))
+    b = Sequence("b", np.zeros((40, 6, 2)), np.ones((40, 6), bool))
+    with pytest.raises(DataError, match="one number of points"):
+        concat_windows([make_windows(a, 32), make_windows(b, 32)])
+
+
+def test_multi_sequence_training_reports_each_sequence(tmp_path):
+    stretch = str(ROOT / "data/npz/akhter_stretch.npz")
+    result = train(TrainConfig(**{**TINY, "steps": 3, "sequence": [YOGA, stretch]}, out_dir=str(tmp_path)), progress=False)
+    assert set(result["per_sequence"]) == {"akhter_yoga", "akhter_stretch", "mean"}
+    assert result["mpjpe_best_flip"] == pytest.approx(np.mean(
+        [result["per_sequence"][k]["mpjpe_best_flip"] for k in ("akhter_yoga", "akhter_stretch")]))
+    assert set(result["reference"]) == {"akhter_yoga", "akhter_stretch"}
+
+
+def test_eval_cli_scores_a_run_and_rejects_a_wrong_keypoint_count(tmp_path, capsys):
+    from nrsfm_models.cli import main
+
+    train(TrainConfig(**{**TINY, "steps": 3}, out_dir=str(tmp_path / "run")), progress=False)
+    main(["eval", str(tmp_path / "run"), "--no-plots"])
+    table = capsys.readouterr().out
+    assert "akhter_yoga" in table and "MPJPE (best flip)" in table
+    saved = json.loads((tmp_path / "run" / "eval_metrics.json").read_text())
+    assert saved["per_sequence"]["akhter_yoga"]["mpjpe_best_flip"] == \
+        json.loads((tmp_path / "run" / "metrics.json").read_text())["mpjpe_best_flip"]
+    with pytest.raises(ValueError, match=r"keypoints must have shape \(N, 41, 2\)"):
+        main(["eval", str(tmp_path / "run"), "--no-plots", "--sequence", str(ROOT / "data/npz/akhter_dance.npz")])
+    cfg, model = load_run(tmp_path / "run")
+    assert cfg.steps == 3 and model.predictor.n_points == 41
+    with pytest.raises(FileNotFoundError, match="not a run folder"):
+        load_run(tmp_path)
+
+
+def test_progress_bar_prints_plain_lines_when_not_a_terminal():
+    import io
+
+    stream = io.StringIO()
+    bar = ProgressBar(10, every=5, stream=stream)
+    for step in range(1, 11):
+        bar.update(step, loss=1.0 / step)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("[############............] 5/10  loss 0.2000")
+    assert "10/10" in lines[1]
+
+
+def test_training_stops_with_a_clear_error_when_the_loss_diverges(tmp_path):
+    with pytest.raises(FloatingPointError, match="training diverged"):
+        train(TrainConfig(**{**TINY, "lr": 1e30}, out_dir=str(tmp_path)), progress=False)
