@@ -83,6 +83,7 @@ def main(argv=None) -> None:
         if steps is not None:
             a.add_argument("--steps", type=int, default=steps)
         a.add_argument("--out-dir", default=f"runs/{name}")
+        a.add_argument("--workers", type=int, default=2, help="runs at a time, one CPU thread each")
         a.add_argument("--results", default=str(ROOT / "docs" / "results.md"))
     args = parser.parse_args(argv)
     if args.command == "train":
@@ -92,11 +93,11 @@ def main(argv=None) -> None:
     elif args.command == "demo":
         experiments.demo(args.steps, args.sequence, args.out_dir)
     elif args.command == "ablate":
-        print(experiments.ablate(args.steps, args.out_dir))
+        print(experiments.ablate(args.steps, args.out_dir, args.workers))
     elif args.command == "accuracy":
-        print(experiments.accuracy(args.steps, args.out_dir))
+        print(experiments.accuracy(args.steps, args.out_dir, args.workers))
     else:
-        experiments.write_results(args.out_dir, Path(args.results))
+        experiments.write_results(args.out_dir, Path(args.results), args.workers)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ class TrainConfig:
     alpha: float = 9.0
     beta: float = 0.1
     use_nuclear: bool = True
+    nuclear_scale_free: bool = False  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
     mean_loss_weight: float = 0.0
     use_canonicalization: bool = False
     # model

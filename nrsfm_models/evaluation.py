@@ -72,6 +72,7 @@ def score(recon: dict, sequence: Sequence) -> dict:
         "e3d_none": metrics.e3d(pred_units, gt_units, "none", mask),
         "e3d_flip": metrics.e3d(pred_units, gt_units, "flip", mask),
         "e3d_rotation": metrics.e3d(pred_units, gt_units, "rotation", mask),
+        "e3d_orthogonal": metrics.e3d(pred_units, gt_units, "orthogonal", mask),
     }
     if bool((mask > 0).all()):  # the Akhter/Dai metric has no notion of missing points
         result["akhter_error"] = metrics.akhter_error(pred_units, gt_units)
@@ -86,6 +87,7 @@ def reference_scores(sequence: Sequence) -> dict:
         return {}
     return {"akhter_recon_e3d_none": metrics.e3d(shat, world, "none"),
             "akhter_recon_e3d_rotation": metrics.e3d(shat, world, "rotation"),
+            "akhter_recon_e3d_orthogonal": metrics.e3d(shat, world, "orthogonal"),
             "akhter_recon_akhter_error": metrics.akhter_error(shat, world)}
 
 

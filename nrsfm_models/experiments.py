@@ -4,6 +4,7 @@ TrainConfig variants trained with one budget; every table names its metrics and 
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from dataclasses import replace
@@ -16,9 +17,11 @@ from .config import TrainConfig
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 
-# The budget every experiment shares unless it says otherwise: 16 windows of 32 frames, stride 8,
-# Adam 1e-3 with a x0.1 step at 80 % of the run.
-BASE = TrainConfig(lr_milestones=[0.8], log_every=100)
+# What every experiment shares unless it says otherwise: 16 windows of 32 frames, stride 8, Adam
+# 1e-3 with a x0.1 step at 80 % of the run, and the scale-free nuclear term with beta = 1 (the
+# paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
+# docs/results.md; its row is in the ablation table). configs/akhter.json is the same run.
+BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
 DEMO_RUNS = {
@@ -35,6 +38,7 @@ ABLATIONS = {
     "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
     "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
     "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
+    "Ours with the paper's nuclear term (|S^|_* / F, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
     "C3DPO baseline (no context, no GPA)": C3DPO_BASELINE,
 }
 ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
@@ -51,6 +55,23 @@ def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: boo
 
     cfg = replace(BASE, sequence=sequence, steps=steps, out_dir=str(out_dir), **overrides)
     return train(cfg, progress=progress)
+
+
+def _run_job(job: tuple) -> dict:
+    torch.set_num_threads(1)  # one core per worker: the workers share the machine
+    return run(*job, progress=False)
+
+
+def run_all(jobs: list, workers: int) -> list:
+    """Runs (overrides, sequence, steps, out_dir) jobs, ``workers`` at a time, each on one thread
+    (deterministic per job whatever the pool size: CPU training here is thread-count
+    sensitive only through float rounding)."""
+    if workers <= 1:
+        return [run(*job, progress=False) for job in jobs]
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return pool.map(_run_job, jobs, chunksize=1)
 
 
 def metrics_table(per_sequence: dict) -> str:
@@ -78,60 +99,67 @@ def demo(steps: int, sequence: str, out_dir: str) -> dict:
     return rows
 
 
-def _budget(steps: int) -> str:
+def _budget(steps: int, workers: int) -> str:
     return (f"{steps} steps, batch {BASE.batch} windows of {BASE.window} frames (stride {BASE.stride}), Adam lr "
             f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
-            f"seed {BASE.seed}, {torch.get_num_threads()} CPU threads ({platform.processor() or platform.machine()})")
+            f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, seed {BASE.seed}; "
+            + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else f"{torch.get_num_threads()} CPU threads")
+            + f" on {os.cpu_count()} cores ({platform.machine()})")
 
 
-def ablate(steps: int, out_dir: str) -> str:
-    sections = [f"Budget per row: {_budget(steps)}. MPJPE (best flip) and Stress in normalised units (per-window "
+def ablate(steps: int, out_dir: str, workers: int = 1) -> str:
+    sections = [f"Budget per row: {_budget(steps, workers)}. MPJPE (best flip) and Stress in normalised units (per-window "
                 "RMS of the 2-D points 1); Akhter/Dai metric scale-free. Every row is scored on its training sequence "
                 "(NRSfM is unsupervised; the classical protocol).", ""]
+    jobs = [(overrides, seq, steps, Path(out_dir) / Path(seq).stem / _slug(name))
+            for seq in ABLATION_SEQUENCES for name, overrides in ABLATIONS.items()]
+    print(f"ablate: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers))
     for seq in ABLATION_SEQUENCES:
-        stem = Path(seq).stem
-        lines = [f"### {stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |", "|---|---:|---:|---:|---:|"]
-        for name, overrides in ABLATIONS.items():
-            print(f"- {stem}: {name}", flush=True)
-            r = run(overrides, seq, steps, Path(out_dir) / stem / _slug(name), progress=False)
+        lines = [f"### {Path(seq).stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |",
+                 "|---|---:|---:|---:|---:|"]
+        for name in ABLATIONS:
+            r = next(results)
             lines.append(f"| {name} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['akhter_error']:.4f} | "
                          f"{r['train_seconds']:.0f} |")
         sections += lines + [""]
     return "\n".join(sections)
 
 
-def accuracy(steps: int, out_dir: str) -> str:
-    lines = [f"Budget per model and sequence: {_budget(steps)}. Akhter/Dai metric (GT std normalisation, one global "
+def accuracy(steps: int, out_dir: str, workers: int = 1) -> str:
+    lines = [f"Budget per model and sequence: {_budget(steps, workers)}. Akhter/Dai metric (GT std normalisation, one global "
              "orthonormal alignment per sequence), our reconstructions in the camera frame against the camera-frame "
-             "ground truth. e3D (rotation): per-frame normalised Frobenius error after the best per-frame rotation; "
-             "Akhter et al.'s `Shat` is scored against the world-frame ground truth it lives in.", "",
+             "ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best per-frame orthogonal "
+             "matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the world-frame ground truth it "
+             "lives in.", "",
              "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM, Akhter/Dai | Akhter `Shat`, Akhter/Dai "
-             "| ours, e3D (rotation) | C3DPO, e3D (rotation) | `Shat`, e3D (rotation) | beats BMM | train s (ours) |",
+             "| ours, e3D (orthogonal) | C3DPO, e3D (orthogonal) | `Shat`, e3D (orthogonal) | ours beat BMM | train s (ours) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
+    jobs = []
     for name in AKHTER:
         seq = f"data/npz/akhter_{name}.npz"
-        print(f"- {name}: full model", flush=True)
-        ours = run({}, seq, steps, Path(out_dir) / name / "full", progress=False)
-        print(f"- {name}: C3DPO baseline", flush=True)
-        base = run(C3DPO_BASELINE, seq, steps, Path(out_dir) / name / "c3dpo", progress=False)
+        jobs += [({}, seq, steps, Path(out_dir) / name / "full"), (C3DPO_BASELINE, seq, steps, Path(out_dir) / name / "c3dpo")]
+    print(f"accuracy: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers))
+    for name in AKHTER:
+        ours, base = next(results), next(results)
         ref = next(iter(ours["reference"].values()))
-        best = min(ours["akhter_error"], base["akhter_error"])
         lines.append(f"| {name} | {ours['akhter_error']:.4f} | {base['akhter_error']:.4f} | {BMM[name]:.4f} | "
-                     f"{ref['akhter_recon_akhter_error']:.4f} | {ours['e3d_rotation']:.4f} | {base['e3d_rotation']:.4f} | "
-                     f"{ref['akhter_recon_e3d_rotation']:.4f} | {'yes' if ours['akhter_error'] < BMM[name] else 'no'}"
-                     f"{' (C3DPO: yes)' if best < BMM[name] <= ours['akhter_error'] else ''} | {ours['train_seconds']:.0f} |")
+                     f"{ref['akhter_recon_akhter_error']:.4f} | {ours['e3d_orthogonal']:.4f} | {base['e3d_orthogonal']:.4f} | "
+                     f"{ref['akhter_recon_e3d_orthogonal']:.4f} | {'yes' if ours['akhter_error'] < BMM[name] else 'no'} | "
+                     f"{ours['train_seconds']:.0f} |")
     return "\n".join(lines)
 
 
 START, END = "<!-- generated by `python -m nrsfm_models results`: start -->", "<!-- generated: end -->"
 
 
-def write_results(out_dir: str, results_md: Path) -> None:
+def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     """Reruns both tables and replaces the generated block of ``results_md``; the analysis around
     it is kept."""
     started = time.perf_counter()
-    block = ["## Accuracy against BMM (Akhter sequences)", "", accuracy(ACCURACY_STEPS, str(Path(out_dir) / "accuracy")), "",
-             "## Ablations (paper Table 3 rows)", "", ablate(ABLATION_STEPS, str(Path(out_dir) / "ablate")),
+    block = ["## Accuracy against BMM (Akhter sequences)", "", accuracy(ACCURACY_STEPS, str(Path(out_dir) / "accuracy"), workers), "",
+             "## Ablations (paper Table 3 rows)", "", ablate(ABLATION_STEPS, str(Path(out_dir) / "ablate"), workers),
              f"Total time for this block: {(time.perf_counter() - started) / 60:.0f} min."]
     text = results_md.read_text() if results_md.is_file() else f"# Results\n\n{START}\n{END}\n"
     if START not in text or END not in text:

@@ -1,9 +1,10 @@
 """The paper's training loss: alpha * reprojection + beta * nuclear norm of the GPA-aligned
 sequence (alpha = 9, beta = 0.1).
 
-Documented choices (the paper leaves them open): the reprojection term is the mean over visible
-points of each window of the Euclidean 2-D error |w_p - (R_f S~_f)_p[:2]|, averaged over windows; the nuclear norm is that of each
-window's F x 3P matrix of aligned shapes, divided by F, averaged over the batch.
+Documented choices (the paper leaves them open): the reprojection term is the mean over the
+visible points of each window of the Euclidean 2-D error |w_p - (R_f S~_f)_p[:2]|, averaged over
+windows; the nuclear norm is that of each window's F x 3P matrix of aligned shapes, divided by F
+(or, optionally, by its Frobenius norm), averaged over the batch.
 """
 from __future__ import annotations
 
@@ -19,9 +20,17 @@ def reprojection_error(W: torch.Tensor, mask: torch.Tensor, camera_shape: torch.
     return ((err * mask).sum((-2, -1)) / mask.sum((-2, -1)).clamp(min=1)).mean()
 
 
-def nuclear_norm(aligned: torch.Tensor) -> torch.Tensor:
+def nuclear_norm(aligned: torch.Tensor, scale_free: bool = False) -> torch.Tensor:
+    """|S^|_* / F per window, averaged. ``scale_free`` divides by |S^|_F instead: the nuclear
+    norm also measures size, and with the 2-D extent pinned by the reprojection term its
+    cheapest descent is to shrink depth (a flattening bias); |X|_* / |X|_F in [1, sqrt(rank)]
+    only measures how far from rank 1 the aligned sequence is."""
     B, F, P, _ = aligned.shape
-    return torch.linalg.matrix_norm(aligned.reshape(B, F, 3 * P), ord="nuc").mean() / F
+    X = aligned.reshape(B, F, 3 * P)
+    nuclear = torch.linalg.matrix_norm(X, ord="nuc")
+    if scale_free:
+        return (nuclear / torch.linalg.matrix_norm(X).clamp(min=1e-12)).mean()
+    return nuclear.mean() / F
 
 
 def mean_shape_loss(shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -34,13 +43,13 @@ def mean_shape_loss(shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def nrsfm_loss(out: dict, W: torch.Tensor, mask: torch.Tensor, alpha: float = 9.0, beta: float = 0.1,
-               use_nuclear: bool = True, mean_loss_weight: float = 0.0) -> dict:
+               use_nuclear: bool = True, mean_loss_weight: float = 0.0, nuclear_scale_free: bool = False) -> dict:
     """alpha * reprojection + beta * nuclear norm (of the GPA-aligned shapes when the GPA layer
     ran, else of the unaligned ones, as in the paper's "w/o GPA" row) [+ the mean-shape loss]."""
     terms = {"reprojection": reprojection_error(W, mask, out["camera_shape"])}
     terms["loss"] = alpha * terms["reprojection"]
     if use_nuclear:
-        terms["nuclear"] = nuclear_norm(out["aligned"] if "aligned" in out else out["shape"])
+        terms["nuclear"] = nuclear_norm(out["aligned"] if "aligned" in out else out["shape"], nuclear_scale_free)
         terms["loss"] = terms["loss"] + beta * terms["nuclear"]
     if mean_loss_weight:
         terms["mean_shape"] = mean_shape_loss(out["shape"], mask)

@@ -8,8 +8,10 @@ an optional mask (F, P) selects the visible points (default: all).
 * ``stress``: C3DPO's Stress: mean over point pairs j < k of | |g_j - g_k| - |p_j - p_k| |
   (the code's convention, not the paper's halved one), mean over frames.
 * ``e3d``: per-frame normalised Frobenius error |S^_f - S_f|_F / |S_f|_F, mean over frames, with
-  the alignment named: ``"none"``, ``"flip"`` (better of z / -z) or ``"rotation"`` (per-frame
-  optimal SO(3) rotation, no scale).
+  the alignment named: ``"none"``, ``"flip"`` (better of z / -z), ``"rotation"`` (per-frame
+  optimal SO(3) rotation, no scale) or ``"orthogonal"`` (per-frame optimal O(3) matrix, i.e.
+  reflections allowed, as in Kong & Lucey's evaluation: the better of the rotation-aligned
+  prediction and its mirror image).
 * ``akhter_error``: the Akhter/Dai metric (``compareStructs``): GT divided by s (mean over the
   3F coordinate rows of the population std across points) and re-centred per row, the
   prediction divided by s; one global orthonormal 3x3 (least squares, then U V^T, reflections
@@ -64,11 +66,14 @@ def e3d(pred, gt, align: str = "none", mask: Optional[torch.Tensor] = None) -> f
     if align == "flip":
         errs = [(((q - gt) * w).flatten(-2).norm(dim=-1)) for q in (pred, pred * FLIP_Z)]
         return (torch.minimum(*errs) / norm).mean().item()
-    if align == "rotation":
-        R = procrustes.special_procrustes((gt * w).mT @ pred)  # maximises tr((pred R^T)^T gt) per frame
-        aligned = pred @ R.mT
-        return (((aligned - gt) * w).flatten(-2).norm(dim=-1) / norm).mean().item()
-    raise ValueError(f"e3d: align must be 'none', 'flip' or 'rotation'; got {align!r}")
+    if align in ("rotation", "orthogonal"):
+        candidates = (pred, pred * FLIP_Z) if align == "orthogonal" else (pred,)
+        errs = []
+        for q in candidates:
+            R = procrustes.special_procrustes((gt * w).mT @ q)  # maximises tr((q R^T)^T gt) per frame
+            errs.append(((q @ R.mT - gt) * w).flatten(-2).norm(dim=-1))
+        return (torch.stack(errs).amin(0) / norm).mean().item()
+    raise ValueError(f"e3d: align must be 'none', 'flip', 'rotation' or 'orthogonal'; got {align!r}")
 
 
 def akhter_error(pred, gt) -> float:

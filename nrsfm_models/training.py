@@ -176,7 +176,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
         rotations = None if batch["rotations"] is None else batch["rotations"][local].to(device)
         try:
             terms = nrsfm_loss(net(W, mask, canonical_rotations=rotations), W, mask, cfg.alpha, cfg.beta,
-                               cfg.use_nuclear, cfg.mean_loss_weight)
+                               cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free)
         except torch.linalg.LinAlgError as exc:  # the nuclear norm's SVD meets non-finite shapes
             raise FloatingPointError(f"training diverged: non-finite shapes at step {step} ({exc})") from exc
         optimizer.zero_grad(set_to_none=True)

@@ -39,6 +39,10 @@ def test_e3d_variants():
     rotated = gt @ random_rotations(5, seed=1).mT
     assert metrics.e3d(rotated, gt, align="rotation") == pytest.approx(0.0, abs=1e-12)
     assert metrics.e3d(rotated, gt) > 0.1
+    mirrored = rotated * metrics.FLIP_Z  # a reflection no rotation undoes
+    assert metrics.e3d(mirrored, gt, align="rotation") > 0.1
+    assert metrics.e3d(mirrored, gt, align="orthogonal") == pytest.approx(0.0, abs=1e-12)
+    assert metrics.e3d(rotated, gt, align="orthogonal") == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="align must be"):
         metrics.e3d(gt, gt, align="similarity")
 

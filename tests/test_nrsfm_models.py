@@ -121,3 +121,12 @@ def test_pseudo_huber_matches_c3dpo_formula():
     d2 = torch.tensor([0.0, 1e-4, 1.0])
     expected = 0.01 * (torch.sqrt(1 + d2 / 1e-4 + 1e-4) - 1)
     torch.testing.assert_close(pseudo_huber(d2), expected)
+
+
+def test_scale_free_nuclear_norm_ignores_size_and_is_one_at_rank_one():
+    torch.manual_seed(0)
+    X = torch.randn(3, 8, 5, 3, dtype=torch.float64)
+    torch.testing.assert_close(nuclear_norm(2.5 * X, scale_free=True), nuclear_norm(X, scale_free=True))
+    torch.testing.assert_close(nuclear_norm(2.5 * X), 2.5 * nuclear_norm(X))  # the paper's form measures size too
+    rigid = torch.randn(1, 1, 5, 3, dtype=torch.float64).expand(1, 8, 5, 3)  # one shape, every frame
+    assert nuclear_norm(rigid, scale_free=True).item() == pytest.approx(1.0)
