@@ -35,19 +35,38 @@ def plot_losses(log_csv: Path, out_png: Path) -> None:
     plt.close(fig)
 
 
-def plot_reconstructions(gt: np.ndarray, pred: np.ndarray, out_png: Path, frames=(0, 10, 20)) -> None:
-    """gt, pred (F, P, 3) in the camera frame: side views (x against depth z), where the
-    reconstruction differs from the input; depth is shown with the better of its two signs."""
+def skeleton_edges(shape: np.ndarray) -> list:
+    """Bones to draw for points without a known skeleton (the Akhter files have none): the
+    minimum spanning tree of the distances between the points of a (P, 3) shape, which on a
+    body links neighbouring markers. Drawing only; no metric uses it."""
+    from scipy.sparse.csgraph import minimum_spanning_tree
+    from scipy.spatial.distance import pdist, squareform
+
+    tree = minimum_spanning_tree(squareform(pdist(shape))).tocoo()
+    return list(zip(tree.row.tolist(), tree.col.tolist()))
+
+
+def plot_reconstructions(gt: np.ndarray, pred: np.ndarray, out_png: Path, frames=None, edges=None) -> None:
+    """gt, pred (F, P, 3) in the camera frame, drawn as skeletons in side view (x against depth
+    z), where the reconstruction can differ from the input (its xy is the input's). Depth is
+    shown with the better of its two signs, as MPJPE (best flip) scores it."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.2))
+    F = len(gt)
+    frames = frames if frames is not None else sorted({0, F // 3, (2 * F) // 3, F - 1})
+    edges = edges if edges is not None else skeleton_edges(gt[0] - gt[0].mean(0))
+    fig, axes = plt.subplots(1, len(frames), figsize=(3.0 * len(frames), 3.4))
     for ax, f in zip(np.atleast_1d(axes), frames):
         g, p = gt[f] - gt[f].mean(0), pred[f] - pred[f].mean(0)
         if np.abs(p[:, 2] - g[:, 2]).mean() > np.abs(-p[:, 2] - g[:, 2]).mean():
             p = p * np.array([1, 1, -1])
-        ax.scatter(g[:, 0], g[:, 2], s=12, label="ground truth")
-        ax.scatter(p[:, 0], p[:, 2], s=12, marker="x", label="reconstruction")
-        ax.set_title(f"frame {f}: x vs depth")
+        for points, style, label in ((g, dict(color="tab:blue", lw=1.6), "ground truth"),
+                                     (p, dict(color="tab:orange", lw=1.2, ls="--"), "reconstruction")):
+            for a, b in edges:
+                ax.plot(points[[a, b], 0], points[[a, b], 2], **style)
+            ax.scatter(points[:, 0], points[:, 2], s=8, color=style["color"], label=label)
+        ax.set_title(f"frame {f}: x vs depth", fontsize=9)
         ax.set_aspect("equal")
+        ax.tick_params(labelsize=7)
     np.atleast_1d(axes)[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)

@@ -15,6 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import torch
 
 from . import distributed
@@ -221,13 +222,17 @@ def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dic
 
 
 def write_plots(model, sequence, window: int, out_dir: Path, device="cpu") -> None:
-    from .plots import plot_losses, plot_reconstructions
+    from .plots import plot_losses, plot_reconstructions, skeleton_edges
 
     if (out_dir / "log.csv").is_file():
         plot_losses(out_dir / "log.csv", out_dir / "loss.png")
     if sequence.S is not None:
         recon = reconstruct_sequence(model, sequence, window, device)
-        plot_reconstructions(recon["gt"].numpy(), recon["pred"].numpy(), out_dir / "reconstruction.png")
+        edges = sequence.extras.get("edges")
+        if edges is None:  # no skeleton in the file: bones from the body's world-frame median shape
+            body = sequence.extras.get("S_world", sequence.S)
+            edges = skeleton_edges(np.median(body - body.mean(1, keepdims=True), axis=0))
+        plot_reconstructions(recon["gt"].numpy(), recon["pred"].numpy(), out_dir / "reconstruction.png", edges=edges)
 
 
 def _summary(per_sequence: dict) -> dict:

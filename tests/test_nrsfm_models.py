@@ -130,3 +130,17 @@ def test_scale_free_nuclear_norm_ignores_size_and_is_one_at_rank_one():
     torch.testing.assert_close(nuclear_norm(2.5 * X), 2.5 * nuclear_norm(X))  # the paper's form measures size too
     rigid = torch.randn(1, 1, 5, 3, dtype=torch.float64).expand(1, 8, 5, 3)  # one shape, every frame
     assert nuclear_norm(rigid, scale_free=True).item() == pytest.approx(1.0)
+
+
+def test_skeletons_for_the_plots():
+    import numpy as np
+
+    from nrsfm_models.data import mocap_sequence
+    from nrsfm_models.plots import skeleton_edges
+
+    seq = mocap_sequence(Path(__file__).resolve().parents[1] / "data/cmu_mocap_bvh/scaled_131_01.bvh", every=50)
+    edges = seq.extras["edges"]
+    assert len(edges) == seq.n_points - 1  # a tree over the joints: every joint but the root has a parent
+    assert all(0 <= a < seq.n_points and 0 <= b < seq.n_points for a, b in edges)
+    line = np.stack([np.arange(5.0), np.zeros(5), np.zeros(5)], -1)
+    assert sorted(tuple(sorted(e)) for e in skeleton_edges(line)) == [(0, 1), (1, 2), (2, 3), (3, 4)]

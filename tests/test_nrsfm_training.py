@@ -210,3 +210,19 @@ def test_progress_bar_prints_plain_lines_when_not_a_terminal():
 def test_training_stops_with_a_clear_error_when_the_loss_diverges(tmp_path):
     with pytest.raises(FloatingPointError, match="training diverged"):
         train(TrainConfig(**{**TINY, "lr": 1e30}, out_dir=str(tmp_path)), progress=False)
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.json")), ids=lambda p: p.name)
+def test_shipped_configs_load_and_name_bundled_data(path):
+    cfg = load_config(path)
+    from nrsfm_models.training import resolve_path
+
+    assert all(resolve_path(p).is_file() for p in cfg.sequence_paths())
+
+
+def test_experiments_base_is_the_shipped_akhter_config():
+    from nrsfm_models.experiments import BASE
+
+    shipped = load_config(ROOT / "configs" / "akhter.json")
+    for key in ("alpha", "beta", "nuclear_scale_free", "lr_milestones", "batch", "window", "stride", "width"):
+        assert getattr(shipped, key) == getattr(BASE, key), key

@@ -128,3 +128,18 @@ def load_bvh(path, joints: Optional[Seq[str]] = None, *, end_sites: bool = False
             raise DataError(f"{path}: unknown joints {unknown}; available: {skeleton.names}")
         keep = [index[n] for n in joints]
     return positions[:, keep], [skeleton.names[j] for j in keep], skeleton
+
+
+def bone_edges(skeleton: BvhSkeleton, names: Seq[str]) -> list:
+    """Bones among a subset of joints, as index pairs into ``names``: each joint is linked to its
+    nearest ancestor that is also in the subset."""
+    position = {n: i for i, n in enumerate(names)}
+    index = {n: j for j, n in enumerate(skeleton.names)}
+    edges = []
+    for child in names:
+        j = skeleton.parents[index[child]]
+        while j >= 0 and skeleton.names[j] not in position:
+            j = skeleton.parents[j]
+        if j >= 0:
+            edges.append((position[skeleton.names[j]], position[child]))
+    return edges
