@@ -21,15 +21,26 @@ def _distributed_world() -> int:
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
+def _differentiable_sum(x: torch.Tensor) -> torch.Tensor:
+    """All-reduce (sum) whose backward sums the gradients over the ranks. The functional
+    collectives have it from torch 2.10 on; older versions keep the (now deprecated)
+    torch.distributed.nn form."""
+    from torch.distributed import _functional_collectives as fc
+
+    if hasattr(fc, "all_reduce_backward"):
+        return fc.all_reduce(x, "sum", dist.group.WORLD)
+    from torch.distributed.nn.functional import all_reduce
+
+    return all_reduce(x)
+
+
 class GlobalBatchNorm1d(nn.BatchNorm1d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or _distributed_world() == 1:
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
-        count = all_reduce(torch.tensor([float(x.shape[0])], dtype=x.dtype, device=x.device))
-        mean = all_reduce(x.sum(0)) / count
-        var = all_reduce((x - mean).square().sum(0)) / count
+        count = _differentiable_sum(torch.tensor([float(x.shape[0])], dtype=x.dtype, device=x.device))
+        mean = _differentiable_sum(x.sum(0)) / count
+        var = _differentiable_sum((x - mean).square().sum(0)) / count
         if self.track_running_stats:
             with torch.no_grad():
                 unbiased = var * count / (count - 1).clamp(min=1)
