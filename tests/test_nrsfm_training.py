@@ -226,3 +226,12 @@ def test_experiments_base_is_the_shipped_akhter_config():
     shipped = load_config(ROOT / "configs" / "akhter.json")
     for key in ("alpha", "beta", "nuclear_scale_free", "lr_milestones", "batch", "window", "stride", "width"):
         assert getattr(shipped, key) == getattr(BASE, key), key
+
+
+def test_results_block_is_replaced_and_the_analysis_kept():
+    from nrsfm_models.experiments import END, START, replace_generated_block
+
+    text = replace_generated_block("# Results\n\nintro\n", "table 1")
+    assert text.startswith("# Results\n\nintro\n") and f"{START}\ntable 1\n{END}" in text
+    again = replace_generated_block(text + "\nanalysis\n", "table 2")
+    assert "table 1" not in again and "table 2" in again and again.endswith("analysis\n")
