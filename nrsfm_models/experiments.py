@@ -43,6 +43,10 @@ ABLATIONS = {
 }
 ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
 AKHTER = ("drink", "pickup", "yoga", "stretch", "dance")
+# The accuracy runs use 64-frame windows (stride 16, 8 windows a step: the same 512 frames a
+# step as the ablation's 16 x 32). With 32 frames the depth sign of yoga and stretch drifts
+# between segments of about 35 frames, which one global alignment cannot undo (docs/results.md).
+ACCURACY_WINDOWS = {"window": 64, "stride": 16, "batch": 8}
 BMM = {"drink": 0.0266, "pickup": 0.1731, "yoga": 0.1150, "stretch": 0.1034, "dance": 0.1864}  # Dai et al. 2012
 
 
@@ -127,7 +131,8 @@ def ablate(steps: int, out_dir: str, workers: int = 1) -> str:
 
 
 def accuracy(steps: int, out_dir: str, workers: int = 1) -> str:
-    lines = [f"Budget per model and sequence: {_budget(steps, workers)}. Akhter/Dai metric (GT std normalisation, one global "
+    lines = [f"Budget per model and sequence: {_budget(steps, workers)}, except {ACCURACY_WINDOWS['batch']} windows of "
+             f"{ACCURACY_WINDOWS['window']} frames (stride {ACCURACY_WINDOWS['stride']}) a step. Akhter/Dai metric (GT std normalisation, one global "
              "orthonormal alignment per sequence), our reconstructions in the camera frame against the camera-frame "
              "ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best per-frame orthogonal "
              "matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the world-frame ground truth it "
@@ -138,7 +143,8 @@ def accuracy(steps: int, out_dir: str, workers: int = 1) -> str:
     jobs = []
     for name in AKHTER:
         seq = f"data/npz/akhter_{name}.npz"
-        jobs += [({}, seq, steps, Path(out_dir) / name / "full"), (C3DPO_BASELINE, seq, steps, Path(out_dir) / name / "c3dpo")]
+        jobs += [(ACCURACY_WINDOWS, seq, steps, Path(out_dir) / name / "full"),
+                 ({**C3DPO_BASELINE, **ACCURACY_WINDOWS}, seq, steps, Path(out_dir) / name / "c3dpo")]
     print(f"accuracy: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     results = iter(run_all(jobs, workers))
     for name in AKHTER:
