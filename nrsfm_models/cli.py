@@ -84,7 +84,11 @@ def main(argv=None) -> None:
             a.add_argument("--steps", type=int, default=steps)
         a.add_argument("--out-dir", default=f"runs/{name}")
         a.add_argument("--workers", type=int, default=2, help="runs at a time, one CPU thread each")
-        a.add_argument("--results", default=str(ROOT / "docs" / "results.md"))
+        if name == "results":
+            a.add_argument("--results", default=str(ROOT / "docs" / "results.md"), help="the file to update")
+        if name == "accuracy":
+            for key, value in experiments.ACCURACY_WINDOWS.items():
+                a.add_argument(f"--{key}", type=int, default=value, help=f"training {key} (default {value})")
     args = parser.parse_args(argv)
     if args.command == "train":
         _train(args)
@@ -95,7 +99,8 @@ def main(argv=None) -> None:
     elif args.command == "ablate":
         print(experiments.ablate(args.steps, args.out_dir, args.workers))
     elif args.command == "accuracy":
-        print(experiments.accuracy(args.steps, args.out_dir, args.workers))
+        windows = {k: getattr(args, k) for k in experiments.ACCURACY_WINDOWS}
+        print(experiments.accuracy(args.steps, args.out_dir, args.workers, windows))
     else:
         experiments.write_results(args.out_dir, Path(args.results), args.workers)
 

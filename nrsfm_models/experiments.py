@@ -130,23 +130,29 @@ def ablate(steps: int, out_dir: str, workers: int = 1) -> str:
     return "\n".join(sections)
 
 
-def accuracy(steps: int, out_dir: str, workers: int = 1) -> str:
-    lines = [f"Budget per model and sequence: {_budget(steps, workers)}, except {ACCURACY_WINDOWS['batch']} windows of "
-             f"{ACCURACY_WINDOWS['window']} frames (stride {ACCURACY_WINDOWS['stride']}) a step. Akhter/Dai metric (GT std normalisation, one global "
-             "orthonormal alignment per sequence), our reconstructions in the camera frame against the camera-frame "
-             "ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best per-frame orthogonal "
-             "matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the world-frame ground truth it "
-             "lives in.", "",
-             "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM, Akhter/Dai | Akhter `Shat`, Akhter/Dai "
-             "| ours, e3D (orthogonal) | C3DPO, e3D (orthogonal) | `Shat`, e3D (orthogonal) | ours beat BMM | train s (ours) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
+def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:
+    windows = windows or ACCURACY_WINDOWS
     jobs = []
     for name in AKHTER:
         seq = f"data/npz/akhter_{name}.npz"
-        jobs += [(ACCURACY_WINDOWS, seq, steps, Path(out_dir) / name / "full"),
-                 ({**C3DPO_BASELINE, **ACCURACY_WINDOWS}, seq, steps, Path(out_dir) / name / "c3dpo")]
+        jobs += [(windows, seq, steps, Path(out_dir) / name / "full"),
+                 ({**C3DPO_BASELINE, **windows}, seq, steps, Path(out_dir) / name / "c3dpo")]
     print(f"accuracy: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
-    results = iter(run_all(jobs, workers))
+    return accuracy_table(run_all(jobs, workers), steps, workers, windows)
+
+
+def accuracy_table(results: list, steps: int, workers: int, windows: dict) -> str:
+    """The markdown table of ``accuracy``'s runs: (full, C3DPO) result pairs in AKHTER order."""
+    lines = [f"Budget per model and sequence: {_budget(steps, workers)}, except {windows['batch']} windows of "
+             f"{windows['window']} frames (stride {windows['stride']}) a step. Akhter/Dai metric (GT std normalisation, "
+             "one global orthonormal alignment per sequence), our reconstructions in the camera frame against the "
+             "camera-frame ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best "
+             "per-frame orthogonal matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the "
+             "world-frame ground truth it lives in.", "",
+             "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM, Akhter/Dai | Akhter `Shat`, Akhter/Dai "
+             "| ours, e3D (orthogonal) | C3DPO, e3D (orthogonal) | `Shat`, e3D (orthogonal) | ours beat BMM | train s (ours) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
+    results = iter(results)
     for name in AKHTER:
         ours, base = next(results), next(results)
         ref = next(iter(ours["reference"].values()))
