@@ -103,8 +103,9 @@ def demo(steps: int, sequence: str, out_dir: str) -> dict:
     return rows
 
 
-def _budget(steps: int, workers: int) -> str:
-    return (f"{steps} steps, batch {BASE.batch} windows of {BASE.window} frames (stride {BASE.stride}), Adam lr "
+def _budget(steps: int, workers: int, windows: dict = None) -> str:
+    w = {"batch": BASE.batch, "window": BASE.window, "stride": BASE.stride, **(windows or {})}
+    return (f"{steps} steps, batch {w['batch']} windows of {w['window']} frames (stride {w['stride']}), Adam lr "
             f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
             f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, seed {BASE.seed}; "
             + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else f"{torch.get_num_threads()} CPU threads")
@@ -143,8 +144,7 @@ def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -
 
 def accuracy_table(results: list, steps: int, workers: int, windows: dict) -> str:
     """The markdown table of ``accuracy``'s runs: (full, C3DPO) result pairs in AKHTER order."""
-    lines = [f"Budget per model and sequence: {_budget(steps, workers)}, except {windows['batch']} windows of "
-             f"{windows['window']} frames (stride {windows['stride']}) a step. Akhter/Dai metric (GT std normalisation, "
+    lines = [f"Budget per model and sequence: {_budget(steps, workers, windows)}. Akhter/Dai metric (GT std normalisation, "
              "one global orthonormal alignment per sequence), our reconstructions in the camera frame against the "
              "camera-frame ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best "
              "per-frame orthogonal matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the "
