@@ -73,6 +73,7 @@ def score(recon: dict, sequence: Sequence) -> dict:
         "e3d_flip": metrics.e3d(pred_units, gt_units, "flip", mask),
         "e3d_rotation": metrics.e3d(pred_units, gt_units, "rotation", mask),
         "e3d_orthogonal": metrics.e3d(pred_units, gt_units, "orthogonal", mask),
+        "mirrored_fraction": metrics.mirrored_frames(pred, gt, mask).double().mean().item(),
     }
     if bool((mask > 0).all()):  # the Akhter/Dai metric has no notion of missing points
         result["akhter_error"] = metrics.akhter_error(pred_units, gt_units)

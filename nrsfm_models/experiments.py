@@ -38,7 +38,7 @@ ABLATIONS = {
     "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
     "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
     "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
-    "Ours with the paper's nuclear term (|S^|_* / F, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
+    "Ours with the paper's nuclear term (‖Ŝ‖_* / F, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
     "C3DPO baseline (no context, no GPA)": C3DPO_BASELINE,
 }
 ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
@@ -113,20 +113,26 @@ def _budget(steps: int, workers: int, windows: dict = None) -> str:
 
 
 def ablate(steps: int, out_dir: str, workers: int = 1) -> str:
-    sections = [f"Budget per row: {_budget(steps, workers)}. MPJPE (best flip) and Stress in normalised units (per-window "
-                "RMS of the 2-D points 1); Akhter/Dai metric scale-free. Every row is scored on its training sequence "
-                "(NRSfM is unsupervised; the classical protocol).", ""]
     jobs = [(overrides, seq, steps, Path(out_dir) / Path(seq).stem / _slug(name))
             for seq in ABLATION_SEQUENCES for name, overrides in ABLATIONS.items()]
     print(f"ablate: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
-    results = iter(run_all(jobs, workers))
+    return ablation_table(run_all(jobs, workers), steps, workers)
+
+
+def ablation_table(results: list, steps: int, workers: int) -> str:
+    """The markdown tables of ``ablate``'s runs, in ABLATION_SEQUENCES x ABLATIONS order."""
+    sections = [f"Budget per row: {_budget(steps, workers)}. MPJPE (best flip) and Stress in normalised units (per-window "
+                "RMS of the 2-D points 1); Akhter/Dai metric scale-free. Every row is scored on its training sequence "
+                "(NRSfM is unsupervised; the classical protocol). Bold: the best row of each column.", ""]
+    results = iter(results)
     for seq in ABLATION_SEQUENCES:
+        rows = {name: next(results) for name in ABLATIONS}
+        best = {k: min(r[k] for r in rows.values()) for k in ("mpjpe_best_flip", "stress", "akhter_error")}
+        cell = lambda r, k: f"**{r[k]:.4f}**" if r[k] == best[k] else f"{r[k]:.4f}"  # noqa: E731
         lines = [f"### {Path(seq).stem}", "", "| row | MPJPE (best flip) | Stress | Akhter/Dai | train s |",
                  "|---|---:|---:|---:|---:|"]
-        for name in ABLATIONS:
-            r = next(results)
-            lines.append(f"| {name} | {r['mpjpe_best_flip']:.4f} | {r['stress']:.4f} | {r['akhter_error']:.4f} | "
-                         f"{r['train_seconds']:.0f} |")
+        lines += [f"| {name} | {cell(r, 'mpjpe_best_flip')} | {cell(r, 'stress')} | {cell(r, 'akhter_error')} | "
+                  f"{r['train_seconds']:.0f} |" for name, r in rows.items()]
         sections += lines + [""]
     return "\n".join(sections)
 
@@ -175,13 +181,24 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
+SHORT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch}
+
+
+def results_block(accuracy_long: str, accuracy_short: str, ablation: str) -> str:
+    return "\n".join([
+        f"## Accuracy against BMM (Akhter sequences), {ACCURACY_WINDOWS['window']}-frame windows", "", accuracy_long, "",
+        f"## The same with {SHORT_WINDOWS['window']}-frame windows", "", accuracy_short, "",
+        "## Ablations (paper Table 3 rows)", "", ablation])
+
+
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Reruns both tables and replaces the generated block of ``results_md``; the analysis around
+    """Reruns every table and replaces the generated block of ``results_md``; the analysis around
     it is kept."""
     started = time.perf_counter()
-    block = ["## Accuracy against BMM (Akhter sequences)", "", accuracy(ACCURACY_STEPS, str(Path(out_dir) / "accuracy"), workers), "",
-             "## Ablations (paper Table 3 rows)", "", ablate(ABLATION_STEPS, str(Path(out_dir) / "ablate"), workers),
-             f"Total time for this block: {(time.perf_counter() - started) / 60:.0f} min."]
+    out = Path(out_dir)
+    block = results_block(accuracy(ACCURACY_STEPS, str(out / "accuracy"), workers, ACCURACY_WINDOWS),
+                          accuracy(ACCURACY_STEPS, str(out / "accuracy_short"), workers, SHORT_WINDOWS),
+                          ablate(ABLATION_STEPS, str(out / "ablate"), workers))
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, "\n".join(block)))
+    results_md.write_text(replace_generated_block(text, block))
     print(json.dumps({"written": str(results_md), "minutes": (time.perf_counter() - started) / 60}))

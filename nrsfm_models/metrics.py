@@ -12,6 +12,9 @@ an optional mask (F, P) selects the visible points (default: all).
   optimal SO(3) rotation, no scale) or ``"orthogonal"`` (per-frame optimal O(3) matrix, i.e.
   reflections allowed, as in Kong & Lucey's evaluation: the better of the rotation-aligned
   prediction and its mirror image).
+* ``mirrored_frames``: a diagnostic, not an error: which frames have their depth mirrored against
+  the sequence's majority (the sign of the per-frame correlation of centred predicted and true
+  depth). One global alignment can undo a mirrored sequence but not mirrored segments.
 * ``akhter_error``: the Akhter/Dai metric (``compareStructs``): GT divided by s (mean over the
   3F coordinate rows of the population std across points) and re-centred per row, the
   prediction divided by s; one global orthonormal 3x3 (least squares, then U V^T, reflections
@@ -87,3 +90,11 @@ def akhter_error(pred, gt) -> float:
     U, _, Vh = torch.linalg.svd(Y)
     aligned = (U @ Vh) @ p  # (F, 3, P)
     return (aligned - g).norm(dim=1).mean().item()
+
+
+def mirrored_frames(pred, gt, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(F,) bool: frames whose depth sign disagrees with the majority of the sequence."""
+    pred, gt, m = _prepare(pred, gt, mask)
+    p, g = _centre(pred, m)[..., 2] * m, _centre(gt, m)[..., 2] * m
+    agrees = (p * g).sum(-1) > 0
+    return agrees != (agrees.double().mean() >= 0.5)

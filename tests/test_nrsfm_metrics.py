@@ -69,3 +69,11 @@ def test_akhter_shat_reference_values(name):
     assert metrics.e3d(Shat, S) == pytest.approx(raw, abs=5e-5)
     assert metrics.e3d(Shat, S, align="rotation") == pytest.approx(rot, abs=5e-5)
     assert metrics.akhter_error(Shat, S) == pytest.approx(akhter, abs=5e-5)
+
+
+def test_mirrored_frames_finds_a_mirrored_segment():
+    gt = torch.randn(10, 7, 3, dtype=torch.float64)
+    pred = gt.clone()
+    pred[3:6] = pred[3:6] * metrics.FLIP_Z
+    assert metrics.mirrored_frames(pred, gt).nonzero().flatten().tolist() == [3, 4, 5]
+    assert not metrics.mirrored_frames(gt * metrics.FLIP_Z, gt).any()  # a mirrored sequence is one alignment away

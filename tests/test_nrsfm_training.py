@@ -235,3 +235,17 @@ def test_results_block_is_replaced_and_the_analysis_kept():
     assert text.startswith("# Results\n\nintro\n") and f"{START}\ntable 1\n{END}" in text
     again = replace_generated_block(text + "\nanalysis\n", "table 2")
     assert "table 1" not in again and "table 2" in again and again.endswith("analysis\n")
+
+
+def test_result_tables_are_well_formed_markdown():
+    from nrsfm_models import experiments as e
+
+    fake = {"mpjpe_best_flip": 0.1, "stress": 0.05, "akhter_error": 0.15, "e3d_orthogonal": 0.1, "train_seconds": 3.0,
+            "reference": {"x": {"akhter_recon_akhter_error": 0.3, "akhter_recon_e3d_orthogonal": 0.2}}}
+    tables = [e.ablation_table([fake] * (len(e.ABLATION_SEQUENCES) * len(e.ABLATIONS)), 10, 2),
+              e.accuracy_table([fake] * (2 * len(e.AKHTER)), 10, 2, e.ACCURACY_WINDOWS)]
+    for text in tables:
+        rows = [line for line in text.splitlines() if line.startswith("|")]
+        widths = {line.count("|") for line in rows}  # a stray "|" in a row name would split a cell
+        assert len(widths) == 1, widths
+    assert tables[1].count("| yes |") == 2  # 0.15 beats BMM on pickup (0.1731) and dance (0.1864) only
