@@ -1,6 +1,6 @@
 # Two entry points, each doing all of its own set-up on a fresh Debian machine:
 #   make demo   - the main job: a short tour of the ops, then the NRSfM demo (trains the full
-#                 model and two ablations on a bundled real sequence, about 1.5 minutes)
+#                 model, the C3DPO baseline and "without GPA" on a bundled real sequence, ~3 min)
 #   make test   - the test suite
 # Variables: VENV (default .venv), PYTHON (interpreter that creates it, default python3),
 # TORCH_SPEC (default torch==2.13.0, the CPU wheel; set TORCH_SPEC= to keep the torch already
