@@ -38,7 +38,7 @@ ABLATIONS = {
     "Ours Canonical (C3DPO canonicalisation loss, no GPA)": {"use_gpa": False, "use_canonicalization": True},
     "Ours Mean (mean-shape loss, no GPA)": {"use_gpa": False, "mean_loss_weight": 1.0},
     "Ours PRN (PRN gradient, VJP form)": {"gpa_backward": "prn_vjp"},
-    "Ours with the paper's nuclear term (‖Ŝ‖_* / F, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
+    "Ours with the paper's nuclear term (`‖Ŝ‖_* / F`, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
     "C3DPO baseline (no context, no GPA)": C3DPO_BASELINE,
 }
 ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
