@@ -42,14 +42,12 @@ def _train(args) -> None:
 
 
 def _eval(args) -> None:
-    from .evaluation import evaluate, reference_scores
+    from .evaluation import report
     from .training import load_run, load_sequence, write_plots
 
     cfg, model = load_run(args.run)
-    paths = args.sequence or cfg.sequence_paths()
-    sequences = [load_sequence(p) for p in paths]
-    result = {"per_sequence": evaluate(model, sequences, cfg.window),
-              "reference": {s.name: reference_scores(s) for s in sequences if reference_scores(s)}}
+    sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]
+    result = report(model, sequences, cfg.window)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval_metrics.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -38,10 +38,9 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -
     ``mask`` (F, P)."""
     F = sequence.n_frames
     windows = make_windows(sequence, window, window)
-    starts, frames = list(windows.start.tolist()), [windows.start[i] + torch.arange(window) for i in range(len(windows))]
+    frames = [int(start) + torch.arange(window) for start in windows.start]
     W, mask, S, scale = windows.W, windows.mask, windows.S, windows.scale
-    covered = starts[-1] + window
-    if covered < F:  # one more window that ends at the last frame
+    if frames[-1][-1] < F - 1:  # one more window that ends at the last frame
         last = Sequence(sequence.name, sequence.W[F - window:], sequence.mask[F - window:],
                         None if sequence.S is None else sequence.S[F - window:])
         tail = make_windows(last, window, window)
@@ -103,3 +102,11 @@ def evaluate(model, sequences, window: int, device="cpu") -> dict:
         keys = set.intersection(*(set(r) for r in results.values()))
         results["mean"] = {k: float(np.mean([r[k] for r in results.values()])) for k in sorted(keys)}
     return results
+
+
+def report(model, sequences, window: int, device="cpu") -> dict:
+    """What a run reports: ``per_sequence`` metrics (evaluate) and, where the files have one,
+    the ``reference`` scores of Akhter et al.'s own reconstruction."""
+    references = {s.name: reference_scores(s) for s in sequences}
+    return {"per_sequence": evaluate(model, sequences, window, device),
+            "reference": {name: r for name, r in references.items() if r}}

@@ -23,7 +23,7 @@ from .checkpoint import load_checkpoint, load_weights, restore, save_checkpoint
 from .config import TrainConfig, config_from_dict, save_config
 from .data import concat_windows, load_akhter_mat, load_npz, make_windows, mocap_sequence
 from .data.sequence import DataError
-from .evaluation import evaluate, reconstruct_sequence, reference_scores
+from .evaluation import evaluate, reconstruct_sequence, report
 from .losses import nrsfm_loss
 from .models import NRSfMNet
 from .models.canonical import random_rotations
@@ -150,17 +150,17 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     n_rotations = model.canonicalization.n_rotations if model.canonicalization is not None else 0
     first, elapsed_before = 1, 0.0
     if resume:
-        state = load_checkpoint(out_dir / "checkpoint.pt")
-        if state["config"] != asdict(cfg):
-            changed = sorted(k for k in state["config"] if state["config"][k] != asdict(cfg).get(k))
+        state, wanted = load_checkpoint(out_dir / "checkpoint.pt"), asdict(cfg)
+        if state["config"] != wanted:
+            changed = sorted(k for k in state["config"] if state["config"][k] != wanted.get(k))
             raise ValueError(f"resume: the configuration differs from the checkpoint's in {changed}")
         restore(state, model=model, optimizer=optimizer, generator=generator)
         first, elapsed_before = state["step"] + 1, state["elapsed"]
     if ctx.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out_dir / "config.json")
-        _truncate_log(out_dir / "log.csv", first - 1, LOG_COLUMNS)
-        _truncate_log(out_dir / "eval.csv", first - 1, None)
+        _truncate_log(out_dir / "log.csv", first - 1)
+        _truncate_log(out_dir / "eval.csv", first - 1)
     net = model
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
@@ -210,11 +210,11 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
 
 def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dict:
     torch.save(model.state_dict(), out_dir / "model.pt")
-    per_sequence = evaluate(model, sequences, cfg.window, device)
-    result = {**_summary(per_sequence), "train_seconds": seconds, "steps": cfg.steps, "per_sequence": per_sequence,
-              "reference": {s.name: reference_scores(s) for s in sequences if reference_scores(s)}}
-    if per_sequence:
-        _append_row(out_dir / "eval.csv", ("step", *_summary(per_sequence)), {"step": cfg.steps, **_summary(per_sequence)})
+    scores = report(model, sequences, cfg.window, device)
+    summary = _summary(scores["per_sequence"])
+    result = {**summary, "train_seconds": seconds, "steps": cfg.steps, **scores}
+    if summary:
+        _append_row(out_dir / "eval.csv", ("step", *summary), {"step": cfg.steps, **summary})
     if cfg.plots:
         write_plots(model, sequences[0], cfg.window, out_dir, device)
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -251,7 +251,7 @@ def _append_row(path: Path, columns, row: dict) -> None:
         writer.writerow(row)
 
 
-def _truncate_log(path: Path, keep_through: int, columns) -> None:
+def _truncate_log(path: Path, keep_through: int) -> None:
     """Drops rows after step ``keep_through`` (0: all of them): a resumed run rewrites them."""
     if not path.is_file():
         return
@@ -259,12 +259,10 @@ def _truncate_log(path: Path, keep_through: int, columns) -> None:
         path.unlink()
         return
     with path.open() as f:
-        rows = list(csv.DictReader(f))
-        fieldnames = columns or (rows[0].keys() if rows else None)
-    kept = [r for r in rows if int(r["step"]) <= keep_through]
+        reader = csv.DictReader(f)
+        kept = [r for r in reader if int(r["step"]) <= keep_through]
     with path.open("w", newline="") as f:
-        if fieldnames is None:
-            return
-        writer = csv.DictWriter(f, fieldnames=list(fieldnames))
-        writer.writeheader()
-        writer.writerows(kept)
+        if reader.fieldnames:
+            writer = csv.DictWriter(f, fieldnames=reader.fieldnames)
+            writer.writeheader()
+            writer.writerows(kept)

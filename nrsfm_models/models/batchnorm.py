@@ -4,7 +4,7 @@
 must give the same loss trajectory as one process holding the whole global batch. With plain
 BatchNorm each rank would normalise by its own half-batch statistics, so the two runs would
 differ in every step. Here the mean and variance come from all ranks (two differentiable
-all-reduces: the sum, then the sum of squared deviations, which is better conditioned in
+all-reduces: the sum (with the row count), then the sum of squared deviations, which is better conditioned in
 float32 than E[x^2] - E[x]^2). The backward of an all-reduce sums the incoming gradients over the
 ranks, so each rank's gradient holds every rank's loss's dependence on the shared statistics.
 Outside a distributed run (or in eval mode) it is exactly ``nn.BatchNorm1d``; the state dict
@@ -38,8 +38,10 @@ class GlobalBatchNorm1d(nn.BatchNorm1d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or _distributed_world() == 1:
             return super().forward(x)
-        count = _differentiable_sum(torch.tensor([float(x.shape[0])], dtype=x.dtype, device=x.device))
-        mean = _differentiable_sum(x.sum(0)) / count
+        # the row count rides along with the sum: one collective for both
+        totals = _differentiable_sum(torch.cat([x.sum(0), x.new_full((1,), float(x.shape[0]))]))
+        count = totals[-1:]
+        mean = totals[:-1] / count
         var = _differentiable_sum((x - mean).square().sum(0)) / count
         if self.track_running_stats:
             with torch.no_grad():
