@@ -1,7 +1,12 @@
-"""Build of the `procrustes._C` extension (C++ CPU kernels; CUDA kernels when building for CUDA).
+"""Build of the `procrustes._C` extension: the C++ CPU kernels, plus the CUDA kernels when
+building for CUDA, on the LibTorch stable ABI.
 
-Install with `pip install --no-build-isolation -e .` into an environment that already has
-torch: the extension must be compiled against the torch it will run with.
+The extension uses only torch's stable C shim (csrc/ops/stable.h) and the limited Python API,
+so one build (tagged cp310-abi3) loads unchanged in every torch from TORCH_TARGET_VERSION on
+and every CPython from 3.10 on. It no longer has to be compiled against the torch it runs
+with: `pip install .` builds it in an isolated environment with any torch >= 2.10 (see the
+README on keeping that torch small); `pip install --no-build-isolation -e .` is the fast
+developer build against the torch already installed.
 """
 import glob
 import os
@@ -12,13 +17,18 @@ from setuptools import setup
 try:
     import torch  # noqa: F401
     from torch.utils import cpp_extension
-except ImportError:  # pragma: no cover - exercised only by a misconfigured install
+except ImportError:  # pragma: no cover - only a build without isolation and without torch
     sys.exit(
-        "error: torch must be installed before building torch-procrustes. Install torch first, "
-        "then run `pip install --no-build-isolation -e .`."
+        "error: building torch-procrustes needs torch. `pip install .` installs it into the build "
+        "environment itself; with --no-build-isolation, install torch (>= 2.10) first."
     )
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+
+# The oldest torch whose stable ABI the extension targets (major 2, minor 10). Raising it
+# allows newer shim functions and drops support for older torch at run time: keep it equal
+# to the torch lower bound in pyproject.toml.
+TORCH_TARGET_VERSION = "0x020a000000000000"
 
 
 def eigen_include_dir() -> str:
@@ -44,48 +54,46 @@ def wants_cuda() -> bool:
     return torch.cuda.is_available() and cpp_extension.CUDA_HOME is not None
 
 
-def cuda_wheel_include_dirs():
-    """Headers of the CUDA libraries that pip's nvidia-* wheels install beside torch (cuBLAS,
-    cuSPARSE...), which ATen's CUDA headers include but /usr/local/cuda may lack."""
-    import site
-
-    roots = [os.path.join(p, "nvidia") for p in site.getsitepackages() + [site.getusersitepackages()]]
-    found = []
-    for root in roots:
-        found += sorted(glob.glob(os.path.join(root, "*", "include")))
-    return found
+def sources(pattern):
+    # Relative paths: setuptools refuses absolute source paths in an sdist build.
+    return sorted(glob.glob(pattern, recursive=True))
 
 
 def extension():
-    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
-    # -O3, not -O2: at -O2 gcc 12 spills the accumulators of the per-point loops and the
-    # kernels ran 20-25% slower (docs/cpu.md). -g0 drops the debug info Python's CFLAGS add.
-    # -fopenmp: torch's CPU wheels use the OpenMP backend, and at::parallel_for is an inline
-    # `#pragma omp parallel` in the headers, so without it every launcher runs on one thread.
-    cxx_flags = ["-O3", "-g0", "-DNDEBUG", "-fopenmp"]
+    cpp_sources = sources("csrc/ops/*.cpp") + sources("csrc/ops/cpu/*.cpp")
+    # -O3, not -O2: at -O2 gcc 12 spilled the accumulators of the per-point loops (docs/cpu.md).
+    # -g0 drops the debug info Python's CFLAGS add. No -fopenmp: the launchers parallelise
+    # through torch's own thread pool (torch::stable::parallel_for), not through inline OpenMP.
+    # -fvisibility=hidden: the library exports PyInit__C alone, so header-only inline code
+    # (torch's headeronly helpers live in namespace c10) never shows up as a dynamic symbol.
+    common = [f"-DTORCH_TARGET_VERSION={TORCH_TARGET_VERSION}", "-DNDEBUG"]
+    # -Wno-maybe-uninitialized: gcc 12 misreads std::optional<torch::stable::Tensor> moves.
+    cxx_flags = ["-O3", "-g0", "-fvisibility=hidden", "-Wno-maybe-uninitialized", *common]
     include_dirs = [os.path.join(HERE, "csrc"), eigen_include_dir()]
-    cuda_sources = sorted(glob.glob("csrc/cuda/*.cu"))
+    cuda_sources = sources("csrc/ops/cuda/*.cu")
     if wants_cuda() and cuda_sources:
         # 20012: Eigen's defaulted constructors carry __host__ __device__ annotations nvcc ignores.
-        nvcc_flags = ["-O2", "-DNDEBUG", "--expt-relaxed-constexpr", "-diag-suppress", "20012"]
+        nvcc_flags = ["-O2", *common, "-Xcompiler", "-fvisibility=hidden", "--expt-relaxed-constexpr",
+                      "-diag-suppress", "20012"]
         return cpp_extension.CUDAExtension(
             "procrustes._C",
-            sources + cuda_sources,
-            include_dirs=include_dirs + cuda_wheel_include_dirs(),
+            cpp_sources + cuda_sources,
+            include_dirs=include_dirs,
             define_macros=[("PROCRUSTES_WITH_CUDA", "1")],
             extra_compile_args={"cxx": cxx_flags, "nvcc": nvcc_flags},
-            extra_link_args=["-fopenmp"],
+            py_limited_api=True,
         )
     return cpp_extension.CppExtension(
         "procrustes._C",
-        sources,
+        cpp_sources,
         include_dirs=include_dirs,
         extra_compile_args={"cxx": cxx_flags},
-        extra_link_args=["-fopenmp"],
+        py_limited_api=True,
     )
 
 
 setup(
     ext_modules=[extension()],
     cmdclass={"build_ext": cpp_extension.BuildExtension.with_options(use_ninja=True)},
+    options={"bdist_wheel": {"py_limited_api": "cp310"}},
 )

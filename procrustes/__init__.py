@@ -1,14 +1,16 @@
 """Differentiable batched Procrustes geometry for PyTorch.
 
 Ops run as C++ kernels registered under ``torch.ops.procrustes`` (pure-PyTorch reference
-kernels when the extension is not built; see :func:`backend`).
+kernels where the extension provides none; see :func:`backend`).
 """
-from ._backend import backend, extension_error
+from ._library import ExtensionWarning, backend, extension_error
+from . import ops  # noqa: F401  (defines the ops before the public functions use them)
 from .gpa import GPALayer, GPAResult, gpa
 from .kabsch import KabschResult, align_points, kabsch
 from .polar import special_procrustes
 
 __all__ = [
+    "ExtensionWarning",
     "GPALayer",
     "GPAResult",
     "KabschResult",

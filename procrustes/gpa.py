@@ -12,7 +12,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import nn
 
-from . import _registration  # noqa: F401  (registers the ops' fake kernels)
+from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from . import gpa_implicit, prn, reference_gpa
 from .kabsch import kabsch
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes

@@ -13,7 +13,7 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from . import _registration  # noqa: F401  (registers autograd and fake kernels)
+from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
 
 MIN_POINTS = 3

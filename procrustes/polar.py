@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _registration  # noqa: F401  (registers autograd and fake kernels)
+from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from ._validation import check_floating_tensor, compute_dtypes
 
 

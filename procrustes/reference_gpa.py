@@ -1,5 +1,6 @@
-"""Pure-PyTorch GPA loop: the oracle for the fused kernel, the fallback kernel, and (run for a
-fixed iteration count with autograd on) the ``unroll`` backward mode.
+"""Pure-PyTorch GPA loop: the oracle for the fused kernel, the reference kernel of the ``gpa``
+op (procrustes/ops/gpa.py), and (run for a fixed iteration count with autograd on) the
+``unroll`` backward mode.
 
 Same algorithm, gauge and outputs as csrc/core/gpa.h; see docs/gpa.md.
 """
@@ -117,57 +118,3 @@ def gpa_loop(
     outs = [torch.where(nan.reshape(-1, *([1] * (o.dim() - 1))), torch.full_like(o, float("nan")), o) for o in outs]
     count = torch.where(nan, torch.zeros_like(count), count)
     return (*outs, count, converged & finite)
-
-
-def gpa_kernel(S, weights, tol, max_iter, scale, center, init_mean):
-    """Fallback kernel for the ``gpa`` op (no autograd; the backward modes live in gpa.py)."""
-    if weights is not None and bool((weights < 0).any()):
-        raise ValueError("gpa: weights must be non-negative; got a negative weight")
-    with torch.no_grad():
-        outs = gpa_loop(S, weights, tol, max_iter, scale, center, init_mean)
-    return tuple(o.contiguous() for o in outs)
-
-
-# ---------------------------------------------------------------------------------------------
-# gpa_step: one Procrustes step of every frame against a fixed reference (the one_step mode)
-# ---------------------------------------------------------------------------------------------
-def gpa_step_composite(S, weights, mean, polar=special_polar):
-    """(aligned, R, t) from torch ops and the differentiable polar op (centred frames, no scale)."""
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
-    c, X = centre_frames(S, w, True)
-    R = polar(torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X))
-    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
-    return aligned, R, t
-
-
-def gpa_step_kernel(S, weights, mean):
-    """Fallback kernel for ``gpa_step``: (aligned, R, t, factors), factors (B, F, 6, 3) =
-    [V; sigma'; c; (W, 0, 0)] as in csrc/cpu/gpa_step_cpu.cpp."""
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
-    c, X = centre_frames(S, w, True)
-    C = torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X)
-    R, polar_factors = special_procrustes_svd(C)
-    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
-    W = w.sum(-1)
-    stats = torch.stack((W, torch.zeros_like(W), torch.zeros_like(W)), -1)
-    factors = torch.cat((polar_factors, c[..., None, :], stats[..., None, :]), -2)
-    return aligned.contiguous(), R.contiguous(), t.contiguous(), factors.contiguous()
-
-
-def gpa_step_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R, factors):
-    """Torch twin of csrc/core/gpa_step.h's backward: (grad_S, grad_weights)."""
-    from .reference import polar_vjp_from_factors
-
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
-    c, W = factors[..., 4, :], factors[..., 5, 0]
-    X = S - c[..., None, :]
-    G_R = grad_R + grad_aligned.mT @ X - grad_t[..., :, None] * c[..., None, :]
-    G_C = polar_vjp_from_factors(G_R, R, factors[..., :4, :])
-    g_X = grad_aligned @ R + w[..., None] * torch.einsum("bfji,bpj->bfpi", G_C, mean)
-    h = -(R.mT @ grad_t[..., None])[..., 0] - g_X.sum(-2)
-    inv_W = _safe_reciprocal(W)
-    grad_S = g_X + (w * inv_W[..., None])[..., None] * h[..., None, :]
-    if weights is None:
-        return grad_S.contiguous(), S.new_empty(0)
-    grad_w = torch.einsum("bpi,bfij,bfpj->bfp", mean, G_C, X) + (X * h[..., None, :]).sum(-1) * inv_W[..., None]
-    return grad_S.contiguous(), grad_w.contiguous()

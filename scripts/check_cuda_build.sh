@@ -33,12 +33,11 @@ cd "$work"  # so that the tree's own procrustes/ (the CPU build) is not the one 
 PROCRUSTES_REQUIRE_EXT=1 PYTHONPATH="$work/site" "$venv_python" - <<'PY'
 import torch
 import procrustes
-from procrustes import _schemas
+from procrustes import _library
 
 assert procrustes.backend() == "cpp", procrustes.extension_error()
-missing = [(name, key) for name in _schemas.SCHEMAS for key in ("CPU", "CUDA")
-           if not torch._C._dispatch_has_kernel_for_dispatch_key(f"procrustes::{name}", key)]
-assert not missing, f"ops without a kernel: {missing}"
-print(f"check_cuda_build: torch {torch.__version__}: CPU and CUDA kernels registered for "
-      f"{len(_schemas.SCHEMAS)} ops: {', '.join(_schemas.SCHEMAS)}")
+missing = [key for key, source in _library.kernel_sources().items() if source != "cpp"]
+assert not missing, f"ops without a compiled kernel: {missing}"
+print(f"check_cuda_build: torch {torch.__version__}: compiled CPU and CUDA kernels for "
+      f"{len(_library.SCHEMAS)} ops: {', '.join(_library.SCHEMAS)}")
 PY

@@ -12,11 +12,11 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a C
 cuda = torch.device("cuda")
 
 
-def test_every_op_has_a_cuda_kernel():
-    from procrustes import _schemas
+def test_every_op_has_a_compiled_cuda_kernel():
+    from procrustes import _library
 
-    for name in _schemas.SCHEMAS:
-        assert torch._C._dispatch_has_kernel_for_dispatch_key(f"procrustes::{name}", "CUDA"), name
+    for name in _library.SCHEMAS:
+        assert _library.kernel_sources()[(name, "CUDA")] == "cpp", name
 
 
 # Families whose nearest rotation is unique, so CPU and GPU must agree on it; in the others

@@ -10,6 +10,7 @@ from torch.autograd import gradcheck
 import procrustes
 from helpers import random_rotations
 from procrustes import reference, reference_gpa
+from procrustes.ops import gpa_step as gpa_step_op
 
 TIGHT = dict(tol=1e-26, max_iter=3000)
 
@@ -337,17 +338,17 @@ class TestGpaStepOp:
     def test_forward_and_backward_match_torch_twin(self, weighted):
         S, w, mean = self._inputs(weighted=weighted)
         aligned, R, t, factors = torch.ops.procrustes.gpa_step(S, w, mean)
-        ref = reference_gpa.gpa_step_kernel(S, w, mean)
+        ref = gpa_step_op.reference_kernel(S, w, mean)
         for a, b in zip((aligned, R, t), ref[:3]):
             torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
         g = torch.Generator().manual_seed(1)
         grads = (torch.randn(2, 5, 7, 3, dtype=torch.float64, generator=g),
                  torch.randn(2, 5, 3, 3, dtype=torch.float64, generator=g), torch.randn(2, 5, 3, dtype=torch.float64, generator=g))
         kernel = torch.ops.procrustes.gpa_step_backward(*grads, S, w, mean, R, factors)
-        twin = reference_gpa.gpa_step_backward_kernel(*grads, S, w, mean, R, factors)
+        twin = gpa_step_op.reference_backward_kernel(*grads, S, w, mean, R, factors)
         Sg = S.clone().requires_grad_()
         wg = None if w is None else w.clone().requires_grad_()
-        outs = reference_gpa.gpa_step_composite(Sg, wg, mean)
+        outs = gpa_step_op.gpa_step_composite(Sg, wg, mean)
         composite = torch.autograd.grad(outs, (Sg,) + ((wg,) if w is not None else ()), grads)
         for k, (a, b) in enumerate(zip(kernel, twin)):
             if w is None and k == 1:

@@ -9,6 +9,7 @@ from torch.autograd import gradcheck, gradgradcheck
 import procrustes
 from helpers import kabsch_objective, orthonormality_error, random_rotations, rotation_angle
 from procrustes import reference
+from procrustes.ops import kabsch as kabsch_op
 
 
 def point_pairs(seed, B, P, noise=0.3, dtype=torch.float64):
@@ -225,9 +226,9 @@ class TestGradients:
         g = torch.Generator().manual_seed(2)
         gR, gt, gs = torch.randn(50, 3, 3, generator=g, dtype=torch.float64), torch.randn(50, 3, generator=g, dtype=torch.float64), torch.randn(50, generator=g, dtype=torch.float64)
         kernel = torch.ops.procrustes.kabsch_backward(gR, gt, gs, X, Y, w, R, s, factors, scale, False)
-        twin = reference.kabsch_vjp_from_factors(gR, gt, gs, X, Y, w, R, s, factors, scale)
+        twin = kabsch_op.kabsch_vjp_from_factors(gR, gt, gs, X, Y, w, R, s, factors, scale)
         Xg, Yg, wg = X.clone().requires_grad_(), Y.clone().requires_grad_(), w.clone().requires_grad_()
-        outs = reference.kabsch_composite(Xg, Yg, wg, scale, False)
+        outs = kabsch_op.kabsch_composite(Xg, Yg, wg, scale, False)
         pairs = [(o, go) for o, go in zip(outs, (gR, gt, gs)) if o.requires_grad]
         composite = torch.autograd.grad([p[0] for p in pairs], (Xg, Yg, wg), [p[1] for p in pairs])
         for a, b, c in zip(kernel, twin, composite):

@@ -1,0 +1,95 @@
+// The saved state ("factors") that each forward op returns for its backward: the one
+// definition of every layout. procrustes/_layout.py mirrors these row numbers for the fake
+// kernels and the pure-PyTorch fallback; tests/test_layout.py checks the two agree on real
+// kernel output.
+//
+// Every layout is (rows, 3) per item, in the op's dtype.
+#pragma once
+
+#include "io.h"
+#include "kabsch.h"
+#include "macros.h"
+#include "polar3.h"
+
+namespace procrustes {
+namespace core {
+
+// special_procrustes: rows 0-2 V (right singular vectors, as rows of V), row 3 sigma' (the
+// det-corrected singular values): all that polar3_vjp needs.
+struct PolarFactors {
+  static constexpr int kRows = 4;
+  static constexpr int kV = 0, kSigma = 3;
+  Mat3 V;
+  Vec3 sigma_p;
+
+  template <typename T>
+  PROCRUSTES_HD void store(T* p) const {
+    store_mat3(V, p + 3 * kV);
+    store_vec3(sigma_p, p + 3 * kSigma);
+  }
+  template <typename T>
+  PROCRUSTES_HD static PolarFactors load(const T* p) {
+    PolarFactors f;
+    f.V = load_mat3(p + 3 * kV);
+    f.sigma_p = load_vec3(p + 3 * kSigma);
+    return f;
+  }
+};
+
+// kabsch: the polar rows, then xbar, ybar and (W, var(X), 0), so the backward makes a single
+// pass over the points.
+struct KabschFactors {
+  static constexpr int kRows = 7;
+  static constexpr int kXMean = 4, kYMean = 5, kStats = 6;
+  PolarFactors polar;
+  KabschStats stats;
+
+  template <typename T>
+  PROCRUSTES_HD void store(T* p) const {
+    polar.store(p);
+    store_vec3(stats.x_mean, p + 3 * kXMean);
+    store_vec3(stats.y_mean, p + 3 * kYMean);
+    p[3 * kStats + 0] = static_cast<T>(stats.weight_sum);
+    p[3 * kStats + 1] = static_cast<T>(stats.x_var);
+    p[3 * kStats + 2] = static_cast<T>(0);
+  }
+  template <typename T>
+  PROCRUSTES_HD static KabschFactors load(const T* p) {
+    KabschFactors f;
+    f.polar = PolarFactors::load(p);
+    f.stats.x_mean = load_vec3(p + 3 * kXMean);
+    f.stats.y_mean = load_vec3(p + 3 * kYMean);
+    f.stats.weight_sum = static_cast<double>(p[3 * kStats + 0]);
+    f.stats.x_var = static_cast<double>(p[3 * kStats + 1]);
+    return f;
+  }
+};
+
+// gpa_step, per frame: the polar rows, the frame's weighted centroid c, and (W, 0, 0).
+struct StepFactors {
+  static constexpr int kRows = 6;
+  static constexpr int kCentroid = 4, kStats = 5;
+  PolarFactors polar;
+  Vec3 centroid;
+  double weight_sum = 0.0;
+
+  template <typename T>
+  PROCRUSTES_HD void store(T* p) const {
+    polar.store(p);
+    store_vec3(centroid, p + 3 * kCentroid);
+    p[3 * kStats + 0] = static_cast<T>(weight_sum);
+    p[3 * kStats + 1] = static_cast<T>(0);
+    p[3 * kStats + 2] = static_cast<T>(0);
+  }
+  template <typename T>
+  PROCRUSTES_HD static StepFactors load(const T* p) {
+    StepFactors f;
+    f.polar = PolarFactors::load(p);
+    f.centroid = load_vec3(p + 3 * kCentroid);
+    f.weight_sum = static_cast<double>(p[3 * kStats + 0]);
+    return f;
+  }
+};
+
+}  // namespace core
+}  // namespace procrustes

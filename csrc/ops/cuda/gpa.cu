@@ -1,0 +1,137 @@
+// CUDA kernel of gpa: one block per sequence, frames and points spread over the block's
+// threads, the whole iteration in one launch, reductions through shared memory
+// (docs/cuda.md). The per-frame and per-point math is csrc/core/gpa.h, as on the CPU.
+#include <limits>
+
+#include "../../core/gpa.h"
+#include "launch.cuh"
+
+namespace procrustes {
+namespace ops {
+namespace cuda {
+namespace {
+
+using core::Mat3;
+
+constexpr int kGpaThreads = 128;  // per sequence (a power of two: the block reduction halves it)
+
+template <typename T>
+__device__ void gpa_fit_frames_block(const T* w, const core::GpaScratch& sc, int64_t F, int64_t P, bool scale,
+                                     double* buffer) {
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x)
+    core::gpa_store_fit(core::polar3(core::gpa_frame_covariance(w, P, i, sc), false), scale, i, sc);
+  __syncthreads();
+  if (scale) {
+    double local_before = 0.0, local_after = 0.0;
+    for (int64_t i = threadIdx.x; i < F; i += blockDim.x) {
+      local_before += sc.norm2[i];
+      local_after += sc.s[i] * sc.s[i] * sc.norm2[i];
+    }
+    const double before = block_sum(local_before, buffer);
+    const double after = block_sum(local_after, buffer);
+    const double k = core::gower_factor(before, after);
+    for (int64_t i = threadIdx.x; i < F; i += blockDim.x) sc.s[i] *= k;
+    __syncthreads();
+  }
+}
+
+template <typename T>
+__global__ void gpa_kernel(const T* S, const T* w, int64_t F, int64_t P, core::GpaOptions opt, double* scratch,
+                           T* aligned, T* rotations, T* translations, T* scales, T* mean, int64_t* n_iter,
+                           bool* converged, int* negative_weight) {
+  __shared__ double buffer[kGpaThreads];
+  const int64_t b = blockIdx.x;
+  const T* Sb = S + 3 * F * P * b;
+  const T* wb = w == nullptr ? nullptr : w + F * P * b;
+  T* ab = aligned + 3 * F * P * b;
+  T* rb = rotations + 9 * F * b;
+  T* tb = translations + 3 * F * b;
+  T* sb = scales + F * b;
+  T* mb = mean + 3 * P * b;
+  core::GpaScratch sc = core::gpa_scratch_at(scratch + core::gpa_scratch_doubles(F, P) * b, F, P);
+
+  double local = 0.0;
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) local += core::gpa_centre_frame(Sb, wb, P, opt.center, i, sc);
+  bool bad_weight = false;
+  if (wb != nullptr)
+    for (int64_t k = threadIdx.x; k < F * P; k += blockDim.x) bad_weight = bad_weight || wb[k] < T(0);
+  if (bad_weight) atomicOr(negative_weight, 1);
+  const double total = block_sum(local + (bad_weight ? std::numeric_limits<double>::quiet_NaN() : 0.0), buffer);
+  if (!isfinite(total)) {  // block-uniform: every thread leaves here together
+    if (threadIdx.x == 0) {
+      core::gpa_fill_nan(F, P, ab, rb, tb, sb, mb);
+      n_iter[b] = 0;
+      converged[b] = false;
+    }
+    return;
+  }
+  for (int64_t p = threadIdx.x; p < P; p += blockDim.x) core::gpa_init_point(wb, F, P, opt.init_mean, p, sc);
+  __syncthreads();
+
+  int64_t iterations = 0;
+  bool done = false;
+  for (int64_t it = 1; it <= opt.max_iter; ++it) {
+    gpa_fit_frames_block(wb, sc, F, P, opt.scale, buffer);
+    double change = 0.0, seen = 0.0;
+    for (int64_t p = threadIdx.x; p < P; p += blockDim.x) {
+      const double d = core::gpa_update_point(wb, F, P, p, sc);
+      if (d >= 0.0) change += d, seen += 1.0;
+    }
+    change = block_sum(change, buffer);
+    seen = block_sum(seen, buffer);
+    double* tmp = sc.M;  // every thread swaps its own copy of the pointers
+    sc.M = sc.M_next;
+    sc.M_next = tmp;
+    iterations = it;
+    if ((seen > 0.0 ? change / (3.0 * seen) : 0.0) < opt.tol) {
+      done = true;
+      break;
+    }
+  }
+  gpa_fit_frames_block(wb, sc, F, P, opt.scale, buffer);  // the last fit against the final mean
+  const Mat3 Q = core::load_rotation(sc.R).transpose();
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) core::gpa_write_frame(Q, P, i, sc, ab, rb, tb, sb);
+  for (int64_t p = threadIdx.x; p < P; p += blockDim.x) core::gpa_write_point(Q, sc.M, p, mb);
+  if (threadIdx.x == 0) {
+    n_iter[b] = iterations;
+    converged[b] = done;
+  }
+}
+
+using GpaOutputs = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>;
+
+GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64_t max_iter, bool scale, bool center,
+               bool init_mean) {
+  constexpr const char* op = "gpa";
+  const auto [B, F, P] = check_gpa(op, S_in, w_in, max_iter);
+  const DeviceScope scope(S_in);
+  const Tensor S = torch::stable::contiguous(S_in);
+  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
+  Tensor aligned = empty_like_device(S, {B, F, P, 3}), rotations = empty_like_device(S, {B, F, 3, 3});
+  Tensor translations = empty_like_device(S, {B, F, 3}), scales = empty_like_device(S, {B, F});
+  Tensor mean = empty_like_device(S, {B, P, 3});
+  Tensor n_iter = empty_like_device(S, {B}, ScalarType::Long), converged = empty_like_device(S, {B}, ScalarType::Bool);
+  if (B == 0) return {aligned, rotations, translations, scales, mean, n_iter, converged};
+  Tensor scratch = empty_like_device(S, {B, core::gpa_scratch_doubles(F, P)}, ScalarType::Double);
+  core::GpaOptions options;
+  options.tol = tol, options.max_iter = max_iter, options.scale = scale, options.center = center;
+  options.init_mean = init_mean;
+  const NegativeWeightFlag negative_weight(S, has_value(w));
+  dispatch_floating(S.scalar_type(), op, [&](auto tag) {
+    using T = decltype(tag);
+    gpa_kernel<T><<<static_cast<unsigned>(B), kGpaThreads, 0, current_stream(S)>>>(
+        const_data<T>(S), const_data<T>(w), F, P, options, mutable_data<double>(scratch), mutable_data<T>(aligned),
+        mutable_data<T>(rotations), mutable_data<T>(translations), mutable_data<T>(scales), mutable_data<T>(mean),
+        mutable_data<int64_t>(n_iter), mutable_data<bool>(converged), negative_weight.device_ptr());
+  });
+  check_launch(op);
+  negative_weight.raise_if_set(op);
+  return {aligned, rotations, translations, scales, mean, n_iter, converged};
+}
+
+}  // namespace
+}  // namespace cuda
+}  // namespace ops
+}  // namespace procrustes
+
+STABLE_TORCH_LIBRARY_IMPL(procrustes, CUDA, m) { m.impl("gpa", TORCH_BOX(&procrustes::ops::cuda::gpa)); }

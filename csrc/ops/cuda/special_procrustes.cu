@@ -1,0 +1,83 @@
+// CUDA kernels of special_procrustes and its backward: one thread per matrix, the math of
+// csrc/core/polar3.h (the same code the CPU tests exercise).
+#include "../../core/layout.h"
+#include "../../core/polar3.h"
+#include "launch.cuh"
+
+namespace procrustes {
+namespace ops {
+namespace cuda {
+namespace {
+
+using core::Mat3;
+using core::PolarFactors;
+
+template <typename T>
+__global__ void special_procrustes_kernel(const T* M, T* R, T* factors, int64_t B, bool allow_reflection) {
+  const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (b >= B) return;
+  constexpr int64_t kF = 3 * PolarFactors::kRows;
+  const Mat3 A = core::load_mat3(M + 9 * b);
+  if (!isfinite(A.sum())) {
+    core::fill_nan(R + 9 * b, 9);
+    core::fill_nan(factors + kF * b, kF);
+    return;
+  }
+  const core::Polar3 polar = core::polar3(A, allow_reflection);
+  core::store_mat3(polar.R, R + 9 * b);
+  PolarFactors{polar.V, polar.sigma_p}.store(factors + kF * b);
+}
+
+template <typename T>
+__global__ void special_procrustes_backward_kernel(const T* G, const T* R, const T* factors, T* grad_M, int64_t B) {
+  const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (b >= B) return;
+  const PolarFactors f = PolarFactors::load(factors + 3 * PolarFactors::kRows * b);
+  core::store_mat3(core::polar3_vjp(core::load_mat3(G + 9 * b), core::load_mat3(R + 9 * b), f.V, f.sigma_p),
+                   grad_M + 9 * b);
+}
+
+std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_reflection) {
+  constexpr const char* op = "special_procrustes";
+  const int64_t B = check_special_procrustes(op, M_in);
+  const DeviceScope scope(M_in);
+  const Tensor M = torch::stable::contiguous(M_in);
+  Tensor R = empty_like_device(M, {B, 3, 3}), factors = empty_like_device(M, {B, PolarFactors::kRows, 3});
+  if (B == 0) return {R, factors};
+  dispatch_floating(M.scalar_type(), op, [&](auto tag) {
+    using T = decltype(tag);
+    special_procrustes_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(M)>>>(
+        const_data<T>(M), mutable_data<T>(R), mutable_data<T>(factors), B, allow_reflection);
+  });
+  check_launch(op);
+  return {R, factors};
+}
+
+Tensor special_procrustes_backward(const Tensor& grad_R_in, const Tensor& M, const Tensor& R_in,
+                                   const Tensor& factors_in, bool /*allow_reflection*/) {
+  constexpr const char* op = "special_procrustes_backward";
+  const int64_t B = check_special_procrustes_backward(op, grad_R_in, M, R_in, factors_in);
+  const DeviceScope scope(M);
+  const ScalarType dtype = M.scalar_type();
+  const Tensor G = contiguous_as(grad_R_in, dtype), R = contiguous_as(R_in, dtype),
+               factors = contiguous_as(factors_in, dtype);
+  Tensor grad_M = empty_like_device(M, {B, 3, 3});
+  if (B == 0) return grad_M;
+  dispatch_floating(dtype, op, [&](auto tag) {
+    using T = decltype(tag);
+    special_procrustes_backward_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(M)>>>(
+        const_data<T>(G), const_data<T>(R), const_data<T>(factors), mutable_data<T>(grad_M), B);
+  });
+  check_launch(op);
+  return grad_M;
+}
+
+}  // namespace
+}  // namespace cuda
+}  // namespace ops
+}  // namespace procrustes
+
+STABLE_TORCH_LIBRARY_IMPL(procrustes, CUDA, m) {
+  m.impl("special_procrustes", TORCH_BOX(&procrustes::ops::cuda::special_procrustes));
+  m.impl("special_procrustes_backward", TORCH_BOX(&procrustes::ops::cuda::special_procrustes_backward));
+}

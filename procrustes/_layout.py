@@ -1,0 +1,62 @@
+"""Python mirror of csrc/core/layout.h: the saved state ("factors") each forward op hands to
+its backward, as named rows of a (..., rows, 3) tensor.
+
+The fake kernels take their shapes from here and the reference kernels pack and unpack with
+it; tests/test_layout.py checks these rows against the C++ header and against real kernel
+output, so the two definitions cannot drift.
+"""
+from __future__ import annotations
+
+from typing import Dict, NamedTuple, Tuple, Union
+
+import torch
+
+Field = Union[slice, int, Tuple[int, int]]  # rows, one row (a 3-vector), or one (row, column) scalar
+
+
+class Layout(NamedTuple):
+    name: str  # the C++ struct
+    rows: int
+    fields: Dict[str, Field]
+
+    def get(self, factors: torch.Tensor, field: str) -> torch.Tensor:
+        where = self.fields[field]
+        if isinstance(where, tuple):
+            return factors[..., where[0], where[1]]
+        return factors[..., where, :]
+
+    def pack(self, **values: torch.Tensor) -> torch.Tensor:
+        """Factors from every field (missing scalar columns are zero)."""
+        missing = set(self.fields) - set(values)
+        if missing:
+            raise ValueError(f"{self.name}: missing fields {sorted(missing)}")
+        return torch.stack([self._row(row, values) for row in range(self.rows)], dim=-2)
+
+    def _row(self, row, values):
+        scalars = [None, None, None]
+        for field, where in self.fields.items():
+            value = values[field]
+            if isinstance(where, slice) and where.start <= row < where.stop:
+                return value[..., row - where.start, :]
+            if isinstance(where, int) and where == row:
+                return value
+            if isinstance(where, tuple) and where[0] == row:
+                scalars[where[1]] = value
+        ref = next(v for v in scalars if v is not None)
+        return torch.stack([torch.zeros_like(ref) if v is None else v for v in scalars], dim=-1)
+
+
+POLAR = Layout("PolarFactors", 4, {"V": slice(0, 3), "sigma_p": 3})
+KABSCH = Layout(
+    "KabschFactors",
+    7,
+    {"V": slice(0, 3), "sigma_p": 3, "x_mean": 4, "y_mean": 5, "weight_sum": (6, 0), "x_var": (6, 1)},
+)
+STEP = Layout("StepFactors", 6, {"V": slice(0, 3), "sigma_p": 3, "centroid": 4, "weight_sum": (5, 0)})
+
+LAYOUTS = (POLAR, KABSCH, STEP)
+
+
+def polar_part(factors: torch.Tensor) -> torch.Tensor:
+    """The PolarFactors rows that KABSCH and STEP begin with (V; sigma')."""
+    return factors[..., : POLAR.rows, :]

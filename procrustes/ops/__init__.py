@@ -1,0 +1,12 @@
+"""Every op of ``torch.ops.procrustes``, one module each: schema, fake kernel, autograd
+registration, reference kernel and sample inputs live together (extension-cpp's layout).
+
+``OP_MODULES`` lists them; the generic tests (opcheck, gradients, reference parity) iterate it,
+so a new op module added here is tested without further edits.
+"""
+from .. import _library
+from . import gpa, gpa_step, kabsch, special_procrustes
+
+OP_MODULES = (special_procrustes, kabsch, gpa_step, gpa)
+
+_library.install_fallbacks()

@@ -1,0 +1,133 @@
+"""The ``gpa_step`` op (one Procrustes step of every frame against a fixed, detached reference:
+the differentiable part of the GPA layer's one_step mode) and its backward.
+
+Kernels: csrc/ops/cpu/gpa_step.cpp and csrc/ops/cuda/gpa_step.cu over csrc/core/gpa_step.h.
+Saved state: ``_layout.STEP``. Derivation: the header of csrc/core/gpa_step.h and docs/gpa.md.
+"""
+from __future__ import annotations
+
+import torch
+
+from .. import _layout, _library
+from .. import reference as oracle
+from ..reference_gpa import centre_frames, pose_outputs, special_polar
+from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros
+from .special_procrustes import polar_vjp_from_factors
+
+
+def gpa_step_composite(S, weights, mean, polar=special_polar):
+    """(aligned, R, t) from torch ops and the differentiable polar op (centred frames, no scale)."""
+    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    c, X = centre_frames(S, w, True)
+    R = polar(torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X))
+    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
+    return aligned, R, t
+
+
+def reference_kernel(S, weights, mean):
+    """(aligned, R, t, factors) by torch.linalg.svd."""
+    if weights is not None and bool((weights < 0).any()):
+        raise ValueError("gpa_step: weights must be non-negative; got a negative weight")
+    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    c, X = centre_frames(S, w, True)
+    C = torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X)
+    R, polar_factors = oracle.special_procrustes_svd(C)
+    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
+    P = _layout.POLAR
+    factors = _layout.STEP.pack(
+        V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), centroid=c, weight_sum=w.sum(-1)
+    )
+    return contiguous_outputs((aligned, R, t, factors))
+
+
+def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R, factors):
+    """Torch twin of csrc/core/gpa_step.h's backward: (grad_S, grad_weights)."""
+    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    c, W = _layout.STEP.get(factors, "centroid"), _layout.STEP.get(factors, "weight_sum")
+    X = S - c[..., None, :]
+    G_R = grad_R + grad_aligned.mT @ X - grad_t[..., :, None] * c[..., None, :]
+    G_C = polar_vjp_from_factors(G_R, R, _layout.polar_part(factors))
+    g_X = grad_aligned @ R + w[..., None] * torch.einsum("bfji,bpj->bfpi", G_C, mean)
+    h = -(R.mT @ grad_t[..., None])[..., 0] - g_X.sum(-2)
+    inv_W = oracle._safe_reciprocal(W)
+    grad_S = g_X + (w * inv_W[..., None])[..., None] * h[..., None, :]
+    if weights is None:
+        return contiguous_outputs((grad_S, S.new_empty(0)))
+    grad_w = torch.einsum("bpi,bfij,bfpj->bfp", mean, G_C, X) + (X * h[..., None, :]).sum(-1) * inv_W[..., None]
+    return contiguous_outputs((grad_S, grad_w))
+
+
+FORWARD = _library.define(
+    "gpa_step(Tensor S, Tensor? weights, Tensor mean) -> (Tensor, Tensor, Tensor, Tensor)", reference_kernel
+)
+BACKWARD = _library.define(
+    "gpa_step_backward(Tensor grad_aligned, Tensor grad_R, Tensor grad_t, Tensor S, Tensor? weights, Tensor mean, "
+    "Tensor R, Tensor factors) -> (Tensor, Tensor)",
+    reference_backward_kernel,
+)
+
+
+@torch.library.register_fake(f"procrustes::{FORWARD}")
+def _fake(S, weights, mean):
+    torch._check(S.dim() == 4 and S.shape[3] == 3)
+    B, F, P = S.shape[0], S.shape[1], S.shape[2]
+    return S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F, _layout.STEP.rows, 3)
+
+
+@torch.library.register_fake(f"procrustes::{BACKWARD}")
+def _backward_fake(grad_aligned, grad_R, grad_t, S, weights, mean, R, factors):
+    return S.new_empty(S.shape), (S.new_empty(weights.shape) if weights is not None else S.new_empty(0))
+
+
+def _setup(ctx, inputs, output):
+    S, weights, mean = inputs
+    aligned, R, t, factors = output
+    ctx.save_for_backward(S, weights, mean, R, factors)
+
+
+def _backward(ctx, g_aligned, g_R, g_t, g_factors):
+    S, weights, mean, R, factors = ctx.saved_tensors
+    grad_S, grad_w = torch.ops.procrustes.gpa_step_backward(
+        or_zeros(g_aligned, S), or_zeros(g_R, R), or_zeros(g_t, R[..., 0]), S, weights, mean, R, factors
+    )
+    # `mean` is the detached reference by design: no gradient.
+    return grad_S, (grad_w if weights is not None else None), None
+
+
+def _backward_setup(ctx, inputs, output):
+    g_aligned, g_R, g_t, S, weights, mean, R, factors = inputs
+    ctx.has_weights = weights is not None
+    ctx.save_for_backward(g_aligned, g_R, g_t, S, weights, mean)
+
+
+def _double_backward(ctx, gg_S, gg_w):
+    g_aligned, g_R, g_t, S, weights, mean = ctx.saved_tensors
+    n_fwd = 2 if ctx.has_weights else 1
+
+    def first_order(ga, gr, gt, *fwd_inputs):
+        w = fwd_inputs[1] if ctx.has_weights else None
+        outs = gpa_step_composite(fwd_inputs[0], w, mean.detach())
+        return first_order_grads(outs, fwd_inputs, (ga, gr, gt))
+
+    inputs = (g_aligned, g_R, g_t, S) + ((weights,) if ctx.has_weights else ())
+    grads = differentiate(first_order, inputs, (gg_S, gg_w)[:n_fwd])
+    d_w = grads[4] if ctx.has_weights else None
+    return grads[0], grads[1], grads[2], grads[3], d_w, None, None, None
+
+
+torch.library.register_autograd(f"procrustes::{FORWARD}", _backward, setup_context=_setup)
+torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, setup_context=_backward_setup)
+
+
+def samples(device="cpu", dtype=torch.float64):
+    g = torch.Generator().manual_seed(2)
+    S = torch.randn(2, 3, 5, 3, generator=g, dtype=dtype).to(device)
+    w = torch.rand(2, 3, 5, generator=g, dtype=dtype).add(0.5).to(device)
+    mean = S.mean(1) + 0.1
+    aligned, R, t, factors = torch.ops.procrustes.gpa_step(S, w, mean)
+    grads = [torch.randn(x.shape, generator=g, dtype=dtype).to(device) for x in (aligned, R, t)]
+    return [
+        (FORWARD, (S, None, mean)),
+        (FORWARD, (S, w, mean)),
+        (BACKWARD, (*grads, S, w, mean, R, factors)),
+    ]
