@@ -79,7 +79,8 @@ def extension():
             "procrustes._C",
             cpp_sources + cuda_sources,
             include_dirs=include_dirs,
-            define_macros=[("PROCRUSTES_WITH_CUDA", "1")],
+            # USE_CUDA exposes the CUDA part of the stable C shim (the current stream).
+            define_macros=[("PROCRUSTES_WITH_CUDA", "1"), ("USE_CUDA", "1")],
             extra_compile_args={"cxx": cxx_flags, "nvcc": nvcc_flags},
             py_limited_api=True,
         )

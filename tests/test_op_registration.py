@@ -1,12 +1,9 @@
-"""torch.library.opcheck on every op, and torch.compile(fullgraph=True) over the public API."""
+"""torch.compile(fullgraph=True) over the public API (opcheck of every op: test_ops_generic.py)."""
 import pytest
 import torch
 
 import procrustes
 from helpers import well_conditioned
-
-ops = torch.ops.procrustes
-
 
 def _kabsch_args(dtype, weighted, requires_grad, B=3, P=7):
     g = torch.Generator().manual_seed(0)
@@ -19,49 +16,6 @@ def _kabsch_args(dtype, weighted, requires_grad, B=3, P=7):
         if w is not None:
             w.requires_grad_()
     return X, Y, w
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("requires_grad", [False, True])
-@pytest.mark.parametrize("allow_reflection", [False, True])
-def test_opcheck_special_procrustes(dtype, requires_grad, allow_reflection):
-    M = well_conditioned(4).to(dtype).requires_grad_(requires_grad)
-    torch.library.opcheck(ops.special_procrustes, (M, allow_reflection))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_opcheck_special_procrustes_backward(dtype):
-    M = well_conditioned(4).to(dtype)
-    R, factors = ops.special_procrustes(M, False)
-    G = torch.randn(4, 3, 3, dtype=dtype)
-    torch.library.opcheck(ops.special_procrustes_backward, (G, M, R, factors, False))
-    torch.library.opcheck(
-        ops.special_procrustes_backward, (G.requires_grad_(), M.requires_grad_(), R, factors, False)
-    )
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("weighted", [False, True])
-@pytest.mark.parametrize("requires_grad", [False, True])
-@pytest.mark.parametrize("scale", [False, True])
-def test_opcheck_kabsch(dtype, weighted, requires_grad, scale):
-    X, Y, w = _kabsch_args(dtype, weighted, requires_grad)
-    torch.library.opcheck(ops.kabsch, (X, Y, w, scale, False))
-
-
-@pytest.mark.parametrize("weighted", [False, True])
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_opcheck_kabsch_backward(weighted, requires_grad):
-    X, Y, w = _kabsch_args(torch.float64, weighted, False)
-    R, t, s, factors = ops.kabsch(X, Y, w, True, False)
-    g = torch.Generator().manual_seed(1)
-    gR = torch.randn(3, 3, 3, dtype=torch.float64, generator=g)
-    gt = torch.randn(3, 3, dtype=torch.float64, generator=g)
-    gs = torch.randn(3, dtype=torch.float64, generator=g)
-    if requires_grad:
-        for a in (gR, gt, gs, X, Y) + ((w,) if w is not None else ()):
-            a.requires_grad_()
-    torch.library.opcheck(ops.kabsch_backward, (gR, gt, gs, X, Y, w, R, s, factors, True, False))
 
 
 @pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
@@ -94,3 +48,24 @@ def test_compile_with_leading_batch_dims_and_dynamic_shapes():
     for B in (2, 5):
         X, Y = torch.randn(B, 3, 11, 3), torch.randn(B, 3, 11, 3)
         torch.testing.assert_close(fn(X, Y), procrustes.kabsch(X, Y).rotation)
+
+
+def test_compile_fullgraph_with_strided_inputs():
+    """Transposed views: the fakes must promise the contiguous outputs the kernels return."""
+    torch._dynamo.reset()
+
+    def loss_fn(Xt, Yt, St):
+        X, Y, S = Xt.transpose(-1, -2), Yt.transpose(-1, -2), St.transpose(-1, -2)
+        R, t, s = procrustes.kabsch(X, Y, scale=True)
+        aligned = procrustes.gpa(S).aligned
+        return R.sum() + t.square().sum() + s.sum() + aligned.square().sum()
+
+    compiled = torch.compile(loss_fn, fullgraph=True, backend="aot_eager")
+    g = torch.Generator().manual_seed(5)
+    Xt = torch.randn(4, 3, 9, generator=g, requires_grad=True)
+    Yt = torch.randn(4, 3, 9, generator=g, requires_grad=True)
+    St = torch.randn(2, 5, 3, 7, generator=g, requires_grad=True)
+    expected = torch.autograd.grad(loss_fn(Xt, Yt, St), (Xt, Yt, St))
+    got = torch.autograd.grad(compiled(Xt, Yt, St), (Xt, Yt, St))
+    for a, b in zip(got, expected):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)

@@ -40,6 +40,25 @@ def _fake(S, weights, tol, max_iter, scale, center, init_mean):
     )  # fmt: skip
 
 
+# Outputs that are unique functions of the inputs, so compiled and reference kernels must agree
+# on them (the saved factors hold singular vectors, unique only up to sign).
+COMPARED_OUTPUTS = {FORWARD: (0, 1, 2, 3, 4, 5, 6)}
+
+
+def _not_differentiable(ctx, *grads):
+    raise RuntimeError(
+        "procrustes::gpa is not differentiable itself: call procrustes.gpa(..., backward=...) or "
+        "procrustes.GPALayer, which wrap it in one of the backward modes (docs/gpa.md)"
+    )
+
+
+def _setup(ctx, inputs, output):
+    pass
+
+
+torch.library.register_autograd(f"procrustes::{FORWARD}", _not_differentiable, setup_context=_setup)
+
+
 def samples(device="cpu", dtype=torch.float64):
     g = torch.Generator().manual_seed(3)
     S = torch.randn(2, 4, 6, 3, generator=g, dtype=dtype).to(device)

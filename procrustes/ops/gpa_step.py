@@ -119,6 +119,13 @@ torch.library.register_autograd(f"procrustes::{FORWARD}", _backward, setup_conte
 torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, setup_context=_backward_setup)
 
 
+# Outputs that are unique functions of the inputs, so compiled and reference kernels must agree
+# on them (the saved factors hold singular vectors, unique only up to sign).
+COMPARED_OUTPUTS = {FORWARD: (0, 1, 2), BACKWARD: (0, 1)}
+# The reference shape `mean` is detached by design (docs/gpa.md, one_step): no gradient.
+DETACHED_ARGUMENTS = {FORWARD: (2,)}
+
+
 def samples(device="cpu", dtype=torch.float64):
     g = torch.Generator().manual_seed(2)
     S = torch.randn(2, 3, 5, 3, generator=g, dtype=dtype).to(device)

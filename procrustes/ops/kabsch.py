@@ -155,6 +155,11 @@ torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, set
 # ---------------------------------------------------------------------------------------------
 # sample inputs
 # ---------------------------------------------------------------------------------------------
+# Outputs that are unique functions of the inputs, so compiled and reference kernels must agree
+# on them (the saved factors hold singular vectors, unique only up to sign).
+COMPARED_OUTPUTS = {FORWARD: (0, 1, 2), BACKWARD: (0, 1, 2)}
+
+
 def samples(device="cpu", dtype=torch.float64):
     g = torch.Generator().manual_seed(1)
     X = torch.randn(3, 6, 3, generator=g, dtype=dtype).to(device)

@@ -123,6 +123,11 @@ torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, set
 # ---------------------------------------------------------------------------------------------
 # sample inputs, for the generic opcheck and gradient tests
 # ---------------------------------------------------------------------------------------------
+# Outputs that are unique functions of the inputs, so compiled and reference kernels must agree
+# on them (the saved factors hold singular vectors, unique only up to sign).
+COMPARED_OUTPUTS = {FORWARD: (0,), BACKWARD: (0,)}
+
+
 def samples(device="cpu", dtype=torch.float64):
     """(op name, args) pairs that exercise both ops, well conditioned (gradcheck-safe)."""
     g = torch.Generator().manual_seed(0)

@@ -1,0 +1,78 @@
+"""Every op of every module in procrustes.ops, from its own sample inputs: opcheck (schema,
+fake kernel, autograd registration), parity of the serving kernel with the op's pure-PyTorch
+reference kernel, and float64 gradcheck/gradgradcheck through the differentiable ops. A new op
+module listed in procrustes.ops.OP_MODULES is covered without edits here."""
+import pytest
+import torch
+
+from procrustes import _library
+from procrustes.ops import OP_MODULES
+
+CASES = [
+    pytest.param(module, name, index, id=f"{name}-{index}")
+    for module in OP_MODULES
+    for index, (name, _) in enumerate(module.samples())
+]
+
+
+def _sample(module, index):
+    name, args = module.samples()[index]
+    return getattr(torch.ops.procrustes, name).default, args
+
+
+def _with_grad(args):
+    return tuple(a.detach().requires_grad_() if isinstance(a, torch.Tensor) and a.is_floating_point() else a
+                 for a in args)
+
+
+@pytest.mark.parametrize("module, name, index", CASES)
+def test_opcheck(module, name, index):
+    op, args = _sample(module, index)
+    torch.library.opcheck(op, args)
+    if name != "gpa":  # no autograd formula by design (test_gpa_op_refuses_backward)
+        torch.library.opcheck(op, _with_grad(args))
+
+
+def test_gpa_op_refuses_backward():
+    from procrustes.ops import gpa
+
+    op, args = _sample(gpa, 0)
+    out = op(*_with_grad(args))
+    with pytest.raises(RuntimeError, match="not differentiable itself"):
+        out[0].sum().backward()
+
+
+@pytest.mark.parametrize("module, name, index", CASES)
+def test_serving_kernel_matches_the_reference_kernel(module, name, index):
+    op, args = _sample(module, index)
+    served = op(*args)
+    reference = _library._FALLBACKS[name](*args)
+    served = served if isinstance(served, tuple) else (served,)
+    reference = reference if isinstance(reference, tuple) else (reference,)
+    for k in module.COMPARED_OUTPUTS[name]:
+        torch.testing.assert_close(served[k], reference[k], atol=1e-9, rtol=1e-9, msg=f"{name} output {k}")
+
+
+# The forward ops with an autograd formula. A backward op is only meaningful with the R and
+# factors of its own forward, so its derivative is checked here as the forward's second one.
+DIFFERENTIABLE = [case for case in CASES if case.values[1] != "gpa" and not case.values[1].endswith("_backward")]
+
+
+@pytest.mark.parametrize("module, name, index", DIFFERENTIABLE)
+def test_gradients_float64(module, name, index):
+    op, args = _sample(module, index)
+    detached = getattr(module, "DETACHED_ARGUMENTS", {}).get(name, ())
+    positions = [i for i, a in enumerate(args)
+                 if isinstance(a, torch.Tensor) and a.is_floating_point() and i not in detached]
+
+    def fn(*xs):
+        full = list(args)
+        for i, x in zip(positions, xs):
+            full[i] = x
+        out = op(*full)
+        out = out if isinstance(out, tuple) else (out,)
+        return tuple(out[k] for k in module.COMPARED_OUTPUTS[name])
+
+    inputs = tuple(args[i].detach().requires_grad_() for i in positions)
+    assert torch.autograd.gradcheck(fn, inputs, fast_mode=True)
+    assert torch.autograd.gradgradcheck(fn, inputs, fast_mode=True)
