@@ -1,6 +1,7 @@
 """Command line: ``nrsfm`` (or ``python -m nrsfm_models``) with subcommands
 
-  train    train one configuration: ``--config FILE.json``, ``--set key=value`` overrides,
+  train    train one configuration: ``--config NAME`` (a bundled config, e.g. akhter) or
+           ``--config FILE.json``, ``--set key=value`` overrides,
            ``--resume`` (continue from the run folder's checkpoint), ``--until STEP``;
            runs unchanged under ``torchrun --nproc_per_node N`` (gloo on CPU, nccl on GPU)
   eval     score a run folder's model on its sequences (or on ``--sequence``), write plots
@@ -9,6 +10,9 @@
   ablate   the paper's ablation rows (Table 3) on bundled sequences
   accuracy the full model and the C3DPO baseline on the five Akhter sequences against BMM
   results  accuracy + ablate, written to docs/results.md (the one command behind that file)
+
+Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
+(the copies in bundled/npz), ``akhter2008/drink.mat``, ``cmu_mocap_bvh/scaled_131_01.bvh``.
 """
 from __future__ import annotations
 
@@ -20,15 +24,16 @@ from pathlib import Path
 
 from . import experiments
 from .config import TrainConfig, config_from_dict, load_config, parse_overrides
+from .data.sequence import DataError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def config_from_args(args) -> TrainConfig:
-    cfg = load_config(args.config) if args.config else TrainConfig()
     try:
+        cfg = load_config(args.config) if args.config else TrainConfig()
         return config_from_dict(parse_overrides(args.set), cfg)
-    except ValueError as exc:
+    except (FileNotFoundError, ValueError) as exc:  # a missing or malformed config: a message, no traceback
         raise SystemExit(str(exc)) from None
 
 
@@ -60,7 +65,8 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="nrsfm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train one configuration")
-    t.add_argument("--config", help="JSON file of TrainConfig fields")
+    t.add_argument("--config", help="a bundled config's name (e.g. akhter; a wrong name lists them) or a JSON "
+                                    "file of TrainConfig fields")
     t.add_argument("--set", action="append", help="override one field, e.g. --set steps=500")
     t.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
     t.add_argument("--until", type=int, help="stop (with a checkpoint) after this step")
@@ -72,7 +78,7 @@ def main(argv=None) -> None:
     e.add_argument("--no-plots", action="store_true")
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
-    d.add_argument("--sequence", default="data/npz/akhter_drink.npz")
+    d.add_argument("--sequence", default=TrainConfig.sequence, help="a file or a bundled name (default %(default)s)")
     d.add_argument("--out-dir", default="runs/demo")
     for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
                                   ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
@@ -88,6 +94,13 @@ def main(argv=None) -> None:
             for key, value in experiments.ACCURACY_WINDOWS.items():
                 a.add_argument(f"--{key}", type=int, default=value, help=f"training {key} (default {value})")
     args = parser.parse_args(argv)
+    try:
+        _run(args)
+    except DataError as exc:  # an unknown sequence name or an unreadable data file: a message, no traceback
+        raise SystemExit(str(exc)) from None
+
+
+def _run(args) -> None:
     if args.command == "train":
         _train(args)
     elif args.command == "eval":

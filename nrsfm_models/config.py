@@ -10,13 +10,16 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Union
 
+from .resources import config_path
+
 GPA_BACKWARDS = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
 
 
 @dataclass
 class TrainConfig:
-    # data: one path or a list of paths (.mat, .npz, .bvh) with the same number of points
-    sequence: Union[str, list] = "data/npz/akhter_drink.npz"
+    # data: one sequence or a list with the same number of points; each a file (.mat, .npz, .bvh)
+    # or a bundled name (resources.py: "akhter_drink", "cmu_mocap_bvh/scaled_131_01.bvh")
+    sequence: Union[str, list] = "akhter_drink"
     window: int = 32
     stride: int = 8
     augment_inplane: float = 0.0  # C3DPO's in-plane rotation augmentation: max angle, radians
@@ -81,12 +84,11 @@ def config_from_dict(values: dict, base: TrainConfig = None) -> TrainConfig:
     return replace(base or TrainConfig(), **values)
 
 
-def load_config(path) -> TrainConfig:
-    path = Path(path)
+def load_config(reference) -> TrainConfig:
+    """A JSON file of TrainConfig fields, or a bundled config's name (resources.config_path)."""
+    path = config_path(reference)
     try:
         values = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"config file {path} does not exist") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
     if not isinstance(values, dict):

@@ -14,13 +14,12 @@ import torch
 
 from .config import TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
 DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 
 # What every experiment shares unless it says otherwise: 16 windows of 32 frames, stride 8, Adam
 # 1e-3 with a x0.1 step at 80 % of the run, and the scale-free nuclear term with beta = 1 (the
 # paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
-# docs/results.md; its row is in the ablation table). configs/akhter.json is the same run.
+# docs/results.md; its row is in the ablation table). the bundled config akhter.json is the same run.
 BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
@@ -41,7 +40,9 @@ ABLATIONS = {
     "Ours with the paper's nuclear term (`‖Ŝ‖_* / F`, beta 0.1)": {"nuclear_scale_free": False, "beta": 0.1},
     "C3DPO baseline (no context, no GPA)": C3DPO_BASELINE,
 }
-ABLATION_SEQUENCES = ("data/npz/akhter_drink.npz", "data/npz/akhter_pickup.npz", "data/cmu_mocap_bvh/scaled_131_01.bvh")
+# Bundled sequence names (resources.py). The CMU one is the BVH itself (every 4th frame, seeded
+# trajectory cameras: training.load_sequence), not its npz copy with one fixed camera.
+ABLATION_SEQUENCES = ("akhter_drink", "akhter_pickup", "cmu_mocap_bvh/scaled_131_01.bvh")
 AKHTER = ("drink", "pickup", "yoga", "stretch", "dance")
 # The accuracy runs use 64-frame windows (stride 16, 8 windows a step: the same 512 frames a
 # step as the ablation's 16 x 32). With 32 frames the depth sign of yoga and stretch drifts
@@ -141,7 +142,7 @@ def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -
     windows = windows or ACCURACY_WINDOWS
     jobs = []
     for name in AKHTER:
-        seq = f"data/npz/akhter_{name}.npz"
+        seq = f"akhter_{name}"
         jobs += [(windows, seq, steps, Path(out_dir) / name / "full"),
                  ({**C3DPO_BASELINE, **windows}, seq, steps, Path(out_dir) / name / "c3dpo")]
     print(f"accuracy: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)

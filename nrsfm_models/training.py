@@ -28,31 +28,22 @@ from .losses import nrsfm_loss
 from .models import NRSfMNet
 from .models.canonical import random_rotations
 from .progress import ProgressBar
+from .resources import sequence_path
 
-ROOT = Path(__file__).resolve().parents[1]
 LOG_COLUMNS = ("step", "loss", "reprojection", "nuclear", "canonicalization", "mean_shape", "lr", "seconds")
 
 
-def resolve_path(path) -> Path:
-    """A relative path is looked up from the working directory, then from the repository (where
-    the bundled data lives)."""
-    p = Path(path)
-    if not p.exists() and not p.is_absolute() and (ROOT / p).exists():
-        p = ROOT / p
-    return p
-
-
-def load_sequence(path):
+def load_sequence(reference):
     """A .mat (Akhter), .npz or .bvh (CMU mocap, 120 fps taken every 4th frame, with the seeded
-    trajectory cameras of data/cameras.py) sequence."""
-    p = resolve_path(path)
+    trajectory cameras of data/cameras.py) sequence: a file or a bundled name (resources.py)."""
+    p = sequence_path(reference)
     if p.suffix == ".bvh":
         return mocap_sequence(p, every=4)
     if p.suffix == ".mat":
         return load_akhter_mat(p)
     if p.suffix == ".npz":
         return load_npz(p)
-    raise DataError(f"{path}: unknown sequence format (expected .mat, .npz or .bvh)")
+    raise DataError(f"{reference}: unknown sequence format (expected .mat, .npz or .bvh)")
 
 
 def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:

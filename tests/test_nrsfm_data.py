@@ -11,16 +11,16 @@ from nrsfm_models.data import (load_akhter_mat, load_bvh, load_c3dpo_json, load_
                                orthographic_cameras, save_npz)
 from nrsfm_models.data.sequence import DataError, Sequence
 
-REPO = Path(__file__).resolve().parents[1]
-DATA = REPO / "data"
-SHARED_NPZ = REPO.parent / "shared" / "data" / "npz"
+from nrsfm_models.resources import bundled_path
+
+SHARED_NPZ = Path(__file__).resolve().parents[2] / "shared" / "data" / "npz"
 AKHTER_COUNTS = {"drink": (1102, 41), "pickup": (357, 41), "stretch": (370, 41), "yoga": (307, 41), "dance": (264, 75)}
 
 
 @pytest.mark.parametrize("name", sorted(AKHTER_COUNTS))
 def test_akhter_mat_matches_bundled_npz_and_readme_facts(name):
-    seq = load_akhter_mat(DATA / "akhter2008" / f"{name}.mat")
-    ref = load_npz(DATA / "npz" / f"akhter_{name}.npz")
+    seq = load_akhter_mat(bundled_path(f"akhter2008/{name}.mat"))
+    ref = load_npz(bundled_path(f"npz/akhter_{name}.npz"))
     assert (seq.n_frames, seq.n_points) == AKHTER_COUNTS[name]
     np.testing.assert_array_equal(seq.W, ref.W)
     np.testing.assert_allclose(seq.S, ref.S, atol=1e-12)
@@ -32,7 +32,7 @@ def test_akhter_mat_matches_bundled_npz_and_readme_facts(name):
 @pytest.mark.skipif(not SHARED_NPZ.is_dir(), reason="needs ../shared/data/npz (not on a user's machine)")
 @pytest.mark.parametrize("name", sorted(AKHTER_COUNTS))
 def test_akhter_mat_matches_shared_npz(name):
-    seq = load_akhter_mat(DATA / "akhter2008" / f"{name}.mat")
+    seq = load_akhter_mat(bundled_path(f"akhter2008/{name}.mat"))
     ref = np.load(SHARED_NPZ / f"akhter_{name}.npz")
     np.testing.assert_array_equal(seq.W, ref["W"])
     np.testing.assert_allclose(seq.S, ref["S_cam"], atol=1e-12)
@@ -40,11 +40,11 @@ def test_akhter_mat_matches_shared_npz(name):
 
 @pytest.mark.parametrize("name,frames", [("131_01", 995), ("131_02", 1248)])
 def test_bvh_forward_kinematics_matches_npz(name, frames):
-    pos, names, skeleton = load_bvh(DATA / "cmu_mocap_bvh" / f"scaled_{name}.bvh")
-    ref = np.load(DATA / "npz" / f"cmu_{name}.npz")
+    pos, names, skeleton = load_bvh(bundled_path(f"cmu_mocap_bvh/scaled_{name}.bvh"))
+    ref = np.load(bundled_path(f"npz/cmu_{name}.npz"))
     assert pos.shape == (frames, 31, 3) and names == list(ref["joint_names"])
     np.testing.assert_allclose(pos, ref["S"], atol=1e-9)
-    with_ends, _, _ = load_bvh(DATA / "cmu_mocap_bvh" / f"scaled_{name}.bvh", end_sites=True)
+    with_ends, _, _ = load_bvh(bundled_path(f"cmu_mocap_bvh/scaled_{name}.bvh"), end_sites=True)
     assert with_ends.shape[1] == 38
     parents = skeleton.parents
     bones = np.linalg.norm(with_ends[:, 1:] - with_ends[:, parents[1:]], axis=-1)
@@ -52,10 +52,10 @@ def test_bvh_forward_kinematics_matches_npz(name, frames):
 
 
 def test_bvh_joint_subset_and_errors(tmp_path):
-    pos, names, _ = load_bvh(DATA / "cmu_mocap_bvh" / "scaled_131_01.bvh", joints=["Head", "Hips"])
+    pos, names, _ = load_bvh(bundled_path("cmu_mocap_bvh/scaled_131_01.bvh"), joints=["Head", "Hips"])
     assert names == ["Head", "Hips"] and pos.shape == (995, 2, 3)
     with pytest.raises(DataError, match="unknown joints"):
-        load_bvh(DATA / "cmu_mocap_bvh" / "scaled_131_01.bvh", joints=["Tail"])
+        load_bvh(bundled_path("cmu_mocap_bvh/scaled_131_01.bvh"), joints=["Tail"])
     bad = tmp_path / "bad.bvh"
     bad.write_text("not a bvh")
     with pytest.raises(DataError, match="not a BVH file"):
@@ -118,7 +118,7 @@ def test_synthetic_cameras_are_seeded_rotations(mode):
 
 
 def test_windows_shapes_normalisation_and_masks():
-    seq = load_npz(DATA / "npz" / "akhter_yoga.npz")
+    seq = load_npz(bundled_path("npz/akhter_yoga.npz"))
     seq.mask[5, 3] = False
     w = make_windows(seq, length=32, stride=16)
     assert len(w) == (307 - 32) // 16 + 1 and w.W.shape == (len(w), 32, 41, 2) and w.S.shape == (len(w), 32, 41, 3)

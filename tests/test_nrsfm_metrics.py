@@ -6,11 +6,9 @@ import torch
 
 from nrsfm_models import metrics
 from nrsfm_models.data import load_akhter_mat
+from nrsfm_models.resources import bundled_path
 
 from helpers import random_rotations
-from pathlib import Path
-
-DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 def test_mpjpe_hand_case_and_flip():
@@ -63,7 +61,7 @@ SHAT = {"drink": (0.0160, 0.0141, 0.0250), "pickup": (0.1419, 0.0362, 0.2369), "
 
 @pytest.mark.parametrize("name", sorted(SHAT))
 def test_akhter_shat_reference_values(name):
-    seq = load_akhter_mat(DATA / "akhter2008" / f"{name}.mat")
+    seq = load_akhter_mat(bundled_path(f"akhter2008/{name}.mat"))
     S, Shat = torch.tensor(seq.extras["S_world"]), torch.tensor(seq.extras["S_akhter_recon"])
     raw, rot, akhter = SHAT[name]
     assert metrics.e3d(Shat, S) == pytest.approx(raw, abs=5e-5)

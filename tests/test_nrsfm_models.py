@@ -1,12 +1,12 @@
 """nrsfm_models: Toeplitz operator paths, predictor, context layer, pipeline, loss, training."""
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
 from nrsfm_models.losses import nrsfm_loss, nuclear_norm
 from nrsfm_models.models import C3DPOPredictor, ContextLayer, NRSfMNet, Tno
+from nrsfm_models.resources import bundled_path
 from nrsfm_models.training import TrainConfig, load_model, train
 
 
@@ -56,7 +56,7 @@ def test_pipeline_gpa_only_in_training_and_loss_terms():
 
 
 def test_training_is_seeded_deterministic_and_reloadable(tmp_path):
-    cfg = TrainConfig(sequence=str(Path(__file__).resolve().parents[1] / "data/npz/akhter_yoga.npz"), steps=6, batch=4, width=32, out_dir=str(tmp_path / "a"),
+    cfg = TrainConfig(sequence="akhter_yoga", steps=6, batch=4, width=32, out_dir=str(tmp_path / "a"),
                       log_every=100)
     first = train(cfg, progress=False)
     second = train(TrainConfig(**{**cfg.__dict__, "out_dir": str(tmp_path / "b")}), progress=False)
@@ -82,7 +82,7 @@ def test_mean_shape_loss_is_zero_for_quarter_turns_and_positive_at_rest():
 def test_mocap_sequence_with_synthetic_cameras():
     from nrsfm_models.data import mocap_sequence
 
-    seq = mocap_sequence(Path(__file__).resolve().parents[1] / "data/cmu_mocap_bvh/scaled_131_01.bvh", every=10, seed=1)
+    seq = mocap_sequence(bundled_path("cmu_mocap_bvh/scaled_131_01.bvh"), every=10, seed=1)
     assert seq.W.shape == (100, 31, 2) and seq.S.shape == (100, 31, 3)
     torch.testing.assert_close(torch.tensor(seq.S[..., :2]), torch.tensor(seq.W))
     torch.testing.assert_close(torch.tensor(seq.S).norm(dim=-1), torch.tensor(seq.extras["S_world"]).norm(dim=-1))
@@ -138,7 +138,7 @@ def test_skeletons_for_the_plots():
     from nrsfm_models.data import mocap_sequence
     from nrsfm_models.plots import skeleton_edges
 
-    seq = mocap_sequence(Path(__file__).resolve().parents[1] / "data/cmu_mocap_bvh/scaled_131_01.bvh", every=50)
+    seq = mocap_sequence(bundled_path("cmu_mocap_bvh/scaled_131_01.bvh"), every=50)
     edges = seq.extras["edges"]
     assert len(edges) == seq.n_points - 1  # a tree over the joints: every joint but the root has a parent
     assert all(0 <= a < seq.n_points and 0 <= b < seq.n_points for a, b in edges)

@@ -19,10 +19,11 @@ from nrsfm_models.data.sequence import DataError
 from nrsfm_models.evaluation import reconstruct_sequence
 from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
 from nrsfm_models.progress import ProgressBar
+from nrsfm_models.resources import list_configs, list_sequences, sequence_path
 from nrsfm_models.training import learning_rate, load_run, rotate_inplane, train
 
-ROOT = Path(__file__).resolve().parents[1]
-YOGA = str(ROOT / "data/npz/akhter_yoga.npz")
+ROOT = Path(__file__).resolve().parents[1]  # on PYTHONPATH for the subprocesses
+YOGA = "akhter_yoga"  # a bundled name (resources.py), as configs use
 TINY = dict(sequence=YOGA, steps=8, batch=4, width=32, log_every=100, plots=False)
 
 
@@ -169,7 +170,7 @@ def test_windows_of_different_point_counts_cannot_train_together():
 
 
 def test_multi_sequence_training_reports_each_sequence(tmp_path):
-    stretch = str(ROOT / "data/npz/akhter_stretch.npz")
+    stretch = "akhter_stretch"
     result = train(TrainConfig(**{**TINY, "steps": 3, "sequence": [YOGA, stretch]}, out_dir=str(tmp_path)), progress=False)
     assert set(result["per_sequence"]) == {"akhter_yoga", "akhter_stretch", "mean"}
     assert result["mpjpe_best_flip"] == pytest.approx(np.mean(
@@ -188,7 +189,7 @@ def test_eval_cli_scores_a_run_and_rejects_a_wrong_keypoint_count(tmp_path, caps
     assert saved["per_sequence"]["akhter_yoga"]["mpjpe_best_flip"] == \
         json.loads((tmp_path / "run" / "metrics.json").read_text())["mpjpe_best_flip"]
     with pytest.raises(ValueError, match=r"keypoints must have shape \(N, 41, 2\)"):
-        main(["eval", str(tmp_path / "run"), "--no-plots", "--sequence", str(ROOT / "data/npz/akhter_dance.npz")])
+        main(["eval", str(tmp_path / "run"), "--no-plots", "--sequence", "akhter_dance"])
     cfg, model = load_run(tmp_path / "run")
     assert cfg.steps == 3 and model.predictor.n_points == 41
     with pytest.raises(FileNotFoundError, match="not a run folder"):
@@ -212,18 +213,17 @@ def test_training_stops_with_a_clear_error_when_the_loss_diverges(tmp_path):
         train(TrainConfig(**{**TINY, "lr": 1e30}, out_dir=str(tmp_path)), progress=False)
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.json")), ids=lambda p: p.name)
-def test_shipped_configs_load_and_name_bundled_data(path):
-    cfg = load_config(path)
-    from nrsfm_models.training import resolve_path
-
-    assert all(resolve_path(p).is_file() for p in cfg.sequence_paths())
+@pytest.mark.parametrize("name", list_configs())
+def test_shipped_configs_load_and_name_bundled_data(name):
+    cfg = load_config(name)
+    assert all(sequence_path(p).is_file() for p in cfg.sequence_paths())
+    assert all(p in list_sequences() for p in cfg.sequence_paths())  # bundled names: they work from any folder
 
 
 def test_experiments_base_is_the_shipped_akhter_config():
     from nrsfm_models.experiments import BASE
 
-    shipped = load_config(ROOT / "configs" / "akhter.json")
+    shipped = load_config("akhter")
     for key in ("alpha", "beta", "nuclear_scale_free", "lr_milestones", "batch", "window", "stride", "width"):
         assert getattr(shipped, key) == getattr(BASE, key), key
 
