@@ -1,6 +1,6 @@
 """CMU-style BVH motion capture: hierarchy parsing and forward kinematics to joint positions.
 
-Convention (as the bundled conversion, data/README.md): a joint's local rotation is the
+Convention (as the bundled conversion, nrsfm_models/bundled/README.md): a joint's local rotation is the
 product of its rotation channels in file order (e.g. Z, Y, X: R = Rz Ry Rx, angles in degrees);
 global R_child = R_parent R_local; position = position_parent + R_parent (offset) for joints,
 and the root adds its translation channels.
