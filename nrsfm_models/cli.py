@@ -25,6 +25,7 @@ from pathlib import Path
 from . import experiments
 from .config import TrainConfig, config_from_dict, load_config, parse_overrides
 from .data.sequence import DataError
+from .resources import PackageDataMissing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,7 +97,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     try:
         _run(args)
-    except DataError as exc:  # an unknown sequence name or an unreadable data file: a message, no traceback
+    except (DataError, PackageDataMissing) as exc:  # an unknown sequence, a bad file, a broken install: a message
         raise SystemExit(str(exc)) from None
 
 

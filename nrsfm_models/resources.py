@@ -34,10 +34,14 @@ _extracted = contextlib.ExitStack()
 atexit.register(_extracted.close)
 
 
+class PackageDataMissing(FileNotFoundError):
+    """The package was built without its configs/ or bundled/ files (package-data globs)."""
+
+
 def _folder(name: str):
     folder = files("nrsfm_models") / name
     if not folder.is_dir():
-        raise FileNotFoundError(f"nrsfm_models was installed without its package data (no {name}/ beside "
+        raise PackageDataMissing(f"nrsfm_models was installed without its package data (no {name}/ beside "
                                 f"{files('nrsfm_models')}); reinstall from a build that includes it")
     return folder
 

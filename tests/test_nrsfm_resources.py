@@ -113,3 +113,28 @@ def test_the_command_trains_a_bundled_config_from_another_folder(tmp_path):
     missing = _nrsfm("train", "--config", "nope", cwd=tmp_path)
     assert missing.returncode == 1 and "bundled configs: akhter" in missing.stderr
     assert "Traceback" not in missing.stderr
+
+
+def test_a_zipped_install_extracts_real_files(tmp_path, monkeypatch):
+    """From a zip import, resources are no files: they come back as extracted copies that the
+    loaders (np.load, scipy) can open."""
+    import zipfile
+
+    archive = tmp_path / "site.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        z.write(resources.config_path("akhter"), "nrsfm_models/configs/akhter.json")
+        z.write(resources.bundled_path("npz/akhter_yoga.npz"), "nrsfm_models/bundled/npz/akhter_yoga.npz")
+    zipped = zipfile.ZipFile(archive)
+    monkeypatch.setattr(resources, "files", lambda package: zipfile.Path(zipped, f"{package}/"))
+    assert resources.list_configs() == ["akhter"] and resources.list_sequences() == ["akhter_yoga"]
+    assert load_config("akhter").steps == 3000
+    assert load_sequence("akhter_yoga").n_frames == 307
+
+
+def test_an_install_without_package_data_says_so(tmp_path, monkeypatch):
+    monkeypatch.setattr(resources, "files", lambda package: tmp_path)
+    with pytest.raises(resources.PackageDataMissing, match="installed without its package data"):
+        resources.list_configs()
+    for argv in (["train", "--config", "akhter"], ["train", "--set", "sequence=akhter_drink", "--quiet"]):
+        with pytest.raises(SystemExit, match="installed without its package data"):
+            main(argv)
