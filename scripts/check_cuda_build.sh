@@ -24,6 +24,11 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 "$VENV/bin/python" setup.py build_ext --build-lib "$work/lib" --build-temp "$work/temp" > "$work/build.log" 2>&1 || { cat "$work/build.log"; exit 1; }
 grep -q "nvcc" "$work/build.log" || { echo "check_cuda_build: the build compiled no CUDA source" >&2; cat "$work/build.log"; exit 1; }
+# The stable ABI promise: nothing imported from libtorch's C++ API.
+if nm -DC --undefined-only "$work"/lib/procrustes/_C*.so | grep -E "at::|c10::|torch::"; then
+  echo "check_cuda_build: the CUDA build imports C++ symbols of libtorch (see above): not ABI-stable" >&2
+  exit 1
+fi
 mkdir -p "$work/site"
 cp -r procrustes "$work/site/"
 rm -f "$work"/site/procrustes/_C*.so
