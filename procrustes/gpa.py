@@ -3,22 +3,21 @@ r"""Generalized Procrustes Analysis (GPA) of point-set sequences, as a different
 For a sequence of F frames of P corresponding points, GPA finds per-frame rotations (and
 optionally scales) that align all frames to their common mean shape; the paper's "GPA layer"
 (Deng et al., AAAI 2025). The whole iteration runs in one fused C++ call; gradients come from
-one of three backward modes. Algorithm, gauge and derivations: docs/gpa.md.
+one of the backward modes registered in procrustes/gpa_modes.py. Algorithm, gauge, derivations
+and the modes' capabilities: docs/gpa.md.
 """
 from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
 import torch
+import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from . import _registration  # noqa: F401  (registers the ops' fake kernels)
-from . import gpa_implicit, prn, reference_gpa
-from .kabsch import kabsch
+from . import gpa_modes
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
 
-BACKWARD_MODES = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
-PRN_MODES = ("prn", "prn_vjp")
 REFERENCES = ("first", "mean")
 
 
@@ -56,36 +55,28 @@ def _validate(S, weights, tol, max_iter, reference, backward, scale, center=True
         raise ValueError(f"{fn}: tol must be a non-negative number; got {tol!r}")
     if reference not in REFERENCES:
         raise ValueError(f"{fn}: reference must be one of {REFERENCES}; got {reference!r}")
-    if backward not in BACKWARD_MODES:
-        raise ValueError(f"{fn}: backward must be one of {BACKWARD_MODES}; got {backward!r}")
-    if backward == "implicit" and scale:
-        raise ValueError(f"{fn}: backward='implicit' supports scale=False only")
-    if backward in PRN_MODES and (scale or weights is not None):
-        raise ValueError(f"{fn}: backward={backward!r} (PRN) supports neither weights nor scale=True")
-    if backward in PRN_MODES and not center:
-        raise ValueError(f"{fn}: backward={backward!r} (PRN) needs center=True")
-    return broadcast_batch_shapes(fn, **shapes)
+    mode = gpa_modes.get_mode(backward)
+    mode.check_options(weights=weights is not None, scale=bool(scale), center=bool(center))
+    return broadcast_batch_shapes(fn, **shapes), mode
 
 
-def _one_step(S, w, fixed_point, scale: bool, center: bool):
-    """One differentiable Procrustes step of every frame against the detached converged
-    reference: the paper's one-step gradient. Only the reference is detached."""
-    mean = fixed_point[4].detach()
-    if center and not scale:
-        aligned, R, t, _ = torch.ops.procrustes.gpa_step(S, w, mean)  # fused C++ step and backward
-        return aligned, R, t, torch.ones_like(t[..., 0]), mean, fixed_point[5], fixed_point[6]
-    weights = torch.ones_like(S[..., 0]) if w is None else w
-    c, X = reference_gpa.centre_frames(S, weights, center)
-    norm2 = (weights * X.square().sum(-1)).sum(-1)
-    if center:
-        # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
-        # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
-        R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=scale)
-        s = reference_gpa.gower_rescale(s, norm2) if scale else s
-    else:
-        R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
-    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
-    return aligned, R, t, s, mean, fixed_point[5], fixed_point[6]
+def _has_tangent(t: Optional[torch.Tensor]) -> bool:
+    """Whether t carries a forward-mode AD tangent (a dual tensor, or inside torch.func.jvp)."""
+    return t is not None and fwAD.unpack_dual(t).tangent is not None
+
+
+def _refuse_unsupported_autograd(mode, S, weights):
+    """Raise where this call asks for a derivative the mode cannot give (never a silent zero)."""
+    if not mode.weight_grad and weights is not None and weights.requires_grad and torch.is_grad_enabled():
+        raise ValueError(
+            f"gpa: backward={mode.name!r} gives weights no gradient, but the weights require grad; pass "
+            f"weights.detach(), or use a mode with weight gradients: {', '.join(gpa_modes.names_with('weight_grad'))}"
+        )
+    if not mode.forward_ad and (_has_tangent(S) or _has_tangent(weights)):
+        raise NotImplementedError(
+            f"gpa: backward={mode.name!r} does not support forward-mode AD (torch.func.jvp, dual tensors); "
+            f"modes that do: {', '.join(gpa_modes.names_with('forward_ad')) or 'none yet'}"
+        )
 
 
 def gpa(
@@ -97,7 +88,7 @@ def gpa(
     scale: bool = False,
     center: bool = True,
     reference: str = "first",
-    backward: str = "one_step",
+    backward: str = gpa_modes.DEFAULT,
 ) -> GPAResult:
     r"""Aligns every frame of each sequence to the sequence's mean shape.
 
@@ -112,42 +103,32 @@ def gpa(
         center: centre each frame on its weighted centroid first (translations are then
             returned); with False, rotations are about the origin.
         reference: initial reference, ``"first"`` (frame 1, as PRN) or ``"mean"`` (plain mean).
-        backward: ``"one_step"`` (one differentiable step against the detached converged
-            reference; cheap, the paper's choice), ``"unroll"`` (exact gradient of the
-            iterations as executed; memory grows with n_iter) or ``"implicit"`` (exact gradient
-            of the converged fixed point by the implicit function theorem; scale=False only),
-            ``"prn"`` (PRN's published dense-Jacobian gradient) or ``"prn_vjp"`` (the same
-            derivative without the Jacobian); the PRN modes differentiate ``aligned`` only and
-            support neither weights nor scale (docs/prn.md).
+        backward: how gradients are computed: a name in ``procrustes.gpa_modes.MODES``
+            (docs/gpa.md tabulates what each supports):
+
+@BACKWARD_MODES@
+
+            A mode raises ValueError for an option it does not support, for weights that
+            require grad where it gives them no gradient, NotImplementedError for forward-mode AD
+            inputs it cannot differentiate, and RuntimeError where its gradient is differentiated
+            again but it has no double backward.
 
     Returns:
         :class:`GPAResult`. Gauge: the free global rotation is fixed by ``rotations[..., 0] = I``
         (frame 1 is never rotated). A non-finite sequence gives NaN outputs and
         ``converged = False`` without touching the others.
     """
-    batch = _validate(S, weights, tol, max_iter, reference, backward, scale, center)
+    batch, mode = _validate(S, weights, tol, max_iter, reference, backward, scale, center)
+    _refuse_unsupported_autograd(mode, S, weights)
     F, P = S.shape[-3], S.shape[-2]
     compute, out_dtype = compute_dtypes(S, weights)
     Sf = S.to(compute).expand(*batch, F, P, 3).reshape(-1, F, P, 3)
     wf = None if weights is None else weights.to(compute).expand(*batch, F, P).reshape(-1, F, P)
-    init_mean = reference == "mean"
-    args = (float(tol), int(max_iter), bool(scale), bool(center), init_mean)
+    options = gpa_modes.GPAOptions(float(tol), int(max_iter), bool(scale), bool(center), reference == "mean")
     needs_grad = torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
-    if backward == "implicit" and needs_grad:
-        outs = gpa_implicit.gpa_implicit(Sf, wf, *args)
-    elif backward in PRN_MODES and needs_grad:
-        outs = prn.gpa_prn(Sf, float(tol), int(max_iter), init_mean, dense=backward == "prn")
-    else:
-        with torch.no_grad():
-            fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *args)
-        if not needs_grad:
-            outs = fixed_point
-        elif backward == "one_step":
-            outs = _one_step(Sf, wf, fixed_point, scale, center)
-        else:  # unroll: autograd through the same iterations, re-run in torch
-            loop = reference_gpa.gpa_loop(Sf, wf, float(tol), int(max_iter), scale, center, init_mean,
-                                          n_iter=fixed_point[5])
-            outs = (*loop[:5], fixed_point[5], fixed_point[6])
+    with torch.no_grad():
+        fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *options)
+    outs = mode.backward(Sf, wf, fixed_point, options) if needs_grad else fixed_point
     aligned, R, t, s, mean, n_iter, converged = outs
     return GPAResult(
         aligned.reshape(*batch, F, P, 3).to(out_dtype),
@@ -165,7 +146,7 @@ class GPALayer(nn.Module):
     (..., F, P, 3); :meth:`result` returns the full :class:`GPAResult`. Options as :func:`gpa`."""
 
     def __init__(self, *, tol: float = 1e-8, max_iter: int = 100, scale: bool = False, center: bool = True,
-                 reference: str = "first", backward: str = "one_step"):
+                 reference: str = "first", backward: str = gpa_modes.DEFAULT):
         super().__init__()
         self.options = dict(tol=tol, max_iter=max_iter, scale=scale, center=center, reference=reference,
                             backward=backward)
@@ -179,3 +160,7 @@ class GPALayer(nn.Module):
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v!r}" for k, v in self.options.items())
+
+
+if gpa.__doc__:  # None under python -OO
+    gpa.__doc__ = gpa.__doc__.replace("@BACKWARD_MODES@", gpa_modes.describe(indent=" " * 12))

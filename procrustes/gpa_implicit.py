@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import torch
 
+from ._double_backward import refuse_double_backward
 from .reference import _safe_reciprocal, vee
 from .reference_gpa import centre_frames
 
@@ -102,22 +103,26 @@ def implicit_vjp(S, w, a, R, m, g_aligned, g_R, g_t, g_mean, center: bool):
 
 
 class _ImplicitGPA(torch.autograd.Function):
+    """Returns the fused forward's outputs unchanged and attaches the implicit backward."""
+
     @staticmethod
-    def forward(ctx, S, w, tol, max_iter, scale, center, init_mean):
-        outs = torch.ops.procrustes.gpa(S, w, tol, max_iter, scale, center, init_mean)
-        aligned, R, t, s, mean, n_iter, converged = outs
+    def forward(ctx, S, w, center, aligned, R, t, s, mean, n_iter, converged):
         ctx.center = center
         ctx.save_for_backward(S, w, aligned, R, mean)
         ctx.mark_non_differentiable(s, n_iter, converged)
-        return outs
+        return aligned, R, t, s, mean, n_iter, converged
 
     @staticmethod
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
         S, w, aligned, R, mean = ctx.saved_tensors
-        g_S = implicit_vjp(S, w, aligned, R, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
-        return g_S, None, None, None, None, None, None
+        with torch.no_grad():  # first order only: a second derivative is refused, not approximated
+            g_S = implicit_vjp(S, w, aligned, R, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
+        g_S = refuse_double_backward(g_S, "implicit", S, g_aligned, g_R, g_t, g_mean)
+        return (g_S,) + (None,) * 9
 
 
-def gpa_implicit(S, w, tol, max_iter, scale, center, init_mean):
-    """The gpa op with the implicit backward (weights receive no gradient in this mode)."""
-    return _ImplicitGPA.apply(S, w, tol, max_iter, scale, center, init_mean)
+def implicit(S, w, fixed_point, options):
+    """The fused forward's outputs ``fixed_point`` with the implicit backward attached (exact
+    derivative of the converged fixed point; scale=False). Weights receive no gradient in this
+    mode: gpa() refuses weights that require grad (the registry's ``weight_grad=False``)."""
+    return _ImplicitGPA.apply(S, w, bool(options.center), *fixed_point)

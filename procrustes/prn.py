@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from ._double_backward import refuse_double_backward
 from .reference import hat
 
 
@@ -95,33 +96,46 @@ def prn_vjp(a, R, v):
 
 
 class _PRNGradient(torch.autograd.Function):
-    """The gpa op with the PRN gradient of the aligned shapes (dense or VJP)."""
+    """Returns the fused forward's outputs unchanged and attaches the PRN gradient of the
+    aligned shapes (dense or VJP); the other outputs are constants."""
 
     @staticmethod
-    def forward(ctx, S, tol, max_iter, init_mean, dense):
-        outs = torch.ops.procrustes.gpa(S, None, tol, max_iter, False, True, init_mean)
-        aligned, R = outs[0], outs[1]
+    def forward(ctx, S, dense, *fixed_point):
+        aligned, R = fixed_point[0], fixed_point[1]
         ctx.dense = dense
-        ctx.save_for_backward(aligned, R)
-        ctx.mark_non_differentiable(*outs[1:])
-        return outs
+        ctx.save_for_backward(S, aligned, R)
+        ctx.mark_non_differentiable(*fixed_point[1:])
+        return fixed_point
 
     @staticmethod
     def backward(ctx, g_aligned, *unused):
-        aligned, R = ctx.saved_tensors
+        S, aligned, R = ctx.saved_tensors
         if g_aligned is None:
-            return None, None, None, None, None
-        if ctx.dense:
-            grads = []
-            for a_b, R_b, v_b in zip(aligned, R, g_aligned):
-                J = prn_dense_jacobian(a_b, R_b)
-                grads.append((v_b.reshape(1, -1) @ J).reshape(a_b.shape))
-            g_S = torch.stack(grads) if grads else torch.zeros_like(aligned)
-        else:
-            g_S = prn_vjp(aligned, R, g_aligned)
-        return g_S, None, None, None, None
+            return (None,) * 9  # inputs: S, dense and the 7 fixed-point tensors
+        with torch.no_grad():  # first order only: a second derivative is refused, not approximated
+            if ctx.dense:
+                grads = []
+                for a_b, R_b, v_b in zip(aligned, R, g_aligned):
+                    J = prn_dense_jacobian(a_b, R_b)
+                    grads.append((v_b.reshape(1, -1) @ J).reshape(a_b.shape))
+                g_S = torch.stack(grads) if grads else torch.zeros_like(aligned)
+            else:
+                g_S = prn_vjp(aligned, R, g_aligned)
+        g_S = refuse_double_backward(g_S, "prn" if ctx.dense else "prn_vjp", S, g_aligned)
+        return (g_S,) + (None,) * 8
 
 
-def gpa_prn(S, tol, max_iter, init_mean, dense: bool):
-    """GPA with the PRN gradient through ``aligned`` (the other outputs are constants)."""
-    return _PRNGradient.apply(S, tol, max_iter, init_mean, dense)
+def gpa_prn(S, fixed_point, dense: bool):
+    """The fused forward's outputs ``fixed_point`` (no weights, no scale, centred) with the PRN
+    gradient through ``aligned`` (the other outputs are constants)."""
+    return _PRNGradient.apply(S, dense, *fixed_point)
+
+
+def backward_prn(S, w, fixed_point, options):
+    """The ``prn`` backward mode: PRN's published dense-Jacobian gradient."""
+    return gpa_prn(S, fixed_point, dense=True)
+
+
+def backward_prn_vjp(S, w, fixed_point, options):
+    """The ``prn_vjp`` backward mode: the same derivative as a vector-Jacobian product."""
+    return gpa_prn(S, fixed_point, dense=False)

@@ -1,0 +1,55 @@
+"""The ``one_step`` backward of GPA: one differentiable Procrustes step of every frame against
+the detached converged reference (the paper's one-step gradient; docs/gpa.md).
+
+Only the reference is detached: centring, rotations, scales and weights are differentiated.
+The step runs on one of three code paths, picked by the options (same math on each):
+
+* ``center=True, scale=False`` (the paper's setting): the fused ``gpa_step`` op (C++ forward
+  and backward);
+* ``center=True, scale=True``: the fused ``kabsch`` op plus Gower's rescaling in torch;
+* ``center=False``: torch ops and the differentiable polar op.
+"""
+from __future__ import annotations
+
+import torch
+
+from . import reference_gpa
+from .kabsch import kabsch
+
+
+def _fused_step(S, w, mean):
+    aligned, R, t, _ = torch.ops.procrustes.gpa_step(S, w, mean)  # fused C++ step and backward
+    return aligned, R, t, torch.ones_like(t[..., 0])
+
+
+def _kabsch_step(S, w, mean):
+    # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
+    # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
+    weights = torch.ones_like(S[..., 0]) if w is None else w
+    c, X = reference_gpa.centre_frames(S, weights, True)
+    norm2 = (weights * X.square().sum(-1)).sum(-1)
+    R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=True)
+    s = reference_gpa.gower_rescale(s, norm2)
+    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
+    return aligned, R, t, s
+
+
+def _uncentred_step(S, w, mean, scale: bool):
+    weights = torch.ones_like(S[..., 0]) if w is None else w
+    c, X = reference_gpa.centre_frames(S, weights, False)
+    norm2 = (weights * X.square().sum(-1)).sum(-1)
+    R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
+    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
+    return aligned, R, t, s
+
+
+def one_step(S, w, fixed_point, options):
+    """(aligned, R, t, s, mean, n_iter, converged): one step against ``fixed_point``'s detached mean."""
+    mean = fixed_point[4].detach()
+    if not options.center:
+        step = _uncentred_step(S, w, mean, options.scale)
+    elif options.scale:
+        step = _kabsch_step(S, w, mean)
+    else:
+        step = _fused_step(S, w, mean)
+    return (*step, mean, fixed_point[5], fixed_point[6])
