@@ -116,6 +116,9 @@ class _PRNGradient(torch.autograd.Function):
             if ctx.dense:
                 grads = []
                 for a_b, R_b, v_b in zip(aligned, R, g_aligned):
+                    if not bool(torch.isfinite(a_b).all()):  # a non-finite sequence: NaN gradient, alone
+                        grads.append(torch.full_like(a_b, float("nan")))
+                        continue
                     J = prn_dense_jacobian(a_b, R_b)
                     grads.append((v_b.reshape(1, -1) @ J).reshape(a_b.shape))
                 g_S = torch.stack(grads) if grads else torch.zeros_like(aligned)
