@@ -39,9 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import procrustes  # noqa: E402
-from procrustes import reference_gpa  # noqa: E402
+from procrustes import gpa_modes, reference_gpa  # noqa: E402
 
-BACKWARDS = ("one_step", "unroll", "implicit", "prn_vjp", "prn")
+BACKWARDS = gpa_modes.names()
 METHODS = ("fwd C++", "fwd torch") + BACKWARDS
 FORMULAS = {
     "fwd C++": ("O(K F P) time, O(F P) memory", "K: iterations"),

@@ -10,7 +10,9 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Union
 
-GPA_BACKWARDS = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
+from procrustes import gpa_modes
+
+GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
 
 
 @dataclass
