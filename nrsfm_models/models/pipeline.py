@@ -43,7 +43,7 @@ class NRSfMNet(nn.Module):
         out = {"shape": shape, "rotation": R, "camera_shape": shape @ R.mT}
         use_gpa = (self.training if with_gpa is None else with_gpa) and self.gpa is not None
         if use_gpa:
-            weights = None if self.gpa_backward.startswith("prn") else mask
+            weights = mask if procrustes.gpa_modes.get_mode(self.gpa_backward).weights else None
             out["aligned"] = self.gpa(shape, weights)
         if self.training and self.canonicalization is not None:
             out["canonicalization"] = self.canonicalization.loss(
