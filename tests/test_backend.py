@@ -72,7 +72,7 @@ def test_fallback_backend_works_end_to_end():
         R = procrustes.special_procrustes(torch.zeros(3, 3))
         assert torch.equal(R, torch.eye(3)), R
         S = torch.randn(2, 4, 6, 3, dtype=torch.float64, generator=g, requires_grad=True)
-        for mode in ("one_step", "unroll", "implicit"):
+        for mode in procrustes.gpa_modes.MODES:
             out = procrustes.gpa(S, backward=mode)
             assert out.converged.all()
             (grad,) = torch.autograd.grad(out.aligned.square().sum(), S)

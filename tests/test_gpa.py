@@ -9,7 +9,7 @@ from torch.autograd import gradcheck
 
 import procrustes
 from helpers import random_rotations
-from procrustes import reference, reference_gpa
+from procrustes import gpa_modes, reference, reference_gpa
 
 TIGHT = dict(tol=1e-26, max_iter=3000)
 
@@ -138,7 +138,7 @@ class TestWeightsAndBadValues:
         torch.testing.assert_close(a.rotations, b.rotations, atol=1e-10, rtol=0)
         torch.testing.assert_close(a.aligned[:, :, keep], b.aligned, atol=1e-10, rtol=0)
 
-    @pytest.mark.parametrize("backward", ["one_step", "unroll", "implicit"])
+    @pytest.mark.parametrize("backward", list(gpa_modes.MODES))
     def test_nan_sequence_is_isolated(self, backward):
         S = sequences(9, B=3, F=5, P=7)
         S[1, 2, 3, 0] = float("nan")
@@ -177,7 +177,7 @@ class TestWeightsAndBadValues:
 class TestEdgeCases:
     def test_single_frame(self):
         S = sequences(10, B=2, F=1, P=6)
-        for backward in ("one_step", "unroll", "implicit"):
+        for backward in gpa_modes.MODES:
             x = S.clone().requires_grad_()
             result = procrustes.gpa(x, backward=backward)
             torch.testing.assert_close(result.rotations, torch.eye(3, dtype=torch.float64).expand(2, 1, 3, 3))
@@ -191,7 +191,7 @@ class TestEdgeCases:
         assert result.converged.all()
         torch.testing.assert_close(result.rotations, torch.eye(3, dtype=torch.float64).expand(1, 5, 3, 3))
 
-    @pytest.mark.parametrize("backward", ["one_step", "unroll", "implicit"])
+    @pytest.mark.parametrize("backward", list(gpa_modes.MODES))
     def test_all_zero_and_collinear_frames_have_finite_gradients(self, backward):
         S = sequences(12, B=2, F=5, P=6)
         S[0, 1] = 0.0  # an all-zero frame
