@@ -159,8 +159,9 @@ def test_supported_option_gives_the_declared_gradient(name, option):
     assert gradcheck(target, (S.clone().requires_grad_(),), fast_mode=True, **GRADCHECK_TOL)
     if mode.derivative in (STEP, ITERATIONS):  # gpa() gives the frozen target's gradient
         g = torch.Generator().manual_seed(5)
-        cotangents = [torch.randn(getattr(with_grad, f).shape, dtype=torch.float64, generator=g) for f in differentiated]
-        (ours,) = torch.autograd.grad([getattr(with_grad, f) for f in differentiated], x, cotangents)
+        outputs = [getattr(with_grad, f) for f in differentiated]
+        cotangents = [torch.randn(o.shape, dtype=torch.float64, generator=g) for o in outputs]
+        (ours,) = torch.autograd.grad(outputs, x, cotangents)
         y = S.clone().requires_grad_()
         (expected,) = torch.autograd.grad(target(y), y, cotangents)
         torch.testing.assert_close(ours, expected, atol=1e-10, rtol=1e-10)
