@@ -100,7 +100,7 @@ class BackwardMode:
         raise ValueError(f"gpa: backward={self.name!r} ({self.summary}) {what}; got {got} ({others})")
 
 
-MODES: dict = {
+MODES: dict[str, BackwardMode] = {
     mode.name: mode
     for mode in (
         BackwardMode(
