@@ -10,9 +10,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Union
 
+from procrustes import gpa_modes
+
 from .resources import config_path
 
-GPA_BACKWARDS = ("one_step", "unroll", "implicit", "prn", "prn_vjp")
+GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
 
 
 @dataclass
