@@ -4,9 +4,8 @@ import pytest
 import torch
 
 import procrustes
-from helpers import random_rotations, well_conditioned
-from test_degenerate import MATRIX_FAMILIES, POINT_FAMILIES
-from test_gpa import sequences
+from procrustes.testing import (MATRIX_FAMILIES, POINT_FAMILIES, check_gradients, gpa_sequences, random_rotations,
+                                well_conditioned)
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 cuda = torch.device("cuda")
@@ -27,12 +26,12 @@ UNIQUE_POINT_SETS = ("identical_cube", "rotated_cube", "coplanar", "all_coincide
 
 @pytest.mark.parametrize("allow_reflection", [False, True])
 def test_special_procrustes_parity_including_degenerate_families(allow_reflection):
-    unique = [MATRIX_FAMILIES[k][None] for k in UNIQUE_MATRICES]
+    unique = [MATRIX_FAMILIES[k]()[None] for k in UNIQUE_MATRICES]
     M = torch.cat([torch.randn(500, 3, 3, dtype=torch.float64)] + unique).float()
     cpu = procrustes.special_procrustes(M, allow_reflection=allow_reflection)
     gpu = procrustes.special_procrustes(M.to(cuda), allow_reflection=allow_reflection).cpu()
     torch.testing.assert_close(gpu, cpu, atol=1e-5, rtol=0)
-    others = torch.stack([m for k, m in MATRIX_FAMILIES.items() if k not in UNIQUE_MATRICES]).float().to(cuda)
+    others = torch.stack([f() for k, f in MATRIX_FAMILIES.items() if k not in UNIQUE_MATRICES]).float().to(cuda)
     R = procrustes.special_procrustes(others, allow_reflection=allow_reflection).double()
     torch.testing.assert_close(R.mT @ R, torch.eye(3, dtype=torch.float64, device=cuda).expand_as(R), atol=1e-6, rtol=0)
 
@@ -40,7 +39,7 @@ def test_special_procrustes_parity_including_degenerate_families(allow_reflectio
 @pytest.mark.parametrize("scale", [False, True])
 def test_kabsch_parity_including_degenerate_families(scale):
     for name in UNIQUE_POINT_SETS:
-        X, Y = POINT_FAMILIES[name]
+        X, Y, _ = POINT_FAMILIES[name]()
         for dtype in (torch.float32, torch.float64):
             a = procrustes.kabsch(X.to(dtype), Y.to(dtype), scale=scale)
             b = procrustes.kabsch(X.to(dtype).to(cuda), Y.to(dtype).to(cuda), scale=scale)
@@ -53,7 +52,7 @@ def test_kabsch_parity_including_degenerate_families(scale):
 
 @pytest.mark.parametrize("scale", [False, True])
 def test_gpa_parity(scale):
-    S = sequences(3, B=8, F=16, P=17).float()
+    S = gpa_sequences(8, 16, 17, seed=3).S.float()
     w = torch.rand(8, 16, 17) + 0.1
     a = procrustes.gpa(S, w, scale=scale)
     b = procrustes.gpa(S.to(cuda), w.to(cuda), scale=scale)
@@ -64,20 +63,19 @@ def test_gpa_parity(scale):
 
 def test_gradcheck_on_cuda_float64():
     M = well_conditioned(3).to(cuda).requires_grad_()
-    assert torch.autograd.gradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
-    assert torch.autograd.gradgradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
+    assert check_gradients(procrustes.special_procrustes, (M,))
     X = torch.randn(2, 6, 3, dtype=torch.float64, device=cuda, requires_grad=True)
     Y = (X.detach() @ random_rotations(1)[0].to(cuda).mT + 0.3 * torch.randn_like(X)).requires_grad_()
-    assert torch.autograd.gradcheck(lambda x, y: tuple(procrustes.kabsch(x, y, scale=True)), (X, Y), fast_mode=True)
-    S = sequences(4, B=1, F=3, P=5).to(cuda).requires_grad_()
+    assert check_gradients(lambda x, y: tuple(procrustes.kabsch(x, y, scale=True)), (X, Y), gradgrad=False)
+    S = gpa_sequences(1, 3, 5, seed=4).S.to(cuda).requires_grad_()
     mean = procrustes.gpa(S.detach()).mean
-    assert torch.autograd.gradcheck(lambda s: torch.ops.procrustes.gpa_step(s, None, mean)[:3], (S,), fast_mode=True)
-    assert torch.autograd.gradcheck(lambda s: procrustes.gpa(s, tol=0.0, max_iter=3, backward="unroll").aligned, (S,),
-                                    fast_mode=True)
+    assert check_gradients(lambda s: torch.ops.procrustes.gpa_step(s, None, mean)[:3], (S,), gradgrad=False)
+    assert check_gradients(lambda s: procrustes.gpa(s, tol=0.0, max_iter=3, backward="unroll").aligned, (S,),
+                           gradgrad=False)
 
 
 def test_no_host_sync_in_the_ops():
-    S = sequences(5, B=4, F=8, P=9).float().to(cuda).requires_grad_()
+    S = gpa_sequences(4, 8, 9, seed=5).S.float().to(cuda).requires_grad_()
     X, Y = torch.randn(64, 17, 3, device=cuda, requires_grad=True), torch.randn(64, 17, 3, device=cuda)
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
@@ -91,7 +89,7 @@ def test_no_host_sync_in_the_ops():
 
 def test_cuda_graph_capture_of_gpa_layer_forward_and_backward():
     layer = procrustes.GPALayer()
-    static_S = sequences(6, B=4, F=8, P=9).float().to(cuda).requires_grad_()
+    static_S = gpa_sequences(4, 8, 9, seed=6).S.float().to(cuda).requires_grad_()
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(stream):
@@ -102,7 +100,7 @@ def test_cuda_graph_capture_of_gpa_layer_forward_and_backward():
     with torch.cuda.graph(graph):
         static_out = layer(static_S)
         (static_grad,) = torch.autograd.grad(static_out.square().sum(), static_S)
-    new = sequences(7, B=4, F=8, P=9).float().to(cuda)
+    new = gpa_sequences(4, 8, 9, seed=7).S.float().to(cuda)
     with torch.no_grad():
         static_S.copy_(new)
     graph.replay()
@@ -118,7 +116,7 @@ def test_nan_isolation_between_items():
     M[3, 1, 1] = float("nan")
     R = procrustes.special_procrustes(M)
     assert torch.isnan(R[3]).all() and torch.isfinite(R[[0, 1, 2, 4, 5, 6, 7, 8, 9]]).all()
-    S = sequences(8, B=3, F=5, P=6).float().to(cuda)
+    S = gpa_sequences(3, 5, 6, seed=8).S.float().to(cuda)
     S[1, 2, 3, 0] = float("nan")
     out = procrustes.gpa(S)
     assert torch.isnan(out.aligned[1]).all() and not out.converged[1].item()

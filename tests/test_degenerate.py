@@ -6,46 +6,10 @@ import pytest
 import torch
 
 import procrustes
-from helpers import orthonormality_error, random_rotations
+from procrustes.testing import MATRIX_FAMILIES, POINT_FAMILIES, orthonormality_error
 
-CUBE = torch.tensor(
-    [[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)], dtype=torch.float64
-)
-Q = random_rotations(1, seed=42)[0]
-
-
-def _line(n=7):
-    t = torch.linspace(-2, 3, n, dtype=torch.float64)[:, None]
-    return t * torch.tensor([[0.3, -1.0, 2.0]], dtype=torch.float64) + torch.tensor([[1.0, 2.0, 3.0]])
-
-
-def _plane(n=9):
-    g = torch.Generator().manual_seed(0)
-    uv = torch.randn(n, 2, dtype=torch.float64, generator=g)
-    return torch.cat((uv, torch.zeros(n, 1, dtype=torch.float64)), -1) @ Q.mT
-
-
-POINT_FAMILIES = {
-    "identical_cube": (CUBE, CUBE),
-    "rotated_cube": (CUBE, CUBE @ Q.mT),
-    "collinear": (_line(), _line() @ Q.mT + 1.0),
-    "coplanar": (_plane(), _plane() @ Q.mT),
-    "coplanar_mirrored": (_plane(), _plane() * torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64)),
-    "all_coincident": (torch.ones(6, 3, dtype=torch.float64), torch.full((6, 3), 2.0, dtype=torch.float64)),
-    "mirror_image": (CUBE * torch.tensor([1.0, 2.0, 3.0]), CUBE * torch.tensor([1.0, 2.0, -3.0])),
-    "one_point_weighted": (CUBE, CUBE @ Q.mT),
-}
-
-MATRIX_FAMILIES = {
-    "zero": torch.zeros(3, 3, dtype=torch.float64),
-    "identity": torch.eye(3, dtype=torch.float64),
-    "rank_one": torch.outer(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0.5, -1.0, 0.2])).double(),
-    "rank_two": Q @ torch.diag(torch.tensor([2.0, 1.0, 0.0], dtype=torch.float64)),
-    "reflection": -torch.eye(3, dtype=torch.float64),
-    "rank_two_negative_det_limit": Q @ torch.diag(torch.tensor([2.0, 1e-9, -1e-9], dtype=torch.float64)),
-    "nearly_repeated": Q @ torch.diag(torch.tensor([1.0, 1.0 + 1e-9, 2.0], dtype=torch.float64)) @ Q,
-    "triple_repeated": 3.0 * Q,
-}
+# The families (inputs and the rank / determinant each guarantees) are defined in
+# procrustes.testing and checked against those promises in test_testing_helpers.py.
 
 
 def _check_rotation(R, allow_reflection=False):
@@ -61,7 +25,7 @@ def _check_rotation(R, allow_reflection=False):
 @pytest.mark.parametrize("allow_reflection", [False, True])
 @pytest.mark.parametrize("name", sorted(MATRIX_FAMILIES))
 def test_special_procrustes_family(name, allow_reflection, dtype):
-    M = MATRIX_FAMILIES[name].to(dtype).requires_grad_()
+    M = MATRIX_FAMILIES[name](dtype).requires_grad_()
     R = procrustes.special_procrustes(M, allow_reflection=allow_reflection)
     _check_rotation(R, allow_reflection)
     G = torch.randn(3, 3, dtype=dtype, generator=torch.Generator().manual_seed(1))
@@ -84,11 +48,9 @@ def test_zero_matrix_maps_to_identity_with_zero_gradient():
 @pytest.mark.parametrize("allow_reflection", [False, True])
 @pytest.mark.parametrize("name", sorted(POINT_FAMILIES))
 def test_kabsch_family(name, scale, allow_reflection, dtype):
-    X, Y = (a.to(dtype).clone().requires_grad_() for a in POINT_FAMILIES[name])
-    w = None
-    if name == "one_point_weighted":
-        w = torch.zeros(X.shape[0], dtype=dtype)
-        w[0] = 1.0
+    X, Y, w = POINT_FAMILIES[name](dtype)  # w: None, or one_point_weighted's one-hot weights
+    X, Y = X.clone().requires_grad_(), Y.clone().requires_grad_()
+    if w is not None:
         w.requires_grad_()
     R, t, s = procrustes.kabsch(X, Y, w, scale=scale, allow_reflection=allow_reflection)
     _check_rotation(R, allow_reflection)
@@ -104,14 +66,15 @@ def test_kabsch_family(name, scale, allow_reflection, dtype):
 
 
 def test_identical_sets_recover_identity():
-    R, t, s = procrustes.kabsch(CUBE, CUBE, scale=True)
+    X, Y, _ = POINT_FAMILIES["identical_cube"]()
+    R, t, s = procrustes.kabsch(X, Y, scale=True)
     torch.testing.assert_close(R, torch.eye(3, dtype=torch.float64))
     torch.testing.assert_close(t, torch.zeros(3, dtype=torch.float64), atol=1e-12, rtol=0)
     torch.testing.assert_close(s, torch.tensor(1.0, dtype=torch.float64))
 
 
 def test_mirror_image_gets_best_proper_rotation_or_the_reflection():
-    X, Y = POINT_FAMILIES["mirror_image"]
+    X, Y, _ = POINT_FAMILIES["mirror_image"]()
     proper = procrustes.kabsch(X, Y).rotation
     reflect = procrustes.kabsch(X, Y, allow_reflection=True).rotation
     torch.testing.assert_close(reflect, torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)))

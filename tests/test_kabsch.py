@@ -4,20 +4,11 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
-from torch.autograd import gradcheck, gradgradcheck
 
 import procrustes
-from helpers import kabsch_objective, orthonormality_error, random_rotations, rotation_angle
 from procrustes import reference
-
-
-def point_pairs(seed, B, P, noise=0.3, dtype=torch.float64):
-    g = torch.Generator().manual_seed(seed)
-    X = torch.randn(B, P, 3, dtype=torch.float64, generator=g) * 2 + torch.randn(B, 1, 3, dtype=torch.float64, generator=g)
-    R = random_rotations(B, seed=seed + 1)
-    Y = X @ R.mT + torch.randn(B, 1, 3, dtype=torch.float64, generator=g) * 5
-    Y = Y + noise * torch.randn(B, P, 3, dtype=torch.float64, generator=g)
-    return X.to(dtype), Y.to(dtype)
+from procrustes.testing import (check_gradients, kabsch_objective, orthonormality_error, point_pairs,
+                                random_rotations, rotation_angle)
 
 
 cases = st.tuples(
@@ -28,7 +19,7 @@ cases = st.tuples(
 @given(cases)
 def test_objective_no_worse_than_scipy_or_random_rotations(case):
     seed, B, P, noise, use_weights = case
-    X, Y = point_pairs(seed, B, P, noise)
+    X, Y = point_pairs(B, P, noise=noise, seed=seed)
     w = torch.rand(B, P, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)) if use_weights else None
     R, t, s = procrustes.kabsch(X, Y, w)
     assert orthonormality_error(R).max() < 1e-10
@@ -57,7 +48,7 @@ def test_objective_no_worse_than_scipy_or_random_rotations(case):
 def test_parity_with_svd_reference(case):
     seed, B, P, noise, use_weights = case
     for scale in (False, True):
-        X, Y = point_pairs(seed, B, P, noise)
+        X, Y = point_pairs(B, P, noise=noise, seed=seed)
         w = torch.rand(B, P, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)) if use_weights else None
         ours = procrustes.kabsch(X, Y, w, scale=scale)
         ref = reference.kabsch_svd(X, Y, w, scale)[:3]
@@ -71,14 +62,14 @@ def test_parity_with_svd_reference(case):
 
 
 def test_float32_rotation_accuracy():
-    X, Y = point_pairs(5, 5000, 17, noise=0.5, dtype=torch.float32)
+    X, Y = point_pairs(5000, 17, noise=0.5, dtype=torch.float32, seed=5)
     R32 = procrustes.kabsch(X, Y).rotation
     R64 = reference.kabsch_svd(X.double(), Y.double())[0]
     assert rotation_angle(R32, R64).max() <= 2e-6
 
 
 def test_exact_recovery_of_similarity():
-    X, _ = point_pairs(1, 8, 20)
+    X, _ = point_pairs(8, 20, seed=1)
     R = random_rotations(8, seed=2)
     s = torch.rand(8, dtype=torch.float64) + 0.5
     t = torch.randn(8, 3, dtype=torch.float64)
@@ -92,7 +83,7 @@ def test_exact_recovery_of_similarity():
 
 @given(st.integers(0, 2**31 - 1), st.integers(3, 20))
 def test_zero_weight_equals_deletion(seed, P):
-    X, Y = point_pairs(seed, 1, P + 3, noise=1.0)
+    X, Y = point_pairs(1, P + 3, noise=1.0, seed=seed)
     w = torch.rand(1, P + 3, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)) + 0.1
     w[:, :3] = 0.0
     for scale in (False, True):
@@ -104,7 +95,7 @@ def test_zero_weight_equals_deletion(seed, P):
 
 def test_weights_enter_linearly_not_squared():
     """Integer weights are the same as repeating points (squared weights would not be)."""
-    X, Y = point_pairs(4, 1, 6, noise=1.0)
+    X, Y = point_pairs(1, 6, noise=1.0, seed=4)
     w = torch.tensor([[1.0, 2.0, 3.0, 1.0, 1.0, 2.0]], dtype=torch.float64)
     reps = w[0].long()
     repeated = procrustes.kabsch(X[:, torch.arange(6).repeat_interleave(reps)], Y[:, torch.arange(6).repeat_interleave(reps)])
@@ -114,7 +105,7 @@ def test_weights_enter_linearly_not_squared():
 
 
 def test_all_zero_weights_give_identity():
-    X, Y = point_pairs(6, 2, 5)
+    X, Y = point_pairs(2, 5, seed=6)
     w = torch.zeros(2, 5, dtype=torch.float64, requires_grad=True)
     Xg, Yg = X.clone().requires_grad_(), Y.clone().requires_grad_()
     R, t, s = procrustes.kabsch(Xg, Yg, w, scale=True)
@@ -128,7 +119,7 @@ def test_all_zero_weights_give_identity():
 
 @given(st.integers(0, 2**31 - 1))
 def test_batch_invariance(seed):
-    X, Y = point_pairs(seed, 9, 11)
+    X, Y = point_pairs(9, 11, seed=seed)
     full = procrustes.kabsch(X, Y, scale=True)
     perm = torch.randperm(9, generator=torch.Generator().manual_seed(seed))
     permuted = procrustes.kabsch(X[perm], Y[perm], scale=True)
@@ -142,7 +133,7 @@ def test_batch_invariance(seed):
 @given(st.integers(0, 2**31 - 1))
 def test_equivariance(seed):
     """Rotating Y by Q gives Q R; rotating X by Q gives R Q^T."""
-    X, Y = point_pairs(seed, 4, 13, noise=0.8)
+    X, Y = point_pairs(4, 13, noise=0.8, seed=seed)
     Q = random_rotations(4, seed=seed % 997)
     R = procrustes.kabsch(X, Y).rotation
     torch.testing.assert_close(procrustes.kabsch(X, Y @ Q.mT).rotation, Q @ R, atol=1e-9, rtol=0)
@@ -161,7 +152,7 @@ def test_broadcast_batch_dims_and_shapes():
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_precision_inputs(dtype):
-    X, Y = point_pairs(8, 16, 17, dtype=torch.float32)
+    X, Y = point_pairs(16, 17, dtype=torch.float32, seed=8)
     out = procrustes.kabsch(X.to(dtype), Y.to(dtype))
     assert all(o.dtype == dtype for o in out)
     ref = procrustes.kabsch(X.to(dtype).float(), Y.to(dtype).float())
@@ -170,7 +161,7 @@ def test_half_precision_inputs(dtype):
 
 
 def test_nan_isolation_forward_and_backward():
-    X, Y = point_pairs(9, 5, 12)
+    X, Y = point_pairs(5, 12, seed=9)
     X[1, 3, 0] = float("nan")
     Y[3, 0, 2] = float("inf")
     w = torch.rand(5, 12, dtype=torch.float64)
@@ -191,7 +182,7 @@ def test_nan_isolation_forward_and_backward():
 
 class TestGradients:
     def _inputs(self, seed=0, B=2, P=6):
-        X, Y = point_pairs(seed, B, P, noise=0.4)
+        X, Y = point_pairs(B, P, noise=0.4, seed=seed)
         w = torch.rand(B, P, dtype=torch.float64, generator=torch.Generator().manual_seed(seed)) + 0.5
         return X.requires_grad_(), Y.requires_grad_(), w.requires_grad_()
 
@@ -204,8 +195,7 @@ class TestGradients:
             return tuple(procrustes.kabsch(x, y, ws[0] if ws else None, scale=scale))
 
         args = (X, Y, w) if weighted else (X, Y)
-        assert gradcheck(fn, args, fast_mode=True)
-        assert gradgradcheck(fn, args, fast_mode=True)
+        assert check_gradients(fn, args)
 
     def test_gradcheck_slow_mode_with_reflection(self):
         X, Y, w = self._inputs(seed=3, B=1, P=5)
@@ -214,12 +204,11 @@ class TestGradients:
         def fn(x, y, ws):
             return tuple(procrustes.kabsch(x, y, ws, scale=True, allow_reflection=True))
 
-        assert gradcheck(fn, (X, Ym, w))
-        assert gradgradcheck(fn, (X, Ym, w))
+        assert check_gradients(fn, (X, Ym, w), fast_mode=False)
 
     @pytest.mark.parametrize("scale", [False, True])
     def test_backward_kernel_matches_torch_twin_and_autograd(self, scale):
-        X, Y = point_pairs(13, 50, 9, noise=0.7)
+        X, Y = point_pairs(50, 9, noise=0.7, seed=13)
         w = torch.rand(50, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
         R, t, s, factors = torch.ops.procrustes.kabsch(X, Y, w, scale, False)
         g = torch.Generator().manual_seed(2)
@@ -235,7 +224,7 @@ class TestGradients:
             torch.testing.assert_close(a, c, atol=1e-8, rtol=1e-8)
 
     def test_matches_naive_svd_autograd_on_generic_input(self):
-        X, Y = point_pairs(21, 20, 10, noise=0.5)
+        X, Y = point_pairs(20, 10, noise=0.5, seed=21)
         Xa, Ya = X.clone().requires_grad_(), Y.clone().requires_grad_()
         R, t, s = procrustes.kabsch(Xa, Ya, scale=True)
         ours = torch.autograd.grad((R.sin().sum() + t.square().sum() + s.sum()), (Xa, Ya))

@@ -7,7 +7,7 @@ import torch
 from nrsfm_models import metrics
 from nrsfm_models.data import load_akhter_mat
 
-from helpers import random_rotations
+from procrustes.testing import random_rotations
 from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[1] / "data"

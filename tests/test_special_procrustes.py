@@ -3,11 +3,10 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
-from torch.autograd import gradcheck, gradgradcheck
 
 import procrustes
-from helpers import orthonormality_error, random_rotations, rotation_angle, well_conditioned
 from procrustes import reference
+from procrustes.testing import check_gradients, orthonormality_error, random_rotations, rotation_angle, well_conditioned
 
 matrices = st.integers(min_value=0, max_value=2**31 - 1).map(
     lambda seed: torch.randn(7, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
@@ -115,13 +114,11 @@ def test_nan_stays_in_its_item():
 class TestGradients:
     def test_gradcheck_fast(self):
         M = well_conditioned(4).requires_grad_()
-        assert gradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
-        assert gradgradcheck(procrustes.special_procrustes, (M,), fast_mode=True)
+        assert check_gradients(procrustes.special_procrustes, (M,))
 
     def test_gradcheck_slow_mode(self):
         M = well_conditioned(2, seed=5).requires_grad_()
-        assert gradcheck(procrustes.special_procrustes, (M,), check_batched_grad=True)
-        assert gradgradcheck(procrustes.special_procrustes, (M,), check_batched_grad=True)
+        assert check_gradients(procrustes.special_procrustes, (M,), fast_mode=False, check_batched_grad=True)
 
     @pytest.mark.parametrize("allow_reflection", [False, True])
     def test_gradcheck_negative_determinant(self, allow_reflection):
@@ -130,8 +127,7 @@ class TestGradients:
         def fn(m):
             return procrustes.special_procrustes(m, allow_reflection=allow_reflection)
 
-        assert gradcheck(fn, (M,), fast_mode=True)
-        assert gradgradcheck(fn, (M,), fast_mode=True)
+        assert check_gradients(fn, (M,))
 
     @pytest.mark.parametrize("allow_reflection", [False, True])
     def test_backward_kernel_matches_both_torch_forms(self, allow_reflection):
