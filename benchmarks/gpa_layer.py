@@ -59,9 +59,11 @@ at B in {1, 32, 256}, F in {16, 32, 64}, P in {17, 100}, float32 and float64, wi
    forces n_iter in {5, 10, 20, 40} with tol=0 and max_iter=n to show how unroll memory grows with
    the iteration count (full run: one_step and implicit alongside, for contrast).
 
-Timing: one warm-up call (which also sizes an inner loop so that one repeat lasts at least
-``--min-repeat-s``), then the median over the repeats of ``time.perf_counter``; calls longer than
-0.1 s get 3 repeats and longer than 0.5 s get 2 (keeping the full grid to a few minutes).
+Timing: ``benchmarks/harness.py``'s policy: one warm-up call (which also sizes an inner loop so
+that one repeat lasts at least ``--min-repeat-s``), then the median over the repeats of
+``time.perf_counter``; calls longer than 0.1 s get 3 repeats and longer than 0.5 s get 2
+(``harness.LONG_CALL_REPEATS``, keeping the full grid to a few minutes). Inputs:
+``procrustes.testing.gpa_sequences`` (quaternion rotations, seed 0).
 
 Targets (B=256, F=32, P=17, float32): (1) C++ forward >= 20x faster than the loop at the same
 iteration count; (2) one_step backward / C++ forward <= 1; (3) implicit backward / C++ forward <= 3.
@@ -78,45 +80,17 @@ By default results go to ``benchmarks/results/gpa_layer.{md,json}`` (``gpa_layer
 from __future__ import annotations
 
 import argparse
-import gc
 import json
-import math
-import os
-import resource
-import statistics
-import subprocess
-import sys
 import time
-from pathlib import Path
 
+import harness  # first: puts the in-tree package on sys.path
 import numpy as np
 import torch
+from harness import NOISY_SPREAD
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import extension_build, malloc_trim, proc_status_bytes, reset_peak_rss, run_environment  # noqa: E402,E501
-sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
-
-
-def _import_procrustes(attempts=4, wait_s=30):
-    """The extension may be mid-rebuild by someone else: retry the import a few times."""
-    for attempt in range(attempts):
-        try:
-            import procrustes
-            from procrustes.reference_gpa import gpa_loop, svd_polar
-            return procrustes, gpa_loop, svd_polar
-        except (ImportError, OSError) as error:
-            if attempt == attempts - 1:
-                raise
-            print(f"import procrustes failed ({error}); retrying in {wait_s} s", file=sys.stderr)
-            for name in [n for n in sys.modules if n == "procrustes" or n.startswith("procrustes.")]:
-                del sys.modules[name]
-            time.sleep(wait_s)
-
-
-procrustes, gpa_loop, svd_polar = _import_procrustes()
-
-RESULTS_DIR = REPO_ROOT / "benchmarks" / "results"
+import procrustes
+from procrustes.reference_gpa import gpa_loop, svd_polar
+from procrustes.testing import gpa_sequences
 
 BATCH_SIZES = (1, 32, 256)
 FRAME_COUNTS = (16, 32, 64)
@@ -138,7 +112,6 @@ QUICK_CONFIGS = ((256, 32, 17, "float32"), (1, 16, 17, "float32"))
 MEMORY_CONFIGS_FULL = (TARGET, (256, 64, 100, "float32"))
 MEMORY_KINDS = ("forward", "loop", *MODES)  # forward: C++ no-grad; loop: gpa_loop no-grad, tol
 UNROLL_ITERS = (5, 10, 20, 40)
-NOISY_SPREAD = 1.5  # flag a timing whose slowest repeat is this much slower than its fastest
 
 QUICK_SKIPS = (
     "times only B=256,F=32,P=17 and B=1,F=16,P=17, float32 (not the other 34 grid points); "
@@ -151,22 +124,10 @@ QUICK_SKIPS = (
 # ---------------------------------------------------------------------------------------------
 # inputs
 # ---------------------------------------------------------------------------------------------
-def random_rotations(shape, gen):
-    """Uniform random rotations (*shape, 3, 3), float64, from normalised Gaussian quaternions."""
-    q = torch.randn(*shape, 4, generator=gen, dtype=torch.float64)
-    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
-    rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
-    return torch.stack(rows, -1).reshape(*shape, 3, 3)
-
-
 def make_sequences(B, F, P, dtype, seed=SEED):
-    gen = torch.Generator().manual_seed(seed)
-    base = torch.randn(B, 1, P, 3, generator=gen, dtype=torch.float64)
-    shapes = base + NOISE * torch.randn(B, F, P, 3, generator=gen, dtype=torch.float64)
-    S = shapes @ random_rotations((B, F), gen).mT + torch.randn(B, F, 1, 3, generator=gen, dtype=torch.float64)
-    return S.to(getattr(torch, dtype)).contiguous()
+    """Generated in float64 and cast, so float32 and float64 see the same data."""
+    return gpa_sequences(B, F, P, deformation=NOISE, translation=1.0, rotation_method="quaternion",
+                         dtype=getattr(torch, dtype), generator=torch.Generator().manual_seed(seed)).S
 
 
 def gradient_error(S, grad):
@@ -195,31 +156,6 @@ def fwd_bwd(X, mode, **kw):
     return out, grad
 
 
-def time_step(step, repeats, min_repeat_s):
-    """(per-call seconds of each repeat, inner loops, repeats) after one warm-up call; long calls
-    get fewer repeats (3 over 0.1 s, 2 over 0.5 s)."""
-    start = time.perf_counter()
-    step()
-    warm_s = time.perf_counter() - start
-    if warm_s > 0.5:
-        repeats = min(repeats, 2)
-    elif warm_s > 0.1:
-        repeats = min(repeats, 3)
-    inner = max(1, math.ceil(min_repeat_s / max(warm_s, 1e-9)))
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(inner):
-            step()
-        samples.append((time.perf_counter() - start) / inner)
-    return samples, inner, repeats
-
-
-def timing_entry(samples, inner, repeats):
-    return {"median_s": statistics.median(samples), "samples_s": samples, "inner_loops": inner,
-            "repeats": repeats, "spread": max(samples) / min(samples)}
-
-
 def median_int(t):
     return float(t.double().median().item())
 
@@ -243,7 +179,8 @@ def run_config(B, F, P, dtype, repeats, min_repeat_s):
         steps[FWD_BWD[mode]] = (lambda m=mode: fwd_bwd(X, m))
     for name, step in steps.items():
         try:
-            row["timings"][name] = timing_entry(*time_step(step, repeats, min_repeat_s))
+            row["timings"][name] = harness.time_call(step, repeats=repeats, min_repeat_s=min_repeat_s,
+                                                     long_call_repeats=harness.LONG_CALL_REPEATS).to_dict()
         except Exception as error:  # a mode that fails is reported, not fatal
             row["errors"][name] = f"{type(error).__name__}: {error}"
     for mode in MODES:
@@ -281,18 +218,8 @@ def run_timings(quick, repeats, min_repeat_s, log=print):
 
 
 # ---------------------------------------------------------------------------------------------
-# memory: one fresh subprocess per measurement
+# memory: one fresh subprocess per measurement (harness.run_memory_child)
 # ---------------------------------------------------------------------------------------------
-
-
-
-
-
-
-def ru_maxrss_bytes():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
-
-
 def memory_child(spec):
     """Runs in the subprocess: prints one JSON line with the peak RSS growth of one call."""
     torch.set_num_threads(spec["threads"])
@@ -309,39 +236,15 @@ def memory_child(spec):
     call(tiny, tiny.clone().requires_grad_())  # one-off lazy initialisation, not counted
     S = make_sequences(spec["B"], spec["F"], spec["P"], spec["dtype"])
     X = S.clone().requires_grad_()
-    gc.collect()
-    malloc_trim()
-    was_reset = reset_peak_rss()
-    rss_before, peak_before, ru_before = proc_status_bytes("VmRSS"), proc_status_bytes("VmHWM"), ru_maxrss_bytes()
-    start = time.perf_counter()
-    n_iter = call(S, X)
-    elapsed = time.perf_counter() - start
-    peak_after, ru_after = proc_status_bytes("VmHWM"), ru_maxrss_bytes()
-    print(json.dumps({"peak_growth_bytes": peak_after - rss_before, "rss_before_bytes": rss_before,
-                      "peak_before_bytes": peak_before, "peak_after_bytes": peak_after,
-                      "peak_was_reset": was_reset, "new_peak_during_call": peak_after > peak_before,
-                      "ru_maxrss_before_bytes": ru_before, "ru_maxrss_after_bytes": ru_after,
-                      "single_call_s": elapsed, "n_iter_median": median_int(n_iter),
-                      "input_bytes": S.numel() * S.element_size()}))
+    record, n_iter = harness.measure_peak(lambda: call(S, X))
+    harness.print_child_record({**record, "n_iter_median": median_int(n_iter),
+                                "input_bytes": S.numel() * S.element_size()})
 
 
-CHILD_ENV = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}  # fixed threshold: no heap reuse of big tensors
-
-
-def measure_memory(B, F, P, dtype, kind, threads, tol=TOL, max_iter=100, attempts=3):
+def measure_memory(B, F, P, dtype, kind, threads, tol=TOL, max_iter=100):
     spec = {"B": B, "F": F, "P": P, "dtype": dtype, "kind": kind, "threads": threads, "tol": tol,
             "max_iter": max_iter}
-    for attempt in range(attempts):
-        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--memory-child", json.dumps(spec)],
-                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=300, env=CHILD_ENV)
-        lines = proc.stdout.strip().splitlines()
-        if proc.returncode == 0 and lines:
-            return {**spec, **json.loads(lines[-1])}
-        error = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        if attempt < attempts - 1 and ("ImportError" in proc.stderr or "OSError" in proc.stderr):
-            time.sleep(30)  # the extension may be mid-rebuild
-            continue
-        return {**spec, "error": error}
+    return harness.run_memory_child(__file__, spec)
 
 
 def run_memory(quick, threads, log=print):
@@ -393,14 +296,6 @@ def check_targets(rows):
 # ---------------------------------------------------------------------------------------------
 
 
-
-
-
-
-def environment(command, threads, load_at_start, build_at_start):
-    return run_environment(command, load_at_start, build_at_start, torch_threads=threads)
-
-
 def fmt_x(value):
     return "-" if value is None else f"{value:.2f}x"
 
@@ -430,9 +325,8 @@ def render_markdown(payload):
     lines = ["# GPA layer cost (CPU)", "",
              "Times are medians over repeats, in ms per call (lower is better). Speedup = loop time / C++ time; "
              "backward = (forward+backward time) - (no-grad C++ forward time).",
-             "Generated by `benchmarks/gpa_layer.py`; see its docstring for what is measured and how.", "",
-             "## Environment", "", f"- command: `{env['command']}`"]
-    lines += [f"- {k}: {v}" for k, v in env.items() if k != "command"]
+             "Generated by `benchmarks/gpa_layer.py`; see its docstring for what is measured and how.", ""]
+    lines += harness.environment_lines(env)
     lines += [f"- total benchmark time: {payload['elapsed_s']:.1f} s", f"- mode: {'quick' if quick else 'full'}",
               f"- repeats: {payload['repeats']} (3 for calls > 0.1 s, 2 for > 0.5 s); minimum repeat length "
               f"{payload['min_repeat_s']} s",
@@ -524,22 +418,13 @@ def memory_row(m):
                    f"{peak / m['input_bytes']:.1f} | {m['single_call_s'] * 1e3:.1f} |")
 
 
-def write_outputs(payload, markdown, stem):
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    (RESULTS_DIR / f"{stem}.md").write_text(markdown)
-    (RESULTS_DIR / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
-    return [RESULTS_DIR / f"{stem}.{ext}" for ext in ("md", "json")]
-
-
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help=f"under 60 s: {QUICK_SKIPS}")
-    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results as JSON to PATH")
-    parser.add_argument("--no-write", action="store_true", help="do not write benchmarks/results/gpa_layer*")
-    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
-    parser.add_argument("--repeats", type=int, help="timed repeats per measurement (default 5, quick 3)")
-    parser.add_argument("--min-repeat-s", type=float, help="minimum length of one repeat (default 0.05, quick 0.02)")
-    parser.add_argument("--memory-child", metavar="SPEC", help=argparse.SUPPRESS)
+    harness.add_standard_arguments(parser, quick=f"under 60 s: {QUICK_SKIPS}", threads=1,
+                                   no_write="do not write benchmarks/results/gpa_layer*",
+                                   repeats="timed repeats per measurement (default 5, quick 3)",
+                                   min_repeat_s="minimum length of one repeat (default 0.05, quick 0.02)",
+                                   memory_child=True)
     return parser.parse_args(argv)
 
 
@@ -551,22 +436,16 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     repeats = args.repeats or (3 if args.quick else 5)
     min_repeat_s = args.min_repeat_s if args.min_repeat_s is not None else (0.02 if args.quick else 0.05)
-    command = "python " + " ".join([os.path.relpath(sys.argv[0], REPO_ROOT)] + sys.argv[1:])
-    if procrustes.backend() != "cpp":
-        print(f"warning: procrustes backend is {procrustes.backend()!r}, not the C++ extension", file=sys.stderr)
     if args.quick:
         print(f"quick mode: {QUICK_SKIPS}")
 
-    started, load_at_start, build_at_start = time.perf_counter(), os.getloadavg()[0], extension_build()
+    run = harness.Run()
     rows = run_timings(args.quick, repeats, min_repeat_s)
     memory, memory_vs_n = run_memory(args.quick, args.threads)
     targets = check_targets(rows)
-    elapsed = time.perf_counter() - started
+    elapsed = run.elapsed_s
 
-    env = environment(command, args.threads, load_at_start, build_at_start)
-    if env["procrustes_extension_rebuilt_during_run"]:
-        print("warning: the extension file changed on disk during the run; the timings used the build loaded at "
-              f"start ({build_at_start}), the memory subprocesses may have loaded the new one", file=sys.stderr)
+    env = run.environment(torch_threads=args.threads)
     payload = {"environment": env, "quick": args.quick, "quick_skips": QUICK_SKIPS if args.quick else None,
                "repeats": repeats, "min_repeat_s": min_repeat_s, "elapsed_s": elapsed,
                "loss": "aligned.square().sum()", "targets": targets, "timings": rows, "memory": memory,
@@ -575,12 +454,8 @@ def main(argv=None):
     for t in targets:
         value = fmt_x(t["measured"]) if "vs loop" in t["name"] else fmt_ratio(t["measured"])
         print(f"target {t['name']}: {value} (need {t['required']}) -> {'MET' if t['met'] else 'MISSED'}")
-    if args.json:
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    if not args.no_write:
-        for path in write_outputs(payload, markdown, "gpa_layer_quick" if args.quick else "gpa_layer"):
-            print(f"wrote {path.relative_to(REPO_ROOT)}")
+    harness.write_results("gpa_layer_quick" if args.quick else "gpa_layer", markdown=markdown, payload=payload,
+                          json_path=args.json, no_write=args.no_write)
     print(f"total {elapsed:.1f} s")
 
 

@@ -12,34 +12,31 @@ deformation 0.3), every frame under its own random rotation. Measured per config
   ``torch.autograd.grad`` of a linear loss sum(aligned * G) (so no loss-specific cost is
   included) is timed with ``retain_graph``.
 
-Memory (``--memory``): the peak resident-set growth (VmHWM after a reset, see bench_env.py)
+Timing and memory follow ``benchmarks/harness.py``: warm-up, then the median of ``--repeats``
+samples of ``--min-repeat-s`` (default 0: one call per sample) within a time budget per method
+(a call longer than the budget is timed once). Inputs: ``procrustes.testing.gpa_sequences``.
+
+Memory (``--memory``): the peak resident-set growth (VmHWM after a reset, see harness.py)
 while a fresh subprocess runs one forward and one backward of the method (one size per F at
 P=17, B=1, plus B=256, F=32), next to the dominant term of each cost formula. PRN dense is skipped where its Jacobians would need
 more than ``--prn-max-gb`` (3 copies of (3PF)^2 float64 per sequence) and marked "skipped".
 
-Run:  python benchmarks/gpa_vs_prn.py [--quick] [--json PATH] [--no-write] [--threads N]
+Run:  python benchmarks/gpa_vs_prn.py [--quick] [--memory] [--json PATH] [--no-write] [--threads N]
+          [--repeats N] [--min-repeat-s S] [--prn-max-gb GB]
 Writes benchmarks/results/gpa_vs_prn.{md,json,png} (``_quick`` with --quick).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import statistics
-import subprocess
-import sys
-import time
-from pathlib import Path
 
+import harness  # first: puts the in-tree package on sys.path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import procrustes  # noqa: E402
-from procrustes import reference_gpa  # noqa: E402
+import procrustes
+from procrustes import reference_gpa
+from procrustes.testing import gpa_sequences
 
 BACKWARDS = ("one_step", "unroll", "implicit", "prn_vjp", "prn")
 METHODS = ("fwd C++", "fwd torch") + BACKWARDS
@@ -54,17 +51,10 @@ FORMULAS = {
 }
 
 
-def random_rotations(n, g):
-    Q, R = torch.linalg.qr(torch.randn(n, 3, 3, dtype=torch.float64, generator=g))
-    Q = Q * torch.sign(torch.diagonal(R, dim1=-2, dim2=-1))[..., None, :]
-    return torch.where(torch.linalg.det(Q)[..., None, None] < 0, -Q, Q)
-
-
 def make_inputs(B, F, P, dtype, seed=0):
+    """Sequences (no translation) and the loss's cotangent G, drawn in float64 and cast."""
     g = torch.Generator().manual_seed(seed)
-    base = torch.randn(B, 1, P, 3, dtype=torch.float64, generator=g)
-    S = (base + 0.3 * torch.randn(B, F, P, 3, dtype=torch.float64, generator=g))
-    S = S @ random_rotations(B * F, g).reshape(B, F, 3, 3).mT
+    S = gpa_sequences(B, F, P, deformation=0.3, translation=0.0, generator=g).S
     G = torch.randn(B, F, P, 3, dtype=torch.float64, generator=g)
     return S.to(dtype), G.to(dtype)
 
@@ -80,23 +70,6 @@ def prn_dense_flops(F, P):
 
 def prn_dense_gb(B, F, P):
     return 3 * (3 * P * F) ** 2 * 8 / 1e9  # per sequence: sequences are processed one at a time
-
-
-def time_call(fn, repeats, budget_s):
-    t0 = time.perf_counter()
-    fn()  # warm-up (counted as the only sample when one call already exceeds the budget)
-    first = time.perf_counter() - t0
-    if first > budget_s:
-        return first, 1
-    times = []
-    start = time.perf_counter()
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-        if time.perf_counter() - start > budget_s and len(times) >= 1:
-            break
-    return statistics.median(times), len(times)
 
 
 def method_call(method, S, G):
@@ -118,7 +91,7 @@ def method_call(method, S, G):
     return run
 
 
-def measure(configs, repeats, budget_s, prn_max_gb, log):
+def measure(configs, repeats, min_repeat_s, budget_s, prn_max_gb, log):
     rows = []
     for B, F, P, dtype in configs:
         S, G = make_inputs(B, F, P, dtype)
@@ -131,32 +104,29 @@ def measure(configs, repeats, budget_s, prn_max_gb, log):
             elif method == "prn" and B * prn_dense_flops(F, P) > PRN_MAX_FLOPS:
                 row.update(seconds=None, skipped=f"about {B * prn_dense_flops(F, P) / 1e9:.0f} GFLOP per call")
             else:
-                seconds, n = time_call(method_call(method, S, G), repeats, budget_s)
-                row.update(seconds=seconds, repeats=n)
+                timing = harness.time_call(method_call(method, S, G), repeats=repeats, min_repeat_s=min_repeat_s,
+                                           budget_s=budget_s)
+                row.update(seconds=timing.median_s, repeats=timing.repeats)
             rows.append(row)
             log(row)
     return rows
 
 
+def memory_child(spec):
+    """Runs in the subprocess (``--memory-child``): one JSON line with the peak RSS growth."""
+    torch.set_num_threads(1)
+    dtype = getattr(torch, spec["dtype"])
+    tiny, tiny_g = make_inputs(1, 4, 5, dtype)
+    method_call(spec["method"], tiny, tiny_g)()  # one-off lazy initialisation, not counted
+    S, G = make_inputs(spec["B"], spec["F"], spec["P"], dtype)
+    record, _ = harness.measure_peak(lambda: method_call(spec["method"], S, G)())
+    harness.print_child_record(record)
+
+
 def peak_rss_mb(method, B, F, P, dtype):
     """Peak resident-set growth (MB) of one forward + backward in a fresh process."""
-    code = f"""
-import sys, torch
-sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
-import procrustes
-from bench_env import peak_rss_growth_bytes
-from gpa_vs_prn import make_inputs, method_call
-torch.set_num_threads(1)
-tiny, tiny_g = make_inputs(1, 4, 5, torch.{dtype})
-method_call({method!r}, tiny, tiny_g)()  # one-off lazy initialisation, not counted
-S, G = make_inputs({B}, {F}, {P}, torch.{dtype})
-print(peak_rss_growth_bytes(lambda: method_call({method!r}, S, G)()) / 2**20)
-"""
-    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}  # no heap reuse of big tensors
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
-    if out.returncode != 0:
-        return None
-    return float(out.stdout.strip().splitlines()[-1])
+    m = harness.run_memory_child(__file__, dict(method=method, B=B, F=F, P=P, dtype=dtype), timeout=600)
+    return None if "error" in m else m["peak_growth_bytes"] / 2**20
 
 
 def fit_slope(rows, method, B, P, dtype):
@@ -175,11 +145,11 @@ def lookup(rows, method, B, F, P, dtype):
     return None
 
 
-def render(rows, slopes, memory, targets, meta):
+def render(rows, slopes, memory, targets, env, elapsed_s):
     lines = ["# GPA layer vs PRN gradient: cost (CPU)", "",
              "Generated by `benchmarks/gpa_vs_prn.py` (see its docstring). Times are medians in ms; "
              "backward rows time the backward call alone; `x PRN` = PRN dense time / method time.", ""]
-    lines += ["## Environment", ""] + [f"- {k}: {v}" for k, v in meta.items()] + [""]
+    lines += harness.environment_lines(env) + [f"- total time: {elapsed_s:.0f} s", ""]
     lines += ["## Targets (F=32, P=17)", ""] + targets + [""]
     lines += ["## Cost formulas and fitted log-log slopes against F (P=17, B=1)", "",
               "| method | formula | slope (float32) | slope (float64) |", "|---|---|---:|---:|"]
@@ -236,19 +206,24 @@ def plot(rows, path):
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--json", type=Path)
-    parser.add_argument("--no-write", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
+    harness.add_standard_arguments(parser, quick="under 60 s: B=1, P=17, F <= 64 and B=256, F=32, P=17 float32; 3 repeats, "
+                                   "0.5 s budget per method", threads=1,
+                                   repeats="timed repeats per measurement (default 5, quick 3)",
+                                   min_repeat_s="minimum length of one repeat (default 0: one call per sample)",
+                                   memory_child=True)
     parser.add_argument("--prn-max-gb", type=float, default=3.0)
     parser.add_argument("--memory", action="store_true", help="also measure peak memory in subprocesses")
     args = parser.parse_args()
+    if args.memory_child:
+        memory_child(json.loads(args.memory_child))
+        return
     torch.set_num_threads(args.threads)
-    started = time.perf_counter()
+    run = harness.Run()
     dtypes = (torch.float32, torch.float64)
     if args.quick:
         configs = [(1, F, 17, dt) for dt in dtypes for F in (8, 16, 32, 64)] + [(256, 32, 17, torch.float32)]
@@ -258,7 +233,9 @@ def main():
         configs += [(256, F, P, dt) for dt in dtypes for P in (17, 31) for F in (8, 16, 32)]
         configs += [(256, 64, 17, torch.float32), (256, 32, 100, torch.float32)]
         repeats, budget = 5, 2.0
-    rows = measure(configs, repeats, budget, args.prn_max_gb,
+    repeats = args.repeats or repeats
+    min_repeat_s = args.min_repeat_s if args.min_repeat_s is not None else 0.0
+    rows = measure(configs, repeats, min_repeat_s, budget, args.prn_max_gb,
                    lambda r: print(f"{r['method']:>10} B={r['B']:<3} F={r['F']:<3} P={r['P']:<3} {r['dtype']}: "
                                    + ("skipped" if r.get('seconds') is None else f"{r['seconds'] * 1e3:.3f} ms"),
                                    flush=True))
@@ -285,23 +262,15 @@ def main():
         for B, F, P in sizes:
             memory.append(dict(B=B, F=F, P=P, by_method={m: (None if m == "prn" and prn_dense_gb(1, F, P) > args.prn_max_gb
                                                            else peak_rss_mb(m, B, F, P, "float64")) for m in METHODS}))
-    meta = {
-        "command": "python benchmarks/gpa_vs_prn.py" + (" --quick" if args.quick else "") + (" --memory" if args.memory else ""),
-        "torch": torch.__version__, "threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(),
-        "procrustes backend": procrustes.backend(), "load average at start": f"{os.getloadavg()[0]:.2f}",
-        "total time": f"{time.perf_counter() - started:.0f} s",
-    }
-    text = render(rows, slopes, memory, targets, meta)
+    elapsed = run.elapsed_s
+    env = run.environment(torch_threads=torch.get_num_threads())
+    text = render(rows, slopes, memory, targets, env, elapsed)
     print("\n".join(targets))
-    payload = dict(meta=meta, rows=rows, slopes={f"{m}/{dt}": s for (m, dt), s in slopes.items()}, memory=memory,
-                   targets=targets)
-    if not args.no_write:
-        stem = ROOT / "benchmarks" / "results" / ("gpa_vs_prn_quick" if args.quick else "gpa_vs_prn")
-        stem.with_suffix(".md").write_text(text)
-        stem.with_suffix(".json").write_text(json.dumps(payload, indent=2))
-        plot(rows, stem.with_suffix(".png"))
-    if args.json:
-        args.json.write_text(json.dumps(payload, indent=2))
+    payload = dict(environment=env, quick=args.quick, repeats=repeats, min_repeat_s=min_repeat_s, budget_s=budget,
+                   elapsed_s=elapsed, rows=rows, slopes={f"{m}/{dt}": s for (m, dt), s in slopes.items()},
+                   memory=memory, targets=targets)
+    harness.write_results("gpa_vs_prn_quick" if args.quick else "gpa_vs_prn", markdown=text, payload=payload,
+                          json_path=args.json, no_write=args.no_write, figures={"png": lambda path: plot(rows, path)})
 
 
 if __name__ == "__main__":

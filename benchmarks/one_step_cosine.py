@@ -4,7 +4,7 @@ Cosine similarity between the ``one_step`` gradient and the exact (``implicit``)
 nuclear-norm loss on GPA-aligned sequences (the paper's regulariser), per sequence, on:
 
 * random sequences: a random base shape plus Gaussian deformation of a given relative size,
-  each frame under a random rotation;
+  each frame under a random rotation (``procrustes.testing.gpa_sequences``);
 * real sequences: 32-frame windows of the bundled motion-capture data (data/npz), each frame
   under a random rotation (as a network's per-frame predictions would be).
 
@@ -14,54 +14,36 @@ Nothing is asserted; the numbers are recorded in docs/prn.md. Run:
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
 
+import harness  # first: puts the in-tree package on sys.path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import procrustes  # noqa: E402
+import procrustes
+from procrustes.testing import gpa_sequences, nuclear_norm, random_rotations
 
 TIGHT = dict(tol=1e-24, max_iter=5000)
-
-
-def random_rotations(n: int, g: torch.Generator) -> torch.Tensor:
-    Q, R = torch.linalg.qr(torch.randn(n, 3, 3, dtype=torch.float64, generator=g))
-    Q = Q * torch.sign(torch.diagonal(R, dim1=-2, dim2=-1))[..., None, :]
-    return torch.where(torch.linalg.det(Q)[..., None, None] < 0, -Q, Q)
-
-
-def nuclear(aligned: torch.Tensor) -> torch.Tensor:
-    B, F, P, _ = aligned.shape
-    return torch.linalg.matrix_norm(aligned.reshape(B, F, 3 * P), ord="nuc").sum()
 
 
 def cosines(S: torch.Tensor) -> np.ndarray:
     grads = []
     for mode in ("one_step", "implicit"):
         x = S.clone().requires_grad_()
-        (g,) = torch.autograd.grad(nuclear(procrustes.gpa(x, backward=mode, **TIGHT).aligned), x)
+        (g,) = torch.autograd.grad(nuclear_norm(procrustes.gpa(x, backward=mode, **TIGHT).aligned), x)
         grads.append(g.flatten(1))
     a, b = grads
     return ((a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))).numpy()
 
 
 def random_sequences(deformation: float, g: torch.Generator, B=64, F=32, P=17, shared=True) -> torch.Tensor:
-    base = torch.randn(B, 1, P, 3, dtype=torch.float64, generator=g) * float(shared)
-    S = base + deformation * torch.randn(B, F, P, 3, dtype=torch.float64, generator=g)
-    return S @ random_rotations(B * F, g).reshape(B, F, 3, 3).mT
+    return gpa_sequences(B, F, P, deformation=deformation, translation=0.0, shared_shape=shared, generator=g).S
 
 
 def real_windows(name: str, g: torch.Generator, F=32, stride=32) -> torch.Tensor:
-    S = torch.from_numpy(np.load(ROOT / "data" / "npz" / f"{name}.npz")["S"]).double()
+    S = torch.from_numpy(np.load(harness.REPO_ROOT / "data" / "npz" / f"{name}.npz")["S"]).double()
     S = S / S.flatten(0, 1).std()
     windows = S.unfold(0, F, stride).permute(0, 3, 1, 2)  # (n, F, P, 3)
-    n = windows.shape[0]
-    return windows @ random_rotations(n * F, g).reshape(n, F, 3, 3).mT
+    return windows @ random_rotations(windows.shape[:2], generator=g).mT
 
 
 def summarize(values: np.ndarray) -> dict:
@@ -71,9 +53,9 @@ def summarize(values: np.ndarray) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--json", type=Path)
-    parser.add_argument("--no-write", action="store_true")
+    harness.add_standard_arguments(parser)
     args = parser.parse_args()
+    run = harness.Run()
     g = torch.Generator().manual_seed(0)
     rows = {}
     for d in (0.01, 0.1, 0.3, 1.0):
@@ -87,14 +69,12 @@ def main() -> None:
              "| inputs | sequences | mean | min | median | max |", "|---|---:|---:|---:|---:|---:|"]
     for name, r in rows.items():
         lines.append(f"| {name} | {r['n']} | {r['mean']:.4f} | {r['min']:.4f} | {r['median']:.4f} | {r['max']:.4f} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        out = ROOT / "benchmarks" / "results"
-        (out / "one_step_cosine.md").write_text(text)
-        (out / "one_step_cosine.json").write_text(json.dumps(rows, indent=2))
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+    table = "\n".join(lines) + "\n"
+    print(table)
+    env = run.environment(torch_threads=torch.get_num_threads())
+    text = table + "\n" + "\n".join(harness.environment_lines(env) + [f"- total time: {run.elapsed_s:.0f} s"]) + "\n"
+    harness.write_results("one_step_cosine", markdown=text, payload=dict(rows=rows, environment=env),
+                          json_path=args.json, no_write=args.no_write)
 
 
 if __name__ == "__main__":

@@ -25,8 +25,9 @@ all threads (the torch default), in two modes:
                           ``torch.autograd.grad`` (fresh tensors, no ``.grad`` accumulation),
                           identically for every method.
 
-Timing: one warm-up call (which also sizes an inner loop so that one repeat lasts at least
-``--min-repeat-s``), then the median over ``--repeats`` repeats of ``time.perf_counter``.
+Timing: ``benchmarks/harness.py``'s policy: one warm-up call (which also sizes an inner loop so
+that one repeat lasts at least ``--min-repeat-s``), then the median over ``--repeats`` repeats of
+``time.perf_counter``. Inputs: ``procrustes.testing.point_pairs``.
 
 How to run (from the repository root, with the extension built)::
 
@@ -40,30 +41,21 @@ By default results go to ``benchmarks/results/procrustes_throughput.{md,json,png
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import statistics
-import sys
-import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
+import harness  # first: puts the in-tree package on sys.path
 import numpy as np
 import roma
 import scipy
 import torch
+from harness import DEFAULT_THREADS, NOISY_SPREAD
 from scipy.spatial.transform import Rotation
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import extension_build, run_environment  # noqa: E402
-sys.path.insert(0, str(REPO_ROOT))  # benchmark the in-tree package (built in place)
-
-import procrustes  # noqa: E402
-from procrustes.reference import kabsch_svd  # noqa: E402
-
-RESULTS_DIR = REPO_ROOT / "benchmarks" / "results"
+import procrustes
+from procrustes.reference import kabsch_svd
+from procrustes.testing import point_pairs
 
 OURS, NAIVE, ROMA, SCIPY, FLOOR = "procrustes", "naive torch", "roma", "scipy loop", "memory floor"
 METHOD_ORDER = (OURS, NAIVE, ROMA, SCIPY, FLOOR)
@@ -74,8 +66,6 @@ BATCH_SIZES = (1_000, 10_000, 100_000)
 POINT_COUNTS = (17, 100)
 DTYPE = torch.float32
 SCIPY_BATCH = 1_000
-NOISY_SPREAD = 1.5  # flag a measurement whose slowest repeat is this much slower than its fastest
-DEFAULT_THREADS = torch.get_num_threads()  # "all threads": the torch default, before anything changes it
 
 # Target: forward+backward, B=1e5, float32, 1 thread; minimum speedup vs roma and vs naive.
 TARGET_B, TARGET_THREADS, TARGET_MODE = 100_000, 1, FWD_BWD
@@ -145,13 +135,7 @@ FORWARD_ONLY = {SCIPY}
 # ---------------------------------------------------------------------------------------------
 def make_problem(B, P, seed=0):
     """Y = X R^T + t + noise: well-posed problems with a known random rotation."""
-    gen = torch.Generator().manual_seed(seed)
-    X = torch.randn(B, P, 3, generator=gen, dtype=DTYPE)
-    R, _ = torch.linalg.qr(torch.randn(B, 3, 3, generator=gen, dtype=DTYPE))
-    R = R * torch.linalg.det(R)[:, None, None]  # det -1 -> +1 by flipping every column
-    t = torch.randn(B, 1, 3, generator=gen, dtype=DTYPE)
-    Y = X @ R.mT + t + 0.05 * torch.randn(B, P, 3, generator=gen, dtype=DTYPE)
-    return X, Y
+    return point_pairs(B, P, noise=0.05, spread=1.0, offset=0.0, translation=1.0, dtype=DTYPE, seed=seed)
 
 
 def check_conventions(B=64, P=17):
@@ -185,21 +169,6 @@ def make_step(method, X, Y, mode):
     return forward_backward
 
 
-def time_step(step, repeats, min_repeat_s):
-    """(per-call seconds of each repeat, inner loops per repeat) after one warm-up call."""
-    start = time.perf_counter()
-    step()
-    warm_s = time.perf_counter() - start
-    inner = max(1, math.ceil(min_repeat_s / max(warm_s, 1e-9)))
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(inner):
-            step()
-        samples.append((time.perf_counter() - start) / inner)
-    return samples, inner
-
-
 # ---------------------------------------------------------------------------------------------
 # which cases to run
 # ---------------------------------------------------------------------------------------------
@@ -220,24 +189,31 @@ def wanted(method, B, mode, threads, quick):
 def run_all(quick, repeats, min_repeat_s, log=print):
     results = []
     for threads, label in thread_settings():
-        torch.set_num_threads(threads)
-        for P in POINT_COUNTS:
-            for B in BATCH_SIZES:
-                X, Y = make_problem(B, P)
-                inputs = {FORWARD: (X, Y), FWD_BWD: (X.clone().requires_grad_(), Y.clone().requires_grad_())}
-                for mode in MODES:
-                    for method in METHOD_ORDER:
-                        if not wanted(method, B, mode, threads, quick):
-                            continue
-                        samples, inner = time_step(make_step(method, *inputs[mode], mode), repeats, min_repeat_s)
-                        per_item = [s / B * 1e9 for s in samples]
-                        m = Measurement(method, B, P, str(DTYPE).removeprefix("torch."), threads, label, mode,
-                                        statistics.median(per_item), repeats, inner, per_item,
-                                        max(per_item) / min(per_item))
-                        results.append(m)
-                        log(f"  {label:11s} P={P:3d} B={B:>6d} {mode:16s} {method:12s} {m.ns_per_item:10.1f} ns/item"
-                            f"  (spread {m.spread:.2f})")
-    torch.set_num_threads(DEFAULT_THREADS)
+        with harness.using_threads(threads):
+            results += run_setting(threads, label, quick, repeats, min_repeat_s, log)
+    return results
+
+
+def run_setting(threads, label, quick, repeats, min_repeat_s, log):
+    """The grid at one thread setting (the caller sets the threads)."""
+    results = []
+    for P in POINT_COUNTS:
+        for B in BATCH_SIZES:
+            X, Y = make_problem(B, P)
+            inputs = {FORWARD: (X, Y), FWD_BWD: (X.clone().requires_grad_(), Y.clone().requires_grad_())}
+            for mode in MODES:
+                for method in METHOD_ORDER:
+                    if not wanted(method, B, mode, threads, quick):
+                        continue
+                    timing = harness.time_call(make_step(method, *inputs[mode], mode), repeats=repeats,
+                                               min_repeat_s=min_repeat_s)
+                    per_item = [s / B * 1e9 for s in timing.samples_s]
+                    m = Measurement(method, B, P, str(DTYPE).removeprefix("torch."), threads, label, mode,
+                                    statistics.median(per_item), timing.repeats, timing.inner_loops, per_item,
+                                    timing.spread)
+                    results.append(m)
+                    log(f"  {label:11s} P={P:3d} B={B:>6d} {mode:16s} {method:12s} {m.ns_per_item:10.1f} ns/item"
+                        f"  (spread {m.spread:.2f})")
     return results
 
 
@@ -271,15 +247,9 @@ def check_target(ratios):
 # ---------------------------------------------------------------------------------------------
 # reporting
 # ---------------------------------------------------------------------------------------------
-
-
-
-
-
-
-def environment(command, load_at_start, build_at_start):
-    return run_environment(command, load_at_start, build_at_start, torch_default_threads=DEFAULT_THREADS,
-                           roma=getattr(roma, "__version__", "unknown"), scipy=scipy.__version__)
+def environment(run):
+    return run.environment(torch_default_threads=DEFAULT_THREADS, roma=getattr(roma, "__version__", "unknown"),
+                           scipy=scipy.__version__)
 
 
 def fmt_b(B):
@@ -325,9 +295,8 @@ def markdown_tables(results, ratios):
 def render_markdown(env, conventions, results, ratios, target, quick, elapsed_s):
     lines = ["# procrustes throughput (CPU)", "",
              "ns per batch item (median over repeats; lower is better); speedup = baseline ns / procrustes ns.",
-             "Generated by `benchmarks/procrustes_throughput.py`; see its docstring for what is measured.", "",
-             "## Environment", "", f"- command: `{env['command']}`"]
-    lines += [f"- {k}: {v}" for k, v in env.items() if k != "command"]
+             "Generated by `benchmarks/procrustes_throughput.py`; see its docstring for what is measured.", ""]
+    lines += harness.environment_lines(env)
     lines += [f"- total benchmark time: {elapsed_s:.1f} s", f"- mode: {'quick' if quick else 'full'}"]
     if quick:
         lines.append(f"- quick mode skips: {QUICK_SKIPS}")
@@ -373,21 +342,11 @@ def plot(results, path):
     plt.close(fig)
 
 
-def write_outputs(payload, markdown, results, stem):
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    (RESULTS_DIR / f"{stem}.md").write_text(markdown)
-    (RESULTS_DIR / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
-    plot(results, RESULTS_DIR / f"{stem}.png")
-    return [RESULTS_DIR / f"{stem}.{ext}" for ext in ("md", "json", "png")]
-
-
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help=f"under 60 s: {QUICK_SKIPS}")
-    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the results as JSON to PATH")
-    parser.add_argument("--no-write", action="store_true", help="do not write benchmarks/results/*")
-    parser.add_argument("--repeats", type=int, help="timed repeats per measurement (default 5, quick 2)")
-    parser.add_argument("--min-repeat-s", type=float, help="minimum length of one repeat (default 0.1, quick 0.02)")
+    harness.add_standard_arguments(parser, quick=f"under 60 s: {QUICK_SKIPS}",
+                                   repeats="timed repeats per measurement (default 5, quick 2)",
+                                   min_repeat_s="minimum length of one repeat (default 0.1, quick 0.02)")
     return parser.parse_args(argv)
 
 
@@ -395,13 +354,10 @@ def main(argv=None):
     args = parse_args(argv)
     repeats = args.repeats or (2 if args.quick else 5)
     min_repeat_s = args.min_repeat_s if args.min_repeat_s is not None else (0.02 if args.quick else 0.1)
-    command = "python " + " ".join([os.path.relpath(sys.argv[0], REPO_ROOT)] + sys.argv[1:])
-    if procrustes.backend() != "cpp":
-        print(f"warning: procrustes backend is {procrustes.backend()!r}, not the C++ extension", file=sys.stderr)
     if args.quick:
         print(f"quick mode: {QUICK_SKIPS}")
 
-    started, load_at_start, build_at_start = time.perf_counter(), os.getloadavg()[0], extension_build()
+    run = harness.Run()
     conventions = check_conventions()
     for name, c in conventions.items():
         print(f"convention {name}: {c['verdict']} (max |dR| {c['max_abs_diff_R']:.1e}, "
@@ -409,12 +365,9 @@ def main(argv=None):
     results = run_all(args.quick, repeats, min_repeat_s)
     ratios = compute_ratios(results)
     target = check_target(ratios)
-    elapsed = time.perf_counter() - started
+    elapsed = run.elapsed_s
 
-    env = environment(command, load_at_start, build_at_start)
-    if env["procrustes_extension_rebuilt_during_run"]:
-        print("warning: the extension file changed on disk during the run; the loaded build is the "
-              f"one at start ({build_at_start})", file=sys.stderr)
+    env = environment(run)
     payload = {"environment": env, "quick": args.quick, "quick_skips": QUICK_SKIPS if args.quick else None,
                "repeats": repeats, "min_repeat_s": min_repeat_s, "elapsed_s": elapsed,
                "conventions": conventions, "measurements": [asdict(m) for m in results],
@@ -423,13 +376,9 @@ def main(argv=None):
     for row in target:
         got = ", ".join(f"vs {b} {fmt_ratio(v)}" for b, v in row["speedups"].items())
         print(f"target P={row['P']} (>= {row['required_speedup']:.0f}x): {got} -> {'MET' if row['met'] else 'MISSED'}")
-    if args.json:
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    if not args.no_write:
-        for path in write_outputs(payload, markdown, results, "procrustes_throughput_quick" if args.quick
-                                  else "procrustes_throughput"):
-            print(f"wrote {path.relative_to(REPO_ROOT)}")
+    harness.write_results("procrustes_throughput_quick" if args.quick else "procrustes_throughput",
+                          markdown=markdown, payload=payload, json_path=args.json, no_write=args.no_write,
+                          figures={"png": lambda path: plot(results, path)})
     print(f"total {elapsed:.1f} s")
 
 
