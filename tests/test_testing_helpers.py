@@ -248,3 +248,92 @@ def test_module_imports_no_optional_packages():
     code = ("import sys, procrustes.testing; bad = [m for m in ('scipy', 'hypothesis', 'matplotlib', 'roma') "
             "if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO_ROOT, timeout=120)
+
+
+# ---------------------------------------------------------------------------------------------
+# benchmarks/harness.py (structure only: nothing here asserts on speed)
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def harness():
+    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    try:
+        import harness as module
+    finally:
+        sys.path.remove(str(REPO_ROOT / "benchmarks"))
+    return module
+
+
+def test_time_call_follows_its_policy(harness):
+    calls = []
+
+    def fn():
+        calls.append(1)
+
+    t = harness.time_call(fn, repeats=3, min_repeat_s=0.0, warmup=2)
+    assert t.repeats == len(t.samples_s) == 3 and t.inner_loops == 1 and len(calls) == 2 + 3
+    assert all(math.isfinite(s) and s >= 0 for s in t.samples_s) and t.clock == "perf_counter"
+    assert set(t.to_dict()) == {"median_s", "samples_s", "inner_loops", "repeats", "spread"}
+    assert t.median_s == sorted(t.samples_s)[1] and t.spread >= 1
+    calls.clear()
+    t = harness.time_call(fn, repeats=5, min_repeat_s=0.0, long_call_repeats=((-1.0, 2),))  # every call is "long"
+    assert t.repeats == 2 and len(calls) == 1 + 2
+    calls.clear()
+    t = harness.time_call(fn, repeats=5, budget_s=-1.0)  # the warm-up is over budget: it is the only sample
+    assert t.repeats == 1 and t.samples_s == [t.warmup_s] and len(calls) == 1
+    t = harness.time_call(fn, repeats=2, min_repeat_s=1e-3)
+    assert t.inner_loops >= 1 and t.repeats == 2
+
+
+def test_using_threads_restores(harness):
+    before = torch.get_num_threads()
+    with harness.using_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+
+
+def test_environment_record_and_writer(harness, tmp_path):
+    run = harness.Run(["benchmarks/x.py", "--quick"], warn_backend=False)
+    env = run.environment(torch_threads=1)
+    for key in ("command", "cpu", "load_average_1min_at_start", "load_average_1min_at_end", "torch", "numpy",
+                "procrustes_backend", "procrustes_extension", "procrustes_extension_rebuilt_during_run", "git_head"):
+        assert key in env
+    assert env["command"] == "python benchmarks/x.py --quick" and env["torch_threads"] == 1
+    lines = harness.environment_lines(env)
+    assert lines[:3] == ["## Environment", "", "- command: `python benchmarks/x.py --quick`"]
+    assert run.elapsed_s >= 0
+
+    payload = {"environment": env, "rows": [1.5, None]}
+    figure = []
+    written = harness.write_results("demo", markdown="# demo\n", payload=payload, results_dir=tmp_path / "results",
+                                    json_path=tmp_path / "extra.json", figures={"png": figure.append},
+                                    log=lambda _: None)
+    assert sorted(p.name for p in written) == ["demo.json", "demo.md", "demo.png", "extra.json"]
+    assert (tmp_path / "results" / "demo.md").read_text() == "# demo\n"
+    assert json.loads((tmp_path / "results" / "demo.json").read_text()) == json.loads(json.dumps(payload, default=str))
+    assert figure == [tmp_path / "results" / "demo.png"]
+    skipped = harness.write_results("other", markdown="x", payload=payload, results_dir=tmp_path / "results",
+                                    json_path=tmp_path / "only.json", no_write=True, log=lambda _: None)
+    assert skipped == [tmp_path / "only.json"] and not (tmp_path / "results" / "other.md").exists()
+
+
+def test_standard_arguments(harness):
+    import argparse
+
+    parser = harness.add_standard_arguments(argparse.ArgumentParser(), quick="q", repeats="r", min_repeat_s="m",
+                                            threads=1, memory_child=True)
+    args = parser.parse_args(["--quick", "--no-write", "--json", "out.json", "--repeats", "2", "--min-repeat-s",
+                              "0.01"])
+    assert args.quick and args.no_write and args.json == Path("out.json") and args.repeats == 2
+    assert args.min_repeat_s == 0.01 and args.threads == 1 and args.memory_child is None
+
+
+def test_memory_helpers(harness, tmp_path):
+    record, result = harness.measure_peak(lambda: torch.ones(1000).sum().item())
+    assert result == 1000.0
+    assert {"peak_growth_bytes", "rss_before_bytes", "peak_was_reset", "single_call_s"} <= set(record)
+    child = tmp_path / "child.py"
+    child.write_text("import json, sys\nspec = json.loads(sys.argv[2])\nassert sys.argv[1] == '--memory-child'\n"
+                     "if spec.get('fail'):\n    raise SystemExit('child failed')\n"
+                     "print('noise')\nprint(json.dumps({'peak_growth_bytes': 7 * spec['n']}))\n")
+    assert harness.run_memory_child(child, {"n": 3}) == {"n": 3, "peak_growth_bytes": 21}
+    assert harness.run_memory_child(child, {"n": 3, "fail": True})["error"] == "child failed"
