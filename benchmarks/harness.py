@@ -4,7 +4,7 @@ baselines and its targets; its inputs come from ``procrustes.testing``.
 
 Timing policy (:func:`time_call`)
 ---------------------------------
-1. ``warmup`` calls (default 1), timed; the last one's duration ``d`` sizes an inner loop of
+1. ``warmup`` calls (default 1, at least 1), timed; the last one's duration ``d`` sizes an inner loop of
    ``ceil(min_repeat_s / d)`` calls (at least 1), so one repeat lasts at least ``min_repeat_s``.
 2. With ``budget_s``: a warm-up call longer than the budget is the only sample (not repeated).
 3. With ``long_call_repeats`` (``((threshold_s, n), ...)``, e.g. :data:`LONG_CALL_REPEATS`):
