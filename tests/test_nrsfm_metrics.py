@@ -8,7 +8,7 @@ from nrsfm_models import metrics
 from nrsfm_models.data import load_akhter_mat
 from nrsfm_models.resources import bundled_path
 
-from helpers import random_rotations
+from procrustes.testing import random_rotations
 
 
 def test_mpjpe_hand_case_and_flip():
