@@ -3,7 +3,7 @@
 #include <vector>
 
 #include "../../core/gpa.h"
-#include "../checks.h"
+#include "../buffers.h"
 #include "launch.h"
 
 namespace procrustes {
@@ -16,13 +16,8 @@ using GpaOutputs = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Te
 GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64_t max_iter, bool scale, bool center,
                bool init_mean) {
   constexpr const char* op = "gpa";
-  const auto [B, F, P] = check_gpa(op, S_in, w_in, max_iter);
-  const Tensor S = torch::stable::contiguous(S_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor aligned = empty_like_device(S, {B, F, P, 3}), rotations = empty_like_device(S, {B, F, 3, 3});
-  Tensor translations = empty_like_device(S, {B, F, 3}), scales = empty_like_device(S, {B, F});
-  Tensor mean = empty_like_device(S, {B, P, 3});
-  Tensor n_iter = empty_like_device(S, {B}, ScalarType::Long), converged = empty_like_device(S, {B}, ScalarType::Bool);
+  const GpaBuffers io = prepare_gpa(op, S_in, w_in, max_iter);
+  const int64_t B = io.B, F = io.F, P = io.P;
   core::GpaOptions options;
   options.tol = tol;
   options.max_iter = max_iter;
@@ -30,17 +25,17 @@ GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64
   options.center = center;
   options.init_mean = init_mean;
   ErrorFlag negative_weight;
-  dispatch_floating(S.scalar_type(), op, [&](auto tag) {
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* s_ptr = const_data<T>(S);
-    const T* w_ptr = const_data<T>(w);
-    T* a_ptr = mutable_data<T>(aligned);
-    T* r_ptr = mutable_data<T>(rotations);
-    T* t_ptr = mutable_data<T>(translations);
-    T* sc_ptr = mutable_data<T>(scales);
-    T* m_ptr = mutable_data<T>(mean);
-    int64_t* n_ptr = mutable_data<int64_t>(n_iter);
-    bool* c_ptr = mutable_data<bool>(converged);
+    const T* s_ptr = const_data<T>(io.S);
+    const T* w_ptr = const_data<T>(io.w);
+    T* a_ptr = mutable_data<T>(io.aligned);
+    T* r_ptr = mutable_data<T>(io.rotations);
+    T* t_ptr = mutable_data<T>(io.translations);
+    T* sc_ptr = mutable_data<T>(io.scales);
+    T* m_ptr = mutable_data<T>(io.mean);
+    int64_t* n_ptr = mutable_data<int64_t>(io.n_iter);
+    bool* c_ptr = mutable_data<bool>(io.converged);
     // One sequence is tens of microseconds of work: hand them out one by one.
     torch::stable::parallel_for(0, B, 1, [&](int64_t begin, int64_t end) {
       std::vector<double> buffer(core::gpa_scratch_doubles(F, P));
@@ -57,7 +52,7 @@ GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64
     });
   });
   if (negative_weight.get()) fail_negative_weight(op);
-  return {aligned, rotations, translations, scales, mean, n_iter, converged};
+  return io.outputs();
 }
 
 }  // namespace

@@ -4,7 +4,7 @@
 
 #include "../../core/gpa_step.h"
 #include "../../core/layout.h"
-#include "../checks.h"
+#include "../buffers.h"
 #include "launch.h"
 
 namespace procrustes {
@@ -19,22 +19,18 @@ using core::Vec3;
 std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const OptionalTensor& w_in,
                                                     const Tensor& mean_in) {
   constexpr const char* op = "gpa_step";
-  const auto [B, F, P] = check_gpa_step(op, S_in, w_in, mean_in);
-  const int64_t N = B * F;
-  const Tensor S = torch::stable::contiguous(S_in), mean = torch::stable::contiguous(mean_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor aligned = empty_like_device(S, {B, F, P, 3}), R = empty_like_device(S, {B, F, 3, 3});
-  Tensor t = empty_like_device(S, {B, F, 3}), factors = empty_like_device(S, {B, F, StepFactors::kRows, 3});
+  const StepBuffers io = prepare_gpa_step(op, S_in, w_in, mean_in);
+  const int64_t F = io.F, P = io.P, N = io.B * io.F;
   ErrorFlag negative_weight;
-  dispatch_floating(S.scalar_type(), op, [&](auto tag) {
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* s_ptr = const_data<T>(S);
-    const T* w_ptr = const_data<T>(w);
-    const T* m_ptr = const_data<T>(mean);
-    T* a_ptr = mutable_data<T>(aligned);
-    T* r_ptr = mutable_data<T>(R);
-    T* t_ptr = mutable_data<T>(t);
-    T* f_ptr = mutable_data<T>(factors);
+    const T* s_ptr = const_data<T>(io.S);
+    const T* w_ptr = const_data<T>(io.w);
+    const T* m_ptr = const_data<T>(io.mean);
+    T* a_ptr = mutable_data<T>(io.aligned);
+    T* r_ptr = mutable_data<T>(io.R);
+    T* t_ptr = mutable_data<T>(io.t);
+    T* f_ptr = mutable_data<T>(io.factors);
     constexpr int64_t kF = 3 * StepFactors::kRows;
     for_each_lane_block(N, [&](int64_t n0, int lanes) {
       Mat3 C[kLanes];
@@ -70,36 +66,28 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
     });
   });
   if (negative_weight.get()) fail_negative_weight(op);
-  return {aligned, R, t, factors};
+  return io.outputs();
 }
 
 std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, const Tensor& grad_R_in,
                                              const Tensor& grad_t_in, const Tensor& S_in, const OptionalTensor& w_in,
                                              const Tensor& mean_in, const Tensor& R_in, const Tensor& factors_in) {
   constexpr const char* op = "gpa_step_backward";
-  const auto [B, F, P] =
-      check_gpa_step_backward(op, grad_aligned_in, grad_R_in, grad_t_in, S_in, w_in, mean_in, R_in, factors_in);
-  const int64_t N = B * F;
-  const ScalarType dtype = S_in.scalar_type();
-  const Tensor S = torch::stable::contiguous(S_in), mean = torch::stable::contiguous(mean_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  const Tensor ga = contiguous_as(grad_aligned_in, dtype), gR = contiguous_as(grad_R_in, dtype),
-               gt = contiguous_as(grad_t_in, dtype), R = contiguous_as(R_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor grad_S = empty_like_device(S, {B, F, P, 3});
-  Tensor grad_w = has_value(w) ? empty_like_device(S, {B, F, P}) : empty_like_device(S, {0});
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const StepBackwardBuffers io =
+      prepare_gpa_step_backward(op, grad_aligned_in, grad_R_in, grad_t_in, S_in, w_in, mean_in, R_in, factors_in);
+  const int64_t F = io.F, P = io.P, N = io.B * io.F;
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* s_ptr = const_data<T>(S);
-    const T* w_ptr = const_data<T>(w);
-    const T* m_ptr = const_data<T>(mean);
-    const T* ga_ptr = const_data<T>(ga);
-    const T* gr_ptr = const_data<T>(gR);
-    const T* gt_ptr = const_data<T>(gt);
-    const T* r_ptr = const_data<T>(R);
-    const T* f_ptr = const_data<T>(factors);
-    T* gs_ptr = mutable_data<T>(grad_S);
-    T* gw_ptr = has_value(w) ? mutable_data<T>(grad_w) : nullptr;
+    const T* s_ptr = const_data<T>(io.S);
+    const T* w_ptr = const_data<T>(io.w);
+    const T* m_ptr = const_data<T>(io.mean);
+    const T* ga_ptr = const_data<T>(io.grad_aligned);
+    const T* gr_ptr = const_data<T>(io.grad_R);
+    const T* gt_ptr = const_data<T>(io.grad_t);
+    const T* r_ptr = const_data<T>(io.R);
+    const T* f_ptr = const_data<T>(io.factors);
+    T* gs_ptr = mutable_data<T>(io.grad_S);
+    T* gw_ptr = has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr;
     for_each_item(N, kItemsPerTask, [&](int64_t n) {
       const StepFactors sf = StepFactors::load(f_ptr + 3 * StepFactors::kRows * n);
       core::gpa_step_backward_frame(s_ptr + 3 * P * n, w_ptr == nullptr ? nullptr : w_ptr + P * n,
@@ -109,7 +97,7 @@ std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, cons
                                     gw_ptr == nullptr ? nullptr : gw_ptr + P * n);
     });
   });
-  return {grad_S, grad_w};
+  return io.outputs();
 }
 
 }  // namespace

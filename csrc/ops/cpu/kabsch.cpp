@@ -1,7 +1,7 @@
 // CPU kernels of kabsch and its backward (math: csrc/core/kabsch.h).
 #include "../../core/kabsch.h"
 #include "../../core/layout.h"
-#include "../checks.h"
+#include "../buffers.h"
 #include "launch.h"
 
 namespace procrustes {
@@ -15,21 +15,18 @@ using core::Mat3;
 std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tensor& Y_in, const OptionalTensor& w_in,
                                                   bool scale, bool allow_reflection) {
   constexpr const char* op = "kabsch";
-  const auto [B, P] = check_kabsch(op, X_in, Y_in, w_in);
-  const Tensor X = torch::stable::contiguous(X_in), Y = torch::stable::contiguous(Y_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor R = empty_like_device(X, {B, 3, 3}), t = empty_like_device(X, {B, 3}), s = empty_like_device(X, {B});
-  Tensor factors = empty_like_device(X, {B, KabschFactors::kRows, 3});
+  const KabschBuffers io = prepare_kabsch(op, X_in, Y_in, w_in);
+  const int64_t B = io.B, P = io.P;
   ErrorFlag negative_weight;
-  dispatch_floating(X.scalar_type(), op, [&](auto tag) {
+  dispatch_floating(io.X.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* x = const_data<T>(X);
-    const T* y = const_data<T>(Y);
-    const T* wp = const_data<T>(w);
-    T* r = mutable_data<T>(R);
-    T* tt = mutable_data<T>(t);
-    T* ss = mutable_data<T>(s);
-    T* f = mutable_data<T>(factors);
+    const T* x = const_data<T>(io.X);
+    const T* y = const_data<T>(io.Y);
+    const T* wp = const_data<T>(io.w);
+    T* r = mutable_data<T>(io.R);
+    T* tt = mutable_data<T>(io.t);
+    T* ss = mutable_data<T>(io.s);
+    T* f = mutable_data<T>(io.factors);
     constexpr int64_t kF = 3 * KabschFactors::kRows;
     for_each_lane_block(B, [&](int64_t b0, int n) {
       core::KabschMoments moments[kLanes];
@@ -63,7 +60,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tens
     });
   });
   if (negative_weight.get()) fail_negative_weight(op);
-  return {R, t, s, factors};
+  return io.outputs();
 }
 
 std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, const Tensor& grad_t_in,
@@ -72,30 +69,23 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
                                                    const Tensor& factors_in, bool scale,
                                                    bool /*allow_reflection: encoded in the factors*/) {
   constexpr const char* op = "kabsch_backward";
-  const auto [B, P] =
-      check_kabsch_backward(op, grad_R_in, grad_t_in, grad_s_in, X_in, Y_in, w_in, R_in, s_in, factors_in);
-  const ScalarType dtype = X_in.scalar_type();
-  const Tensor X = torch::stable::contiguous(X_in), Y = torch::stable::contiguous(Y_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  const Tensor grad_R = contiguous_as(grad_R_in, dtype), grad_t = contiguous_as(grad_t_in, dtype),
-               grad_s = contiguous_as(grad_s_in, dtype), R = contiguous_as(R_in, dtype), s = contiguous_as(s_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor grad_X = empty_like_device(X, {B, P, 3}), grad_Y = empty_like_device(X, {B, P, 3});
-  Tensor grad_w = has_value(w) ? empty_like_device(X, {B, P}) : empty_like_device(X, {0});
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const KabschBackwardBuffers io =
+      prepare_kabsch_backward(op, grad_R_in, grad_t_in, grad_s_in, X_in, Y_in, w_in, R_in, s_in, factors_in);
+  const int64_t B = io.B, P = io.P;
+  dispatch_floating(io.X.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* x = const_data<T>(X);
-    const T* y = const_data<T>(Y);
-    const T* wp = const_data<T>(w);
-    const T* gr = const_data<T>(grad_R);
-    const T* gt = const_data<T>(grad_t);
-    const T* gs = const_data<T>(grad_s);
-    const T* r = const_data<T>(R);
-    const T* sv = const_data<T>(s);
-    const T* f = const_data<T>(factors);
-    T* gx = mutable_data<T>(grad_X);
-    T* gy = mutable_data<T>(grad_Y);
-    T* gw = has_value(w) ? mutable_data<T>(grad_w) : nullptr;
+    const T* x = const_data<T>(io.X);
+    const T* y = const_data<T>(io.Y);
+    const T* wp = const_data<T>(io.w);
+    const T* gr = const_data<T>(io.grad_R);
+    const T* gt = const_data<T>(io.grad_t);
+    const T* gs = const_data<T>(io.grad_s);
+    const T* r = const_data<T>(io.R);
+    const T* sv = const_data<T>(io.s);
+    const T* f = const_data<T>(io.factors);
+    T* gx = mutable_data<T>(io.grad_X);
+    T* gy = mutable_data<T>(io.grad_Y);
+    T* gw = has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr;
     for_each_item(B, kItemsPerTask, [&](int64_t b) {
       const KabschFactors kf = KabschFactors::load(f + 3 * KabschFactors::kRows * b);
       core::kabsch_backward_item(x + 3 * P * b, y + 3 * P * b, wp == nullptr ? nullptr : wp + P * b, P,
@@ -104,7 +94,7 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
                                  kf.stats, scale, gx + 3 * P * b, gy + 3 * P * b, gw == nullptr ? nullptr : gw + P * b);
     });
   });
-  return {grad_X, grad_Y, grad_w};
+  return io.outputs();
 }
 
 }  // namespace

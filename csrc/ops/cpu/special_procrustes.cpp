@@ -3,7 +3,7 @@
 
 #include "../../core/layout.h"
 #include "../../core/polar3.h"
-#include "../checks.h"
+#include "../buffers.h"
 #include "launch.h"
 
 namespace procrustes {
@@ -16,17 +16,14 @@ using core::PolarFactors;
 
 std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_reflection) {
   constexpr const char* op = "special_procrustes";
-  const int64_t B = check_special_procrustes(op, M_in);
-  const Tensor M = torch::stable::contiguous(M_in);
-  Tensor R = empty_like_device(M, {B, 3, 3});
-  Tensor factors = empty_like_device(M, {B, PolarFactors::kRows, 3});
-  dispatch_floating(M.scalar_type(), op, [&](auto tag) {
+  const PolarBuffers io = prepare_special_procrustes(op, M_in);
+  dispatch_floating(io.M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* m = const_data<T>(M);
-    T* r = mutable_data<T>(R);
-    T* f = mutable_data<T>(factors);
+    const T* m = const_data<T>(io.M);
+    T* r = mutable_data<T>(io.R);
+    T* f = mutable_data<T>(io.factors);
     constexpr int64_t kF = 3 * PolarFactors::kRows;
-    for_each_lane_block(B, [&](int64_t b0, int n) {
+    for_each_lane_block(io.B, [&](int64_t b0, int n) {
       Mat3 A[kLanes];
       bool finite[kLanes];
       for (int l = 0; l < kLanes; ++l) {
@@ -48,7 +45,7 @@ std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_ref
       }
     });
   });
-  return {R, factors};
+  return io.outputs();
 }
 
 // M and allow_reflection are unused: the factors carry all the kernel needs. They are in the
@@ -56,24 +53,20 @@ std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_ref
 Tensor special_procrustes_backward(const Tensor& grad_R_in, const Tensor& M, const Tensor& R_in,
                                    const Tensor& factors_in, bool /*allow_reflection*/) {
   constexpr const char* op = "special_procrustes_backward";
-  const int64_t B = check_special_procrustes_backward(op, grad_R_in, M, R_in, factors_in);
-  const ScalarType dtype = M.scalar_type();
-  const Tensor grad_R = contiguous_as(grad_R_in, dtype), R = contiguous_as(R_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor grad_M = empty_like_device(M, {B, 3, 3});
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const PolarBackwardBuffers io = prepare_special_procrustes_backward(op, grad_R_in, M, R_in, factors_in);
+  dispatch_floating(M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    const T* g = const_data<T>(grad_R);
-    const T* r = const_data<T>(R);
-    const T* f = const_data<T>(factors);
-    T* out = mutable_data<T>(grad_M);
-    for_each_item(B, kItemsPerTask, [&](int64_t b) {
+    const T* g = const_data<T>(io.grad_R);
+    const T* r = const_data<T>(io.R);
+    const T* f = const_data<T>(io.factors);
+    T* out = mutable_data<T>(io.grad_M);
+    for_each_item(io.B, kItemsPerTask, [&](int64_t b) {
       const PolarFactors pf = PolarFactors::load(f + 3 * PolarFactors::kRows * b);
       core::store_mat3(core::polar3_vjp(core::load_mat3(g + 9 * b), core::load_mat3(r + 9 * b), pf.V, pf.sigma_p),
                        out + 9 * b);
     });
   });
-  return grad_M;
+  return io.grad_M;
 }
 
 }  // namespace

@@ -103,30 +103,26 @@ using GpaOutputs = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Te
 GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64_t max_iter, bool scale, bool center,
                bool init_mean) {
   constexpr const char* op = "gpa";
-  const auto [B, F, P] = check_gpa(op, S_in, w_in, max_iter);
   const DeviceScope scope(S_in);
-  const Tensor S = torch::stable::contiguous(S_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor aligned = empty_like_device(S, {B, F, P, 3}), rotations = empty_like_device(S, {B, F, 3, 3});
-  Tensor translations = empty_like_device(S, {B, F, 3}), scales = empty_like_device(S, {B, F});
-  Tensor mean = empty_like_device(S, {B, P, 3});
-  Tensor n_iter = empty_like_device(S, {B}, ScalarType::Long), converged = empty_like_device(S, {B}, ScalarType::Bool);
-  if (B == 0) return {aligned, rotations, translations, scales, mean, n_iter, converged};
-  Tensor scratch = empty_like_device(S, {B, core::gpa_scratch_doubles(F, P)}, ScalarType::Double);
+  const GpaBuffers io = prepare_gpa(op, S_in, w_in, max_iter);
+  const int64_t B = io.B, F = io.F, P = io.P;
+  if (B == 0) return io.outputs();
+  Tensor scratch = empty_like_device(io.S, {B, core::gpa_scratch_doubles(F, P)}, ScalarType::Double);
   core::GpaOptions options;
   options.tol = tol, options.max_iter = max_iter, options.scale = scale, options.center = center;
   options.init_mean = init_mean;
-  const NegativeWeightFlag negative_weight(S, has_value(w));
-  dispatch_floating(S.scalar_type(), op, [&](auto tag) {
+  const NegativeWeightFlag negative_weight(io.S, has_value(io.w));
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    gpa_kernel<T><<<static_cast<unsigned>(B), kGpaThreads, 0, current_stream(S)>>>(
-        const_data<T>(S), const_data<T>(w), F, P, options, mutable_data<double>(scratch), mutable_data<T>(aligned),
-        mutable_data<T>(rotations), mutable_data<T>(translations), mutable_data<T>(scales), mutable_data<T>(mean),
-        mutable_data<int64_t>(n_iter), mutable_data<bool>(converged), negative_weight.device_ptr());
+    gpa_kernel<T><<<static_cast<unsigned>(B), kGpaThreads, 0, current_stream(io.S)>>>(
+        const_data<T>(io.S), const_data<T>(io.w), F, P, options, mutable_data<double>(scratch),
+        mutable_data<T>(io.aligned), mutable_data<T>(io.rotations), mutable_data<T>(io.translations),
+        mutable_data<T>(io.scales), mutable_data<T>(io.mean), mutable_data<int64_t>(io.n_iter),
+        mutable_data<bool>(io.converged), negative_weight.device_ptr());
   });
   check_launch(op);
   negative_weight.raise_if_set(op);
-  return {aligned, rotations, translations, scales, mean, n_iter, converged};
+  return io.outputs();
 }
 
 }  // namespace

@@ -53,52 +53,40 @@ __global__ void gpa_step_backward_kernel(const T* ga, const T* gR, const T* gt, 
 std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const OptionalTensor& w_in,
                                                     const Tensor& mean_in) {
   constexpr const char* op = "gpa_step";
-  const auto [B, F, P] = check_gpa_step(op, S_in, w_in, mean_in);
-  const int64_t N = B * F;
   const DeviceScope scope(S_in);
-  const Tensor S = torch::stable::contiguous(S_in), mean = torch::stable::contiguous(mean_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor aligned = empty_like_device(S, {B, F, P, 3}), R = empty_like_device(S, {B, F, 3, 3});
-  Tensor t = empty_like_device(S, {B, F, 3}), factors = empty_like_device(S, {B, F, StepFactors::kRows, 3});
-  if (N == 0) return {aligned, R, t, factors};
-  const NegativeWeightFlag negative_weight(S, has_value(w));
-  dispatch_floating(S.scalar_type(), op, [&](auto tag) {
+  const StepBuffers io = prepare_gpa_step(op, S_in, w_in, mean_in);
+  const int64_t N = io.B * io.F;
+  if (N == 0) return io.outputs();
+  const NegativeWeightFlag negative_weight(io.S, has_value(io.w));
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    gpa_step_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(S)>>>(
-        const_data<T>(S), const_data<T>(w), const_data<T>(mean), N, F, P, mutable_data<T>(aligned), mutable_data<T>(R),
-        mutable_data<T>(t), mutable_data<T>(factors), negative_weight.device_ptr());
+    gpa_step_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
+        const_data<T>(io.S), const_data<T>(io.w), const_data<T>(io.mean), N, io.F, io.P, mutable_data<T>(io.aligned),
+        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<T>(io.factors), negative_weight.device_ptr());
   });
   check_launch(op);
   negative_weight.raise_if_set(op);
-  return {aligned, R, t, factors};
+  return io.outputs();
 }
 
 std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, const Tensor& grad_R_in,
                                              const Tensor& grad_t_in, const Tensor& S_in, const OptionalTensor& w_in,
                                              const Tensor& mean_in, const Tensor& R_in, const Tensor& factors_in) {
   constexpr const char* op = "gpa_step_backward";
-  const auto [B, F, P] =
-      check_gpa_step_backward(op, grad_aligned_in, grad_R_in, grad_t_in, S_in, w_in, mean_in, R_in, factors_in);
-  const int64_t N = B * F;
   const DeviceScope scope(S_in);
-  const ScalarType dtype = S_in.scalar_type();
-  const Tensor S = torch::stable::contiguous(S_in), mean = torch::stable::contiguous(mean_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  const Tensor ga = contiguous_as(grad_aligned_in, dtype), gR = contiguous_as(grad_R_in, dtype),
-               gt = contiguous_as(grad_t_in, dtype), R = contiguous_as(R_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor gS = empty_like_device(S, {B, F, P, 3});
-  Tensor gw = has_value(w) ? empty_like_device(S, {B, F, P}) : empty_like_device(S, {0});
-  if (N == 0) return {gS, gw};
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const StepBackwardBuffers io =
+      prepare_gpa_step_backward(op, grad_aligned_in, grad_R_in, grad_t_in, S_in, w_in, mean_in, R_in, factors_in);
+  const int64_t N = io.B * io.F;
+  if (N == 0) return io.outputs();
+  dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    gpa_step_backward_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(S)>>>(
-        const_data<T>(ga), const_data<T>(gR), const_data<T>(gt), const_data<T>(S), const_data<T>(w),
-        const_data<T>(mean), const_data<T>(R), const_data<T>(factors), N, F, P, mutable_data<T>(gS),
-        has_value(w) ? mutable_data<T>(gw) : nullptr);
+    gpa_step_backward_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
+        const_data<T>(io.grad_aligned), const_data<T>(io.grad_R), const_data<T>(io.grad_t), const_data<T>(io.S),
+        const_data<T>(io.w), const_data<T>(io.mean), const_data<T>(io.R), const_data<T>(io.factors), N, io.F, io.P,
+        mutable_data<T>(io.grad_S), has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr);
   });
   check_launch(op);
-  return {gS, gw};
+  return io.outputs();
 }
 
 }  // namespace

@@ -51,23 +51,20 @@ __global__ void kabsch_backward_kernel(const T* gR, const T* gt, const T* gs, co
 std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tensor& Y_in, const OptionalTensor& w_in,
                                                   bool scale, bool allow_reflection) {
   constexpr const char* op = "kabsch";
-  const auto [B, P] = check_kabsch(op, X_in, Y_in, w_in);
   const DeviceScope scope(X_in);
-  const Tensor X = torch::stable::contiguous(X_in), Y = torch::stable::contiguous(Y_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  Tensor R = empty_like_device(X, {B, 3, 3}), t = empty_like_device(X, {B, 3}), s = empty_like_device(X, {B});
-  Tensor factors = empty_like_device(X, {B, KabschFactors::kRows, 3});
-  if (B == 0) return {R, t, s, factors};
-  const NegativeWeightFlag negative_weight(X, has_value(w));
-  dispatch_floating(X.scalar_type(), op, [&](auto tag) {
+  const KabschBuffers io = prepare_kabsch(op, X_in, Y_in, w_in);
+  if (io.B == 0) return io.outputs();
+  const NegativeWeightFlag negative_weight(io.X, has_value(io.w));
+  dispatch_floating(io.X.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    kabsch_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(X)>>>(
-        const_data<T>(X), const_data<T>(Y), const_data<T>(w), B, P, scale, allow_reflection, mutable_data<T>(R),
-        mutable_data<T>(t), mutable_data<T>(s), mutable_data<T>(factors), negative_weight.device_ptr());
+    kabsch_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.X)>>>(
+        const_data<T>(io.X), const_data<T>(io.Y), const_data<T>(io.w), io.B, io.P, scale, allow_reflection,
+        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<T>(io.s), mutable_data<T>(io.factors),
+        negative_weight.device_ptr());
   });
   check_launch(op);
   negative_weight.raise_if_set(op);
-  return {R, t, s, factors};
+  return io.outputs();
 }
 
 std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, const Tensor& grad_t_in,
@@ -75,27 +72,20 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
                                                    const OptionalTensor& w_in, const Tensor& R_in, const Tensor& s_in,
                                                    const Tensor& factors_in, bool scale, bool /*allow_reflection*/) {
   constexpr const char* op = "kabsch_backward";
-  const auto [B, P] =
-      check_kabsch_backward(op, grad_R_in, grad_t_in, grad_s_in, X_in, Y_in, w_in, R_in, s_in, factors_in);
   const DeviceScope scope(X_in);
-  const ScalarType dtype = X_in.scalar_type();
-  const Tensor X = torch::stable::contiguous(X_in), Y = torch::stable::contiguous(Y_in);
-  const OptionalTensor w = has_value(w_in) ? OptionalTensor(torch::stable::contiguous(*w_in)) : std::nullopt;
-  const Tensor gR = contiguous_as(grad_R_in, dtype), gt = contiguous_as(grad_t_in, dtype),
-               gs = contiguous_as(grad_s_in, dtype), R = contiguous_as(R_in, dtype), s = contiguous_as(s_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor gX = empty_like_device(X, {B, P, 3}), gY = empty_like_device(X, {B, P, 3});
-  Tensor gw = has_value(w) ? empty_like_device(X, {B, P}) : empty_like_device(X, {0});
-  if (B == 0) return {gX, gY, gw};
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const KabschBackwardBuffers io =
+      prepare_kabsch_backward(op, grad_R_in, grad_t_in, grad_s_in, X_in, Y_in, w_in, R_in, s_in, factors_in);
+  if (io.B == 0) return io.outputs();
+  dispatch_floating(io.X.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    kabsch_backward_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(X)>>>(
-        const_data<T>(gR), const_data<T>(gt), const_data<T>(gs), const_data<T>(X), const_data<T>(Y), const_data<T>(w),
-        const_data<T>(R), const_data<T>(s), const_data<T>(factors), B, P, scale, mutable_data<T>(gX),
-        mutable_data<T>(gY), has_value(w) ? mutable_data<T>(gw) : nullptr);
+    kabsch_backward_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.X)>>>(
+        const_data<T>(io.grad_R), const_data<T>(io.grad_t), const_data<T>(io.grad_s), const_data<T>(io.X),
+        const_data<T>(io.Y), const_data<T>(io.w), const_data<T>(io.R), const_data<T>(io.s), const_data<T>(io.factors),
+        io.B, io.P, scale, mutable_data<T>(io.grad_X), mutable_data<T>(io.grad_Y),
+        has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr);
   });
   check_launch(op);
-  return {gX, gY, gw};
+  return io.outputs();
 }
 
 }  // namespace

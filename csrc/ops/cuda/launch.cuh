@@ -7,7 +7,7 @@
 
 #include <cstdint>
 
-#include "../checks.h"
+#include "../buffers.h"
 
 namespace procrustes {
 namespace ops {

@@ -39,37 +39,31 @@ __global__ void special_procrustes_backward_kernel(const T* G, const T* R, const
 
 std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_reflection) {
   constexpr const char* op = "special_procrustes";
-  const int64_t B = check_special_procrustes(op, M_in);
   const DeviceScope scope(M_in);
-  const Tensor M = torch::stable::contiguous(M_in);
-  Tensor R = empty_like_device(M, {B, 3, 3}), factors = empty_like_device(M, {B, PolarFactors::kRows, 3});
-  if (B == 0) return {R, factors};
-  dispatch_floating(M.scalar_type(), op, [&](auto tag) {
+  const PolarBuffers io = prepare_special_procrustes(op, M_in);
+  if (io.B == 0) return io.outputs();
+  dispatch_floating(io.M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    special_procrustes_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(M)>>>(
-        const_data<T>(M), mutable_data<T>(R), mutable_data<T>(factors), B, allow_reflection);
+    special_procrustes_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.M)>>>(
+        const_data<T>(io.M), mutable_data<T>(io.R), mutable_data<T>(io.factors), io.B, allow_reflection);
   });
   check_launch(op);
-  return {R, factors};
+  return io.outputs();
 }
 
 Tensor special_procrustes_backward(const Tensor& grad_R_in, const Tensor& M, const Tensor& R_in,
                                    const Tensor& factors_in, bool /*allow_reflection*/) {
   constexpr const char* op = "special_procrustes_backward";
-  const int64_t B = check_special_procrustes_backward(op, grad_R_in, M, R_in, factors_in);
   const DeviceScope scope(M);
-  const ScalarType dtype = M.scalar_type();
-  const Tensor G = contiguous_as(grad_R_in, dtype), R = contiguous_as(R_in, dtype),
-               factors = contiguous_as(factors_in, dtype);
-  Tensor grad_M = empty_like_device(M, {B, 3, 3});
-  if (B == 0) return grad_M;
-  dispatch_floating(dtype, op, [&](auto tag) {
+  const PolarBackwardBuffers io = prepare_special_procrustes_backward(op, grad_R_in, M, R_in, factors_in);
+  if (io.B == 0) return io.grad_M;
+  dispatch_floating(M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    special_procrustes_backward_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(M)>>>(
-        const_data<T>(G), const_data<T>(R), const_data<T>(factors), mutable_data<T>(grad_M), B);
+    special_procrustes_backward_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(M)>>>(
+        const_data<T>(io.grad_R), const_data<T>(io.R), const_data<T>(io.factors), mutable_data<T>(io.grad_M), io.B);
   });
   check_launch(op);
-  return grad_M;
+  return io.grad_M;
 }
 
 }  // namespace
