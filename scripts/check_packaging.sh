@@ -59,7 +59,7 @@ step "the extension imports no at::/c10::/torch:: symbol"
 mkdir -p "$work/run"
 cp -r tests "$work/run/tests"  # outside the source tree: nothing of the checkout on sys.path
 LIBRARY_TESTS=(test_special_procrustes.py test_kabsch.py test_gpa.py test_prn.py test_degenerate.py
-               test_ops_generic.py test_layout.py test_backend.py test_op_registration.py)
+               test_ops_generic.py test_layout.py test_backend.py test_op_registration.py test_abi.py)
 
 check_venv() {  # name, then the commands that put torch into the venv
   local name=$1 venv="$work/venv-$1"; shift

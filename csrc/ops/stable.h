@@ -1,7 +1,7 @@
 // The op layer's only view of PyTorch: the LibTorch stable ABI (torch/csrc/stable and
 // torch/headeronly), so one compiled extension loads in every torch from TORCH_TARGET_VERSION
 // on. Nothing here (or in any launcher) may include ATen or c10 headers: `nm` on the built
-// library must find no at:: or c10:: symbol (tests/test_packaging.py checks).
+// library must find no at:: or c10:: symbol (tests/test_abi.py, scripts/check_packaging.sh).
 #pragma once
 
 #include <torch/csrc/stable/library.h>
