@@ -121,3 +121,25 @@ def test_nan_isolation_between_items():
     out = procrustes.gpa(S)
     assert torch.isnan(out.aligned[1]).all() and not out.converged[1].item()
     torch.testing.assert_close(out.aligned[[0, 2]], procrustes.gpa(S[[0, 2]]).aligned)
+
+
+def test_bad_arguments_fail_alike_on_both_devices():
+    """One argument contract (csrc/ops/checks.h): the same calls raise the same ValueError."""
+    X, Y = torch.randn(4, 6, 3, dtype=torch.float64), torch.randn(4, 6, 3, dtype=torch.float64)
+    w = torch.rand(4, 6, dtype=torch.float64)
+    w[2, 3] = -1.0
+    S = torch.randn(2, 3, 6, 3, dtype=torch.float64)
+    calls = [
+        lambda d: torch.ops.procrustes.kabsch(X.to(d), Y.to(d), w.to(d), False, False),
+        lambda d: torch.ops.procrustes.kabsch(X.to(d), Y[:, :4].to(d), None, False, False),
+        lambda d: torch.ops.procrustes.gpa(S.to(d), w[:2, None].expand(2, 3, 6).to(d), 1e-8, 10, False, True, False),
+        lambda d: torch.ops.procrustes.gpa_step(S.to(d), None, S[:, 0, :4].to(d)),
+        lambda d: torch.ops.procrustes.special_procrustes(X.to(d), False),
+    ]
+    for call in calls:
+        messages = []
+        for device in ("cpu", cuda):
+            with pytest.raises(ValueError) as info:
+                call(device)
+            messages.append(str(info.value))
+        assert messages[0] == messages[1]
