@@ -11,6 +11,9 @@ from typing import Dict, NamedTuple, Tuple, Union
 
 import torch
 
+# The factors are float64 whatever the op's dtype (csrc/ops/buffers.h says why).
+FACTOR_DTYPE = torch.float64
+
 Field = Union[slice, int, Tuple[int, int]]  # rows, one row (a 3-vector), or one (row, column) scalar
 
 

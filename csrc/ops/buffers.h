@@ -1,12 +1,18 @@
 // Each op's host-side preparation, shared by the CPU and the CUDA launcher: check the
 // arguments (checks.h), make the inputs contiguous in the op's dtype, and allocate the outputs
 // on the inputs' device. A launcher then only runs its loop or its kernel over these buffers.
+//
+// The saved factors are float64 whatever the op's dtype: the core computes in double, and in
+// float32 a covariance of coordinates of 1e19 (or var(X) of coordinates of 1e-22) over- or
+// underflows, which made float32 gradients NaN or zero where the forward was right.
 #pragma once
 
 #include "checks.h"
 
 namespace procrustes {
 namespace ops {
+
+constexpr ScalarType kFactorDtype = ScalarType::Double;
 
 inline OptionalTensor contiguous_optional(const OptionalTensor& t) {
   return has_value(t) ? OptionalTensor(torch::stable::contiguous(*t)) : std::nullopt;
@@ -23,7 +29,7 @@ struct PolarBuffers {
 inline PolarBuffers prepare_special_procrustes(const char* op, const Tensor& M_in) {
   const int64_t B = check_special_procrustes(op, M_in);
   const Tensor M = torch::stable::contiguous(M_in);
-  return {B, M, empty_like_device(M, {B, 3, 3}), empty_like_device(M, {B, core::PolarFactors::kRows, 3})};
+  return {B, M, empty_like_device(M, {B, 3, 3}), empty_like_device(M, {B, core::PolarFactors::kRows, 3}, kFactorDtype)};
 }
 
 struct PolarBackwardBuffers {
@@ -35,7 +41,7 @@ inline PolarBackwardBuffers prepare_special_procrustes_backward(const char* op, 
                                                                 const Tensor& R, const Tensor& factors) {
   const int64_t B = check_special_procrustes_backward(op, grad_R, M, R, factors);
   const ScalarType dtype = M.scalar_type();
-  return {B, contiguous_as(grad_R, dtype), contiguous_as(R, dtype), contiguous_as(factors, dtype),
+  return {B, contiguous_as(grad_R, dtype), contiguous_as(R, dtype), contiguous_as(factors, kFactorDtype),
           empty_like_device(M, {B, 3, 3})};
 }
 
@@ -52,7 +58,7 @@ inline KabschBuffers prepare_kabsch(const char* op, const Tensor& X_in, const Te
   const Tensor X = torch::stable::contiguous(X_in);
   return {B, P, X, torch::stable::contiguous(Y_in), contiguous_optional(w), empty_like_device(X, {B, 3, 3}),
           empty_like_device(X, {B, 3}), empty_like_device(X, {B}),
-          empty_like_device(X, {B, core::KabschFactors::kRows, 3})};
+          empty_like_device(X, {B, core::KabschFactors::kRows, 3}, kFactorDtype)};
 }
 
 struct KabschBackwardBuffers {
@@ -73,7 +79,7 @@ inline KabschBackwardBuffers prepare_kabsch_backward(const char* op, const Tenso
   const Tensor X = torch::stable::contiguous(X_in);
   return {B, P, X, torch::stable::contiguous(Y_in), contiguous_optional(w),
           contiguous_as(grad_R, dtype), contiguous_as(grad_t, dtype), contiguous_as(grad_s, dtype),
-          contiguous_as(R, dtype), contiguous_as(s, dtype), contiguous_as(factors, dtype),
+          contiguous_as(R, dtype), contiguous_as(s, dtype), contiguous_as(factors, kFactorDtype),
           empty_like_device(X, {B, P, 3}), empty_like_device(X, {B, P, 3}),
           has_value(w) ? empty_like_device(X, {B, P}) : empty_like_device(X, {0})};
 }
@@ -110,7 +116,7 @@ inline StepBuffers prepare_gpa_step(const char* op, const Tensor& S_in, const Op
   const Tensor S = torch::stable::contiguous(S_in);
   return {B, F, P, S, torch::stable::contiguous(mean), contiguous_optional(w),
           empty_like_device(S, {B, F, P, 3}), empty_like_device(S, {B, F, 3, 3}), empty_like_device(S, {B, F, 3}),
-          empty_like_device(S, {B, F, core::StepFactors::kRows, 3})};
+          empty_like_device(S, {B, F, core::StepFactors::kRows, 3}, kFactorDtype)};
 }
 
 struct StepBackwardBuffers {
@@ -130,7 +136,7 @@ inline StepBackwardBuffers prepare_gpa_step_backward(const char* op, const Tenso
   const Tensor S = torch::stable::contiguous(S_in);
   return {B, F, P, S, torch::stable::contiguous(mean), contiguous_optional(w),
           contiguous_as(grad_aligned, dtype), contiguous_as(grad_R, dtype), contiguous_as(grad_t, dtype),
-          contiguous_as(R, dtype), contiguous_as(factors, dtype),
+          contiguous_as(R, dtype), contiguous_as(factors, kFactorDtype),
           empty_like_device(S, {B, F, P, 3}), has_value(w) ? empty_like_device(S, {B, F, P}) : empty_like_device(S, {0})};
 }
 

@@ -25,10 +25,12 @@ def gpa_step_composite(S, weights, mean, polar=special_polar):
 
 
 def reference_kernel(S, weights, mean):
-    """(aligned, R, t, factors) by torch.linalg.svd."""
+    """(aligned, R, t, factors) by torch.linalg.svd, in float64 inside like the kernels."""
     if weights is not None and bool((weights < 0).any()):
         raise ValueError("gpa_step: weights must be non-negative; got a negative weight")
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    dtype, wide = S.dtype, _layout.FACTOR_DTYPE
+    S, mean = S.to(wide), mean.to(wide)
+    w = torch.ones_like(S[..., 0]) if weights is None else weights.to(wide)
     c, X = centre_frames(S, w, True)
     C = torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X)
     R, polar_factors = oracle.special_procrustes_svd(C)
@@ -37,11 +39,15 @@ def reference_kernel(S, weights, mean):
     factors = _layout.STEP.pack(
         V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), centroid=c, weight_sum=w.sum(-1)
     )
-    return contiguous_outputs((aligned, R, t, factors))
+    return contiguous_outputs((aligned.to(dtype), R.to(dtype), t.to(dtype), factors))
 
 
 def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R, factors):
-    """Torch twin of csrc/core/gpa_step.h's backward: (grad_S, grad_weights)."""
+    """Torch twin of csrc/core/gpa_step.h's backward: (grad_S, grad_weights), in float64 inside."""
+    dtype, wide = S.dtype, _layout.FACTOR_DTYPE
+    grad_aligned, grad_R, grad_t, S, mean, R, factors = (
+        a.to(wide) for a in (grad_aligned, grad_R, grad_t, S, mean, R, factors))
+    weights = None if weights is None else weights.to(wide)
     w = torch.ones_like(S[..., 0]) if weights is None else weights
     c, W = _layout.STEP.get(factors, "centroid"), _layout.STEP.get(factors, "weight_sum")
     X = S - c[..., None, :]
@@ -52,9 +58,9 @@ def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R,
     inv_W = oracle._safe_reciprocal(W)
     grad_S = g_X + (w * inv_W[..., None])[..., None] * h[..., None, :]
     if weights is None:
-        return contiguous_outputs((grad_S, S.new_empty(0)))
+        return contiguous_outputs((grad_S.to(dtype), S.new_empty(0, dtype=dtype)))
     grad_w = torch.einsum("bpi,bfij,bfpj->bfp", mean, G_C, X) + (X * h[..., None, :]).sum(-1) * inv_W[..., None]
-    return contiguous_outputs((grad_S, grad_w))
+    return contiguous_outputs((grad_S.to(dtype), grad_w.to(dtype)))
 
 
 FORWARD = _library.define(
@@ -71,7 +77,8 @@ BACKWARD = _library.define(
 def _fake(S, weights, mean):
     torch._check(S.dim() == 4 and S.shape[3] == 3)
     B, F, P = S.shape[0], S.shape[1], S.shape[2]
-    return S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F, _layout.STEP.rows, 3)
+    factors = S.new_empty(B, F, _layout.STEP.rows, 3, dtype=_layout.FACTOR_DTYPE)
+    return S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), factors
 
 
 @torch.library.register_fake(f"procrustes::{BACKWARD}")

@@ -18,7 +18,11 @@ from .special_procrustes import polar_vjp_from_factors
 # ---------------------------------------------------------------------------------------------
 def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, scale: bool):
     """Gradients (X, Y, weights) of kabsch from its saved factors, in one pass over the points;
-    weights' gradient is empty when weights is None. Twin of csrc/core/kabsch.h's backward."""
+    weights' gradient is empty when weights is None. Twin of csrc/core/kabsch.h's backward, in
+    the factors' dtype (float64, as the kernels); returned in X's dtype."""
+    dtype = X.dtype
+    grad_R, grad_t, grad_s, X, Y, R, s = (a.to(factors.dtype) for a in (grad_R, grad_t, grad_s, X, Y, R, s))
+    weights = None if weights is None else weights.to(factors.dtype)
     L = _layout.KABSCH
     w = torch.ones_like(X[..., 0]) if weights is None else weights
     x_mean, y_mean = L.get(factors, "x_mean"), L.get(factors, "y_mean")
@@ -48,7 +52,7 @@ def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors
             + (Xc * ax).sum(-1)
             + (Yc * ay).sum(-1)
         )
-    return grad_X, grad_Y, grad_w
+    return grad_X.to(dtype), grad_Y.to(dtype), grad_w.to(dtype)
 
 
 def kabsch_composite(X, Y, weights=None, scale: bool = False, allow_reflection: bool = False):
@@ -67,10 +71,14 @@ def kabsch_composite(X, Y, weights=None, scale: bool = False, allow_reflection: 
 def reference_kernel(X, Y, weights, scale, allow_reflection):
     if weights is not None and bool((weights < 0).any()):
         raise ValueError("kabsch: weights must be non-negative; got a negative weight")
-    return contiguous_outputs(oracle.kabsch_svd(X, Y, weights, scale, allow_reflection))
+    wide = _layout.FACTOR_DTYPE  # in float64 inside, like the kernels; the factors stay float64
+    R, t, s, factors = oracle.kabsch_svd(X.to(wide), Y.to(wide), None if weights is None else weights.to(wide),
+                                         scale, allow_reflection)
+    return contiguous_outputs((R.to(X.dtype), t.to(X.dtype), s.to(X.dtype), factors))
 
 
 def reference_backward_kernel(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, scale, allow_reflection):
+    factors = factors.to(_layout.FACTOR_DTYPE)
     return contiguous_outputs(kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, scale))
 
 
@@ -92,7 +100,8 @@ BACKWARD = _library.define(
 def _fake(X, Y, weights, scale, allow_reflection):
     torch._check(X.dim() == 3 and X.shape[2] == 3)
     B = X.shape[0]
-    return X.new_empty(B, 3, 3), X.new_empty(B, 3), X.new_empty(B), X.new_empty(B, _layout.KABSCH.rows, 3)
+    factors = X.new_empty(B, _layout.KABSCH.rows, 3, dtype=_layout.FACTOR_DTYPE)
+    return X.new_empty(B, 3, 3), X.new_empty(B, 3), X.new_empty(B), factors
 
 
 @torch.library.register_fake(f"procrustes::{BACKWARD}")

@@ -22,7 +22,10 @@ POLAR_DAMPING = 1e-5
 # ---------------------------------------------------------------------------------------------
 def polar_vjp_from_factors(grad_R, R, factors):
     """dL/dM = U' [(H - H^T) * d(sigma'_i + sigma'_j)] V^T with U' = R V, H = U'^T G V: the
-    twin of csrc/core/polar3.h's polar3_vjp, in torch ops."""
+    twin of csrc/core/polar3.h's polar3_vjp, in torch ops. Computed in the factors' dtype
+    (float64, as the kernels), returned in grad_R's."""
+    dtype = grad_R.dtype
+    grad_R, R = grad_R.to(factors.dtype), R.to(factors.dtype)
     V = _layout.POLAR.get(factors, "V")
     sigma_p = _layout.POLAR.get(factors, "sigma_p")
     Up = R @ V
@@ -30,7 +33,7 @@ def polar_vjp_from_factors(grad_R, R, factors):
     eps = POLAR_DAMPING * sigma_p.norm(dim=-1)
     pair_sums = sigma_p[..., :, None] + sigma_p[..., None, :]
     Omega = (H - H.mT) * oracle.damped_reciprocal(pair_sums, eps[..., None, None])
-    return Up @ Omega @ V.mT
+    return (Up @ Omega @ V.mT).to(dtype)
 
 
 def polar_vjp(grad_R, M, allow_reflection: bool = False):
@@ -57,11 +60,13 @@ def polar_vjp(grad_R, M, allow_reflection: bool = False):
 # reference kernels (registered where the extension provides none)
 # ---------------------------------------------------------------------------------------------
 def reference_kernel(M, allow_reflection):
-    return contiguous_outputs(oracle.special_procrustes_svd(M, allow_reflection))
+    """In float64 inside, like the kernels; the factors stay float64 (_layout.FACTOR_DTYPE)."""
+    R, factors = oracle.special_procrustes_svd(M.to(_layout.FACTOR_DTYPE), allow_reflection)
+    return contiguous_outputs((R.to(M.dtype), factors))
 
 
 def reference_backward_kernel(grad_R, M, R, factors, allow_reflection):
-    return polar_vjp_from_factors(grad_R.to(R.dtype), R, factors).contiguous()
+    return polar_vjp_from_factors(grad_R.to(M.dtype), R, factors.to(_layout.FACTOR_DTYPE)).contiguous()
 
 
 FORWARD = _library.define("special_procrustes(Tensor M, bool allow_reflection) -> (Tensor, Tensor)", reference_kernel)
@@ -78,7 +83,7 @@ BACKWARD = _library.define(
 def _fake(M, allow_reflection):
     torch._check(M.dim() == 3 and M.shape[1] == 3 and M.shape[2] == 3)
     B = M.shape[0]
-    return M.new_empty(B, 3, 3), M.new_empty(B, _layout.POLAR.rows, 3)
+    return M.new_empty(B, 3, 3), M.new_empty(B, _layout.POLAR.rows, 3, dtype=_layout.FACTOR_DTYPE)
 
 
 @torch.library.register_fake(f"procrustes::{BACKWARD}")

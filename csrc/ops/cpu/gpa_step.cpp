@@ -30,7 +30,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
     T* a_ptr = mutable_data<T>(io.aligned);
     T* r_ptr = mutable_data<T>(io.R);
     T* t_ptr = mutable_data<T>(io.t);
-    T* f_ptr = mutable_data<T>(io.factors);
+    double* f_ptr = mutable_data<double>(io.factors);
     constexpr int64_t kF = 3 * StepFactors::kRows;
     for_each_lane_block(N, [&](int64_t n0, int lanes) {
       Mat3 C[kLanes];
@@ -85,7 +85,7 @@ std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, cons
     const T* gr_ptr = const_data<T>(io.grad_R);
     const T* gt_ptr = const_data<T>(io.grad_t);
     const T* r_ptr = const_data<T>(io.R);
-    const T* f_ptr = const_data<T>(io.factors);
+    const double* f_ptr = const_data<double>(io.factors);
     T* gs_ptr = mutable_data<T>(io.grad_S);
     T* gw_ptr = has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr;
     for_each_item(N, kItemsPerTask, [&](int64_t n) {

@@ -26,7 +26,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tens
     T* r = mutable_data<T>(io.R);
     T* tt = mutable_data<T>(io.t);
     T* ss = mutable_data<T>(io.s);
-    T* f = mutable_data<T>(io.factors);
+    double* f = mutable_data<double>(io.factors);
     constexpr int64_t kF = 3 * KabschFactors::kRows;
     for_each_lane_block(B, [&](int64_t b0, int n) {
       core::KabschMoments moments[kLanes];
@@ -82,7 +82,7 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
     const T* gs = const_data<T>(io.grad_s);
     const T* r = const_data<T>(io.R);
     const T* sv = const_data<T>(io.s);
-    const T* f = const_data<T>(io.factors);
+    const double* f = const_data<double>(io.factors);
     T* gx = mutable_data<T>(io.grad_X);
     T* gy = mutable_data<T>(io.grad_Y);
     T* gw = has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr;

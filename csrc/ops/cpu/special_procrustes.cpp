@@ -21,7 +21,7 @@ std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_ref
     using T = decltype(tag);
     const T* m = const_data<T>(io.M);
     T* r = mutable_data<T>(io.R);
-    T* f = mutable_data<T>(io.factors);
+    double* f = mutable_data<double>(io.factors);
     constexpr int64_t kF = 3 * PolarFactors::kRows;
     for_each_lane_block(io.B, [&](int64_t b0, int n) {
       Mat3 A[kLanes];
@@ -58,7 +58,7 @@ Tensor special_procrustes_backward(const Tensor& grad_R_in, const Tensor& M, con
     using T = decltype(tag);
     const T* g = const_data<T>(io.grad_R);
     const T* r = const_data<T>(io.R);
-    const T* f = const_data<T>(io.factors);
+    const double* f = const_data<double>(io.factors);
     T* out = mutable_data<T>(io.grad_M);
     for_each_item(io.B, kItemsPerTask, [&](int64_t b) {
       const PolarFactors pf = PolarFactors::load(f + 3 * PolarFactors::kRows * b);

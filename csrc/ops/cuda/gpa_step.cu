@@ -15,7 +15,7 @@ using core::Vec3;
 
 template <typename T>
 __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N, int64_t F, int64_t P, T* aligned,
-                                T* R, T* t, T* factors, int* negative_weight) {
+                                T* R, T* t, double* factors, int* negative_weight) {
   const int64_t n = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (n >= N) return;
   const T* wn = w == nullptr ? nullptr : w + P * n;
@@ -24,7 +24,7 @@ __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N
   double W;
   const Mat3 C = core::gpa_step_covariance(S + 3 * P * n, wn, mean + 3 * P * (n / F), P, c, W);
   constexpr int64_t kF = 3 * StepFactors::kRows;
-  T* f = factors + kF * n;
+  double* f = factors + kF * n;
   if (!isfinite(C.sum() + c.sum() + W)) {
     core::fill_nan(R + 9 * n, 9);
     core::fill_nan(aligned + 3 * P * n, 3 * P);
@@ -40,7 +40,7 @@ __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N
 
 template <typename T>
 __global__ void gpa_step_backward_kernel(const T* ga, const T* gR, const T* gt, const T* S, const T* w, const T* mean,
-                                         const T* R, const T* factors, int64_t N, int64_t F, int64_t P, T* gS, T* gw) {
+                                         const T* R, const double* factors, int64_t N, int64_t F, int64_t P, T* gS, T* gw) {
   const int64_t n = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (n >= N) return;
   const StepFactors f = StepFactors::load(factors + 3 * StepFactors::kRows * n);
@@ -62,7 +62,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
     using T = decltype(tag);
     gpa_step_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
         const_data<T>(io.S), const_data<T>(io.w), const_data<T>(io.mean), N, io.F, io.P, mutable_data<T>(io.aligned),
-        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<T>(io.factors), negative_weight.device_ptr());
+        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<double>(io.factors), negative_weight.device_ptr());
   });
   check_launch(op);
   negative_weight.raise_if_set(op);
@@ -82,7 +82,7 @@ std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, cons
     using T = decltype(tag);
     gpa_step_backward_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
         const_data<T>(io.grad_aligned), const_data<T>(io.grad_R), const_data<T>(io.grad_t), const_data<T>(io.S),
-        const_data<T>(io.w), const_data<T>(io.mean), const_data<T>(io.R), const_data<T>(io.factors), N, io.F, io.P,
+        const_data<T>(io.w), const_data<T>(io.mean), const_data<T>(io.R), const_data<double>(io.factors), N, io.F, io.P,
         mutable_data<T>(io.grad_S), has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr);
   });
   check_launch(op);

@@ -13,13 +13,13 @@ using core::KabschFactors;
 
 template <typename T>
 __global__ void kabsch_kernel(const T* X, const T* Y, const T* w, int64_t B, int64_t P, bool scale,
-                              bool allow_reflection, T* R, T* t, T* s, T* factors, int* negative_weight) {
+                              bool allow_reflection, T* R, T* t, T* s, double* factors, int* negative_weight) {
   const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (b >= B) return;
   const core::KabschMoments m =
       core::kabsch_moments(X + 3 * P * b, Y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P);
   constexpr int64_t kF = 3 * KabschFactors::kRows;
-  T* f = factors + kF * b;
+  double* f = factors + kF * b;
   if (m.negative_weight) atomicOr(negative_weight, 1);
   if (!m.finite || m.negative_weight) {
     core::fill_nan(R + 9 * b, 9);
@@ -37,7 +37,7 @@ __global__ void kabsch_kernel(const T* X, const T* Y, const T* w, int64_t B, int
 
 template <typename T>
 __global__ void kabsch_backward_kernel(const T* gR, const T* gt, const T* gs, const T* X, const T* Y, const T* w,
-                                       const T* R, const T* s, const T* factors, int64_t B, int64_t P, bool scale,
+                                       const T* R, const T* s, const double* factors, int64_t B, int64_t P, bool scale,
                                        T* gX, T* gY, T* gw) {
   const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (b >= B) return;
@@ -59,7 +59,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tens
     using T = decltype(tag);
     kabsch_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.X)>>>(
         const_data<T>(io.X), const_data<T>(io.Y), const_data<T>(io.w), io.B, io.P, scale, allow_reflection,
-        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<T>(io.s), mutable_data<T>(io.factors),
+        mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<T>(io.s), mutable_data<double>(io.factors),
         negative_weight.device_ptr());
   });
   check_launch(op);
@@ -80,7 +80,7 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
     using T = decltype(tag);
     kabsch_backward_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.X)>>>(
         const_data<T>(io.grad_R), const_data<T>(io.grad_t), const_data<T>(io.grad_s), const_data<T>(io.X),
-        const_data<T>(io.Y), const_data<T>(io.w), const_data<T>(io.R), const_data<T>(io.s), const_data<T>(io.factors),
+        const_data<T>(io.Y), const_data<T>(io.w), const_data<T>(io.R), const_data<T>(io.s), const_data<double>(io.factors),
         io.B, io.P, scale, mutable_data<T>(io.grad_X), mutable_data<T>(io.grad_Y),
         has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr);
   });

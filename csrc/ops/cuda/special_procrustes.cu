@@ -13,7 +13,7 @@ using core::Mat3;
 using core::PolarFactors;
 
 template <typename T>
-__global__ void special_procrustes_kernel(const T* M, T* R, T* factors, int64_t B, bool allow_reflection) {
+__global__ void special_procrustes_kernel(const T* M, T* R, double* factors, int64_t B, bool allow_reflection) {
   const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (b >= B) return;
   constexpr int64_t kF = 3 * PolarFactors::kRows;
@@ -29,7 +29,7 @@ __global__ void special_procrustes_kernel(const T* M, T* R, T* factors, int64_t 
 }
 
 template <typename T>
-__global__ void special_procrustes_backward_kernel(const T* G, const T* R, const T* factors, T* grad_M, int64_t B) {
+__global__ void special_procrustes_backward_kernel(const T* G, const T* R, const double* factors, T* grad_M, int64_t B) {
   const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (b >= B) return;
   const PolarFactors f = PolarFactors::load(factors + 3 * PolarFactors::kRows * b);
@@ -45,7 +45,7 @@ std::tuple<Tensor, Tensor> special_procrustes(const Tensor& M_in, bool allow_ref
   dispatch_floating(io.M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
     special_procrustes_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(io.M)>>>(
-        const_data<T>(io.M), mutable_data<T>(io.R), mutable_data<T>(io.factors), io.B, allow_reflection);
+        const_data<T>(io.M), mutable_data<T>(io.R), mutable_data<double>(io.factors), io.B, allow_reflection);
   });
   check_launch(op);
   return io.outputs();
@@ -60,7 +60,7 @@ Tensor special_procrustes_backward(const Tensor& grad_R_in, const Tensor& M, con
   dispatch_floating(M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
     special_procrustes_backward_kernel<T><<<blocks_for(io.B), kThreads, 0, current_stream(M)>>>(
-        const_data<T>(io.grad_R), const_data<T>(io.R), const_data<T>(io.factors), mutable_data<T>(io.grad_M), io.B);
+        const_data<T>(io.grad_R), const_data<T>(io.R), const_data<double>(io.factors), mutable_data<T>(io.grad_M), io.B);
   });
   check_launch(op);
   return io.grad_M;

@@ -1,0 +1,75 @@
+"""float32 and bfloat16 gradients are right wherever the forward pass is: the kernels compute
+in double and save their factors in float64 (csrc/ops/buffers.h), so a covariance of
+coordinates near 1e19 no longer overflows float32 (NaN gradients) and var(X) of coordinates
+near 1e-22 no longer underflows it (zero gradients)."""
+import pytest
+import torch
+
+import procrustes
+from procrustes.testing import point_pairs, random_rotations
+
+SCALES = [1e-25, 1e-20, 1e-10, 1.0, 1e10, 1e19, 1e25]
+
+
+def _relative_error(got, want):
+    return ((got.double() - want).norm() / want.norm()).item()
+
+
+def _kabsch_gradient(X, Y, scale_of_data):
+    X = X.detach().requires_grad_()
+    R, t, s = procrustes.kabsch(X, Y, scale=True)
+    (R.square().sum() + (t / scale_of_data).sum() + s.sum()).backward()
+    return X.grad * scale_of_data  # the gradient of a scale-free loss, in units where the data is O(1)
+
+
+def _gpa_gradient(S, scale_of_data, backward):
+    S = S.detach().requires_grad_()
+    (procrustes.gpa(S, backward=backward).aligned / scale_of_data).square().sum().backward()
+    return S.grad * scale_of_data
+
+
+def _polar_gradient(M, scale_of_data):
+    M = M.detach().requires_grad_()
+    (procrustes.special_procrustes(M) * torch.arange(9.0, dtype=M.dtype).reshape(3, 3)).sum().backward()
+    return M.grad * scale_of_data
+
+
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_kabsch_low_precision_gradient_matches_float64(scale, dtype):
+    X, Y = point_pairs(4, 10, noise=0.1, seed=3)
+    X, Y = (X * scale).to(dtype), (Y * scale).to(dtype)  # the low-precision inputs, exactly
+    want = _kabsch_gradient(X.double(), Y.double(), scale)
+    got = _kabsch_gradient(X, Y, scale)
+    assert torch.isfinite(got.double()).all()
+    assert _relative_error(got, want) < (1e-5 if dtype == torch.float32 else 1e-2)
+
+
+# unroll differentiates the pure-PyTorch loop, which runs in the input dtype: its float32
+# covariances overflow from about 1e19 (issue 11: scale the inputs before the loop).
+UNROLL_OVERFLOWS = pytest.mark.xfail(strict=True, reason="the unroll loop computes in float32 (issue 11)")
+GPA_CASES = [(scale, "one_step") for scale in SCALES] + [
+    pytest.param(scale, "unroll", marks=UNROLL_OVERFLOWS) if scale >= 1e19 else (scale, "unroll") for scale in SCALES
+]
+
+
+@pytest.mark.parametrize("scale, backward", GPA_CASES)
+def test_gpa_float32_gradient_matches_float64(scale, backward):
+    g = torch.Generator().manual_seed(4)
+    base = torch.randn(2, 1, 9, 3, dtype=torch.float64, generator=g)
+    S = base @ random_rotations((2, 5), seed=5).mT + 0.2 * torch.randn(2, 5, 9, 3, dtype=torch.float64, generator=g)
+    S = (S * scale).float()
+    want = _gpa_gradient(S.double(), scale, backward)
+    got = _gpa_gradient(S, scale, backward)
+    assert torch.isfinite(got).all()
+    assert _relative_error(got, want) < 1e-4
+
+
+@pytest.mark.parametrize("scale", SCALES)
+def test_special_procrustes_float32_gradient_matches_float64(scale):
+    g = torch.Generator().manual_seed(6)
+    M = ((torch.randn(8, 3, 3, dtype=torch.float64, generator=g) + 2 * torch.eye(3, dtype=torch.float64)) * scale).float()
+    want = _polar_gradient(M.double(), scale)
+    got = _polar_gradient(M, scale)
+    assert torch.isfinite(got).all()
+    assert _relative_error(got, want) < 1e-4
