@@ -79,6 +79,18 @@ def prn_dense_jacobian(a, R):
     return J
 
 
+def _solve_normal_equations(AtA, rhs):
+    """(A^T A)^{-1} rhs per sequence; where A^T A is singular (an all-zero padding sequence, a
+    collapsed frame) the pseudo-inverse solution instead, as PRN's A^+ would give, so one
+    degenerate sequence cannot fail the solve of the whole batch."""
+    solution, info = torch.linalg.solve_ex(AtA, rhs)
+    singular = info != 0
+    if bool(singular.any()):
+        solution = solution.clone()
+        solution[singular] = torch.linalg.pinv(AtA[singular], hermitian=True) @ rhs[singular]
+    return solution
+
+
 def prn_vjp(a, R, v):
     """dL/dS from v = dL/d aligned, batched (B, F, P, 3), with no dense J:
     u_i = sum_p x~_ip x v_ip; w = (A^+)^T u = A (A^T A)^{-1} u;
@@ -86,7 +98,7 @@ def prn_vjp(a, R, v):
     Bn, F, P, _ = a.shape
     u = torch.linalg.cross(a, v, dim=-1).sum(-2).reshape(Bn, 3 * F)
     A = prn_A(a)
-    w = (A @ torch.linalg.solve(A.mT @ A, u[..., None]))[..., : 3 * F, 0].reshape(Bn, F, 3)
+    w = (A @ _solve_normal_equations(A.mT @ A, u[..., None]))[..., : 3 * F, 0].reshape(Bn, F, 3)
     g = a.sum(1, keepdim=True) - a
     wb = w[:, :, None, :].expand_as(a)
     a_x_w = torch.linalg.cross(a, wb, dim=-1)

@@ -245,3 +245,19 @@ def test_forward_ad(name):
         _, w, _ = _inputs("weights")
         with fwAD.dual_level(), pytest.raises(NotImplementedError, match=match):
             procrustes.gpa(S, fwAD.make_dual(w, torch.ones_like(w)), **kwargs)
+
+
+@pytest.mark.parametrize("name", list(MODES))
+def test_an_all_zero_padding_sequence_stays_in_its_item(name):
+    """A batch padded with an all-zero sequence: the others' gradients are exactly those of the
+    batch without it, and the padding's own gradient is finite (the PRN solve used to fail for
+    the whole batch)."""
+    S = sequences(11, B=3, F=4, P=6)
+    padded = S.clone()
+    padded[1] = 0
+    x = padded.clone().requires_grad_()
+    procrustes.gpa(x, backward=name).aligned.square().sum().backward()
+    y = S[[0, 2]].clone().requires_grad_()
+    procrustes.gpa(y, backward=name).aligned.square().sum().backward()
+    assert torch.isfinite(x.grad).all()
+    torch.testing.assert_close(x.grad[[0, 2]], y.grad, atol=1e-12, rtol=1e-10)
