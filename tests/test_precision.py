@@ -73,3 +73,35 @@ def test_special_procrustes_float32_gradient_matches_float64(scale):
     got = _polar_gradient(M, scale)
     assert torch.isfinite(got).all()
     assert _relative_error(got, want) < 1e-4
+
+
+# The 3x3 SVD runs on M divided by the power of two of its largest entry (csrc/core/exact_scale.h),
+# so the answer does not depend on the units: before, 1e-100 * M and 1e80 * M were off by ~0.7.
+POLAR_SCALES_64 = [1e-300, 1e-200, 1e-100, 1e-60, 1e60, 1e100, 1e200, 1e300]
+POLAR_SCALES_32 = [1e-30, 1e-20, 1e20, 1e30]
+
+
+@pytest.mark.parametrize("dtype, scale", [(torch.float64, s) for s in POLAR_SCALES_64] +
+                         [(torch.float32, s) for s in POLAR_SCALES_32])
+def test_special_procrustes_is_scale_invariant_and_its_gradient_scales(dtype, scale):
+    g = torch.Generator().manual_seed(7)
+    A = torch.randn(64, 3, 3, dtype=torch.float64, generator=g)
+    weights = torch.arange(9.0, dtype=torch.float64).reshape(3, 3)
+    M0 = A.to(dtype).clone().requires_grad_()
+    Ms = (A * scale).to(dtype).requires_grad_()
+    R0, Rs = procrustes.special_procrustes(M0), procrustes.special_procrustes(Ms)
+    (R0.double() * weights).sum().backward()
+    (Rs.double() * weights).sum().backward()
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert (Rs.double() - R0.double()).abs().max() < tol
+    assert _relative_error(Ms.grad.double() * scale, M0.grad.double()) < tol * 10
+
+
+@pytest.mark.parametrize("scale", [1e-150, 1e-100, 1e-60, 1e60, 1e75, 1e77, 1e100, 1e150])
+def test_kabsch_is_scale_equivariant_in_float64(scale):
+    X, Y = point_pairs(8, 12, noise=0.05, seed=8)
+    unit = procrustes.kabsch(X, Y, scale=True)
+    scaled = procrustes.kabsch(X * scale, Y * scale, scale=True)
+    assert (scaled.rotation - unit.rotation).abs().max() < 1e-12
+    assert (scaled.translation / scale - unit.translation).abs().max() < 1e-12
+    assert (scaled.scale - unit.scale).abs().max() < 1e-12

@@ -12,6 +12,7 @@
 // whose best proper fit needs a reflection).
 #pragma once
 
+#include "exact_scale.h"
 #include "macros.h"
 #include "mat3.h"
 #include "svd3.h"
@@ -60,15 +61,20 @@ PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
 }
 
 // dL/dM given G = dL/dR and the factors saved by the forward (U' is recovered as R V).
+// The damped reciprocal squares the singular values: it runs on sigma' / 2^e (exact_scale.h),
+// then divides by 2^e, so the gradient of 1e-200 * M is 1e200 times that of M, not 0.
 PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const Vec3& sigma_p) {
   const Mat3 Up = mul(R, V);
   const Mat3 H = mul(mul_tn(Up, G), V);
-  const double eps = kPolarDamping * sigma_p.norm();
+  const ExactScale scale =
+      exact_scale(std::fmax(std::fabs(sigma_p(0)), std::fmax(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
+  const Vec3 sp = sigma_p * scale.down;
+  const double eps = kPolarDamping * sp.norm();
   Mat3 Omega = Mat3::Zero();
   const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
   for (int k = 0; k < 3; ++k) {
     const int i = pairs[k][0], j = pairs[k][1];
-    const double w = (H(i, j) - H(j, i)) * damped_reciprocal(sigma_p(i) + sigma_p(j), eps);
+    const double w = (H(i, j) - H(j, i)) * damped_reciprocal(sp(i) + sp(j), eps) * scale.down;
     Omega(i, j) = w;
     Omega(j, i) = -w;
   }

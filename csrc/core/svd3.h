@@ -9,6 +9,7 @@
 #include <cmath>
 
 #include "macros.h"
+#include "exact_scale.h"
 #include "mat3.h"
 
 namespace procrustes {
@@ -144,14 +145,26 @@ PROCRUSTES_HD SignedSvd3 signed_svd3_from_gram_eigen(const Mat3& M, const Sym3& 
   return out;
 }
 
-// Signed SVD of N matrices at once (see jacobi_eigen_sym3 for why N > 1).
+// Signed SVD of N matrices at once (see jacobi_eigen_sym3 for why N > 1). Each matrix is
+// first divided by the power of two nearest its largest entry (exact_scale.h): M^T M and the
+// squares of its entries that the convergence test forms are fourth powers of M, which left
+// double's range below about 1e-77 and above 1e77. Power-of-two scaling is exact and commutes
+// with every rounding, so inputs that did not over- or underflow give bit-identical results.
 template <int N>
 PROCRUSTES_HD void signed_svd3(const Mat3 (&M)[N], SignedSvd3 (&out)[N]) {
   Sym3 S[N];
-  Mat3 V[N];
-  for (int l = 0; l < N; ++l) S[l] = gram(M[l]);
+  Mat3 V[N], Ms[N];
+  ExactScale scale[N];
+  for (int l = 0; l < N; ++l) {
+    scale[l] = exact_scale(max_abs_entry(M[l]));
+    Ms[l] = M[l] * scale[l].down;
+    S[l] = gram(Ms[l]);
+  }
   jacobi_eigen_sym3<N>(S, V);
-  for (int l = 0; l < N; ++l) out[l] = signed_svd3_from_gram_eigen(M[l], S[l], V[l]);
+  for (int l = 0; l < N; ++l) {
+    out[l] = signed_svd3_from_gram_eigen(Ms[l], S[l], V[l]);
+    out[l].sigma *= scale[l].up;
+  }
 }
 
 PROCRUSTES_HD SignedSvd3 signed_svd3(const Mat3& M) {

@@ -30,9 +30,14 @@ def polar_vjp_from_factors(grad_R, R, factors):
     sigma_p = _layout.POLAR.get(factors, "sigma_p")
     Up = R @ V
     H = Up.mT @ grad_R @ V
-    eps = POLAR_DAMPING * sigma_p.norm(dim=-1)
-    pair_sums = sigma_p[..., :, None] + sigma_p[..., None, :]
-    Omega = (H - H.mT) * oracle.damped_reciprocal(pair_sums, eps[..., None, None])
+    # On sigma' / max|sigma'| as the kernel does (csrc/core/polar3.h): the damped reciprocal
+    # squares the singular values, which leaves double's range at extreme scales.
+    c = sigma_p.abs().amax(-1)
+    c = torch.where(c > 0, c, torch.ones_like(c))[..., None]
+    sp = sigma_p / c
+    eps = POLAR_DAMPING * sp.norm(dim=-1)
+    pair_sums = sp[..., :, None] + sp[..., None, :]
+    Omega = (H - H.mT) * oracle.damped_reciprocal(pair_sums, eps[..., None, None]) / c[..., None]
     return (Up @ Omega @ V.mT).to(dtype)
 
 
