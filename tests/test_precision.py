@@ -105,3 +105,29 @@ def test_kabsch_is_scale_equivariant_in_float64(scale):
     assert (scaled.rotation - unit.rotation).abs().max() < 1e-12
     assert (scaled.translation / scale - unit.translation).abs().max() < 1e-12
     assert (scaled.scale - unit.scale).abs().max() < 1e-12
+
+
+# Accuracy relative to the conditioning (csrc/core/svd3.h: one-sided Jacobi on M itself). On
+# M^T M the rotation error grew with kappa^2: 0.48 at kappa = 2e8, where LAPACK gives 1.5e-8.
+@pytest.mark.parametrize("kappa", [1e0, 1e2, 1e4, 1e6, 1e8, 1e10, 1e12, 1e14])
+def test_rotation_error_is_at_most_lapacks_over_condition_numbers(kappa):
+    from procrustes import reference
+
+    U, V = random_rotations(300, seed=21), random_rotations(300, seed=22)
+    sigma = torch.tensor([kappa, 1.0, 0.5], dtype=torch.float64)
+    M = U @ torch.diag_embed(sigma.expand(300, 3)) @ V.mT
+    R_true = U @ V.mT
+    ours = (procrustes.special_procrustes(M) - R_true).abs().amax().item()
+    lapack = (reference.special_procrustes_svd(M)[0] - R_true).abs().amax().item()
+    bound = 4 * torch.finfo(torch.float64).eps * max(kappa, 1.0) * 2 / (1.0 - 0.5)  # c eps sigma1 / (sigma2 - sigma3)
+    assert ours <= max(2 * lapack, bound), (ours, lapack, bound)
+
+
+@pytest.mark.parametrize("length", [10.0, 1e2, 1e3, 1e4, 1e5])
+def test_kabsch_on_elongated_exact_clouds(length):
+    """Lengths L against widths 1 and 0.5: before, 1.5e-4 rad off at L = 1e3 and 0.61 rad at 1e4."""
+    g = torch.Generator().manual_seed(23)
+    X = torch.randn(100, 50, 3, dtype=torch.float64, generator=g) * torch.tensor([length, 1.0, 0.5], dtype=torch.float64)
+    R = random_rotations(100, seed=24)
+    K = procrustes.kabsch(X, X @ R.mT + 2.0)
+    assert (K.rotation - R).abs().max() < 1e-15 * length * 20
