@@ -261,3 +261,14 @@ def test_an_all_zero_padding_sequence_stays_in_its_item(name):
     procrustes.gpa(y, backward=name).aligned.square().sum().backward()
     assert torch.isfinite(x.grad).all()
     torch.testing.assert_close(x.grad[[0, 2]], y.grad, atol=1e-12, rtol=1e-10)
+
+
+@pytest.mark.parametrize("name", [n for n, m in MODES.items() if m.scale])
+def test_the_forward_does_not_depend_on_requires_grad(name):
+    """gpa(scale=True) once gave other outputs, even NaN, when S required grad."""
+    S = sequences(12, B=3, F=5, P=7)
+    plain = procrustes.gpa(S, scale=True, backward=name)
+    tracked = procrustes.gpa(S.clone().requires_grad_(), scale=True, backward=name)
+    for field in ("aligned", "rotations", "translations", "scales", "mean"):
+        torch.testing.assert_close(getattr(tracked, field).detach(), getattr(plain, field), atol=1e-12, rtol=1e-12)
+    assert torch.equal(tracked.n_iter, plain.n_iter) and torch.equal(tracked.converged, plain.converged)
