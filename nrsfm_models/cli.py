@@ -1,5 +1,7 @@
 """Command line: ``nrsfm`` (or ``python -m nrsfm_models``) with subcommands
 
+  reconstruct  your own 2-D tracks in, a 3-D reconstruction (.npz) out: with a trained run
+               (``--model RUN_DIR``), or training one on the tracks first
   train    train one configuration: ``--config NAME`` (a bundled config, e.g. akhter) or
            ``--config FILE.json``, ``--set key=value`` overrides,
            ``--resume`` (continue from the run folder's checkpoint), ``--until STEP``;
@@ -13,65 +15,174 @@
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
 (the copies in bundled/npz), ``akhter2008/drink.mat``, ``cmu_mocap_bvh/scaled_131_01.bvh``.
+Mistakes (a bad setting, file or folder) print one line and exit with status 2; ``--debug``
+shows the traceback. Training uses 1 CPU thread unless ``--threads`` says otherwise.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 from . import experiments
-from .config import TrainConfig, config_from_dict, load_config, parse_overrides
-from .data.sequence import DataError
-from .resources import PackageDataMissing
+from .config import TrainConfig, config_from_dict, help_text, load_config, parse_overrides
+from .errors import ConfigError, Interrupted, UserError
 
 ROOT = Path(__file__).resolve().parents[1]
+USER_ERROR = 2  # argparse's status for a bad command line: the same family of mistake
+INTERRUPTED = 130  # the shell's status for a Ctrl-C'd program
+
+INPUT_FORMATS = """input formats (missing points: NaN in x or y, or a 0 in the mask):
+  .npz   W (F, P, 2), optional mask (F, P), optional ground truth S (F, P, 3)
+  .csv   header frame,point,x,y[,visible]; one row per observed point, numbered from 0
+  .json  C3DPO keypoints: [{"kp_loc": 2 x P, "kp_vis": P, ...}, ...], one sequence
+  .mat   Akhter et al.'s MoCap files (W 2F x P, S 3F x P)
+  .bvh   CMU mocap, with seeded synthetic cameras"""
+
+RECONSTRUCT_EPILOG = INPUT_FORMATS + """
+
+output (.npz; F frames, P points; input units, camera frame of the input):
+  S (F, P, 3)            the reconstruction: S[..., :2] is the input at observed points, z the
+                         depth (centred per frame; its sign is NRSfM's ambiguity)
+  W (F, P, 2), mask      the input, NaN where missing
+  rotations (F, 3, 3)    per-frame camera rotations
+  reprojection_error (F) mean distance of the observed points to the model's reprojection
+  scale (F), centroid (F, 2)  the per-window normalisation that was undone
+optional: --csv (frame,point,X,Y,Z,observed), --png (front and side view of one frame),
+--animation (.gif, or .mp4 with ffmpeg; needs matplotlib)
+"""
 
 
 def config_from_args(args) -> TrainConfig:
-    try:
-        cfg = load_config(args.config) if args.config else TrainConfig()
-        return config_from_dict(parse_overrides(args.set), cfg)
-    except (FileNotFoundError, ValueError) as exc:  # a missing or malformed config: a message, no traceback
-        raise SystemExit(str(exc)) from None
+    cfg = load_config(args.config) if args.config else TrainConfig()
+    return config_from_dict(parse_overrides(args.set), cfg)
+
+
+def _set_threads(args) -> None:
+    import torch
+
+    if args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1 (got {args.threads})")
+    torch.set_num_threads(args.threads)
 
 
 def _train(args) -> None:
     from .training import train
 
     cfg = config_from_args(args)
-    result = train(cfg, progress=not args.quiet, resume=args.resume, until=args.until)
+    _set_threads(args)
+    result = train(cfg, progress=not args.quiet, resume=args.resume, until=args.until, overwrite=args.overwrite)
     if result:
         print(json.dumps({k: v for k, v in result.items() if k not in ("per_sequence",)}, indent=2))
 
 
 def _eval(args) -> None:
+    from . import atomic
     from .evaluation import report
     from .training import load_run, load_sequence, write_plots
 
     cfg, model = load_run(args.run)
     sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]
-    result = report(model, sequences, cfg.window)
+    result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)))
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "eval_metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    atomic.write_json(out / "eval_metrics.json", result)
     if not args.no_plots:
         write_plots(model, sequences[0], cfg.window, out)
     print(experiments.metrics_table(result["per_sequence"]))
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="nrsfm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train one configuration")
-    t.add_argument("--config", help="a bundled config's name (e.g. akhter; a wrong name lists them) or a JSON "
-                                    "file of TrainConfig fields")
-    t.add_argument("--set", action="append", help="override one field, e.g. --set steps=500")
-    t.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
-    t.add_argument("--until", type=int, help="stop (with a checkpoint) after this step")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+def _reconstruct(args) -> None:
+    import time
+
+    from . import export
+    from .plots import sequence_edges
+    from .reconstruct import auto_window, reconstruct_tracks, save_reconstruction
+    from .training import load_run, load_sequence, train
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must name an .npz file (got {out})")
+    _set_threads(args)
+    sequence = load_sequence(args.tracks)
+    started = time.perf_counter()
+    if args.model:
+        if args.config or args.set or args.steps or args.max_seconds:
+            raise ConfigError("--config, --set, --steps and --max-seconds train a model; with --model there is nothing to train")
+        run_dir = Path(args.model)
+    else:
+        run_dir = Path(args.run_dir or out.with_name(out.stem + "_run"))
+        cfg = load_config(args.config or "akhter")
+        values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
+                  "out_dir": str(run_dir), **({"steps": args.steps} if args.steps else {}), **parse_overrides(args.set)}
+        cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
+        print(f"training {cfg.steps} steps on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} points) "
+              f"into {run_dir}" + (f", at most {args.max_seconds:.0f} s" if args.max_seconds else ""), file=sys.stderr)
+        train(cfg, progress=not args.quiet, overwrite=args.overwrite, max_seconds=args.max_seconds)
+    cfg, model = load_run(run_dir)
+    if model.predictor.n_points != sequence.n_points:
+        raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has {sequence.n_points}")
+    result = reconstruct_tracks(model, sequence, cfg.window)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_reconstruction(out, result, args.tracks, run_dir)
+    error = result["reprojection_error"]
+    print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
+          f"(input units), {time.perf_counter() - started:.0f} s")
+    edges = sequence_edges(sequence)
+    if args.csv:
+        export.write_csv(args.csv, result["S"], result["mask"])
+        print(f"wrote {args.csv}")
+    if args.png and export.write_png(args.png, result["S"], edges):
+        print(f"wrote {args.png}")
+    if args.animation and export.write_animation(args.animation, result["S"], edges):
+        print(f"wrote {args.animation}")
+
+
+def _add_training_options(p, resume: bool = True) -> None:
+    p.add_argument("--config", help="a bundled config's name (e.g. akhter, paper; a wrong name lists them) or a JSON "
+                                    "file of config keys (below)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one config key, e.g. --set steps=500")
+    if resume:
+        p.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
+        p.add_argument("--until", type=int, help="stop (with a checkpoint) after this step")
+    p.add_argument("--overwrite", action="store_true", help="replace the run folder's files (otherwise a non-empty "
+                                                            "run folder is an error)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_common(p) -> None:
+    p.add_argument("--threads", type=int, default=1, help="CPU threads for PyTorch (default 1: fastest for this model "
+                                                          "size on a shared machine, README)")
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="nrsfm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = top.add_subparsers(dest="command", required=True)
+    raw = argparse.RawDescriptionHelpFormatter
+    r = sub.add_parser("reconstruct", help="2-D tracks in, a 3-D reconstruction out", formatter_class=raw,
+                       description="Reconstruct 3-D from 2-D tracks (F frames, P points). With --model, a trained run "
+                                   "folder's model; without it, train one on the tracks first (config akhter, the best "
+                                   "documented one; --steps and --max-seconds set the budget).",
+                       epilog=RECONSTRUCT_EPILOG)
+    r.add_argument("tracks", help="the 2-D tracks (.npz, .csv, .json, .mat, .bvh; below)")
+    r.add_argument("--out", required=True, help="the reconstruction .npz to write")
+    r.add_argument("--model", help="a trained run folder (config.json + model.pt or checkpoint.pt)")
+    r.add_argument("--run-dir", help="where to train without --model (default: <out>_run beside --out)")
+    r.add_argument("--steps", type=int, help="training steps (default: the config's)")
+    r.add_argument("--max-seconds", type=float, help="stop training after this much time and use its checkpoint")
+    r.add_argument("--csv", help="also write frame,point,X,Y,Z,observed rows")
+    r.add_argument("--png", help="also write a front and side view of the middle frame")
+    r.add_argument("--animation", help="also write a .gif (or .mp4) of the moving skeleton")
+    _add_training_options(r, resume=False)
+    _add_common(r)
+    t = sub.add_parser("train", help="train one configuration", formatter_class=raw,
+                       epilog="config keys (JSON in --config files, or --set KEY=VALUE), with defaults:\n" + help_text()
+                       + "\n\n" + INPUT_FORMATS + "\n\nA run checkpoints every checkpoint_every steps, every "
+                       "checkpoint_seconds, and on Ctrl-C / SIGTERM; --resume continues it.")
+    _add_training_options(t)
+    _add_common(t)
     e = sub.add_parser("eval", help="score a trained run")
     e.add_argument("run", help="a run folder (config.json + model.pt or checkpoint.pt)")
     e.add_argument("--sequence", nargs="+", help="sequences to score instead of the run's own")
@@ -81,6 +192,7 @@ def main(argv=None) -> None:
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
     d.add_argument("--sequence", default=TrainConfig.sequence, help="a file or a bundled name (default %(default)s)")
     d.add_argument("--out-dir", default="runs/demo")
+    _add_common(d)
     for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
                                   ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
                                   ("results", "accuracy + ablate into docs/results.md", None)):
@@ -94,19 +206,37 @@ def main(argv=None) -> None:
         if name == "accuracy":
             for key, value in experiments.ACCURACY_WINDOWS.items():
                 a.add_argument(f"--{key}", type=int, default=value, help=f"training {key} (default {value})")
-    args = parser.parse_args(argv)
+    for p in sub.choices.values():
+        p.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    return top
+
+
+def main(argv=None) -> None:
+    args = parser().parse_args(argv)
     try:
         _run(args)
-    except (DataError, PackageDataMissing) as exc:  # an unknown sequence, a bad file, a broken install: a message
-        raise SystemExit(str(exc)) from None
+    except Interrupted as exc:
+        if args.debug:
+            raise
+        print(f"nrsfm: stopped: {exc}", file=sys.stderr)
+        raise SystemExit(INTERRUPTED) from None
+    except (UserError, OSError, FloatingPointError) as exc:
+        # a user's mistake (a setting, a file, a folder; a diverged run): one line, no traceback
+        if args.debug:
+            raise
+        print(f"nrsfm {args.command}: error: {exc}", file=sys.stderr)
+        raise SystemExit(USER_ERROR) from None
 
 
 def _run(args) -> None:
-    if args.command == "train":
+    if args.command == "reconstruct":
+        _reconstruct(args)
+    elif args.command == "train":
         _train(args)
     elif args.command == "eval":
         _eval(args)
     elif args.command == "demo":
+        _set_threads(args)
         experiments.demo(args.steps, args.sequence, args.out_dir)
     elif args.command == "ablate":
         print(experiments.ablate(args.steps, args.out_dir, args.workers))

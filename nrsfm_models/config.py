@@ -6,12 +6,16 @@ be evaluated, resumed or repeated from its folder alone.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Union
 
 from procrustes import gpa_modes
 
+from . import atomic
+
+from .errors import ConfigError
 from .resources import config_path
 
 GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
@@ -19,6 +23,9 @@ GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
 
 @dataclass
 class TrainConfig:
+    # Defaults: the best documented configuration (configs/akhter.json, docs/results.md): the
+    # scale-free nuclear term with beta = 1 and a x0.1 lr step at 80 %. The paper's printed loss
+    # (|S^|_* / F, beta = 0.1) flattens depth; it stays available as configs/paper.json.
     # data: one sequence or a list with the same number of points; each a file (.mat, .npz, .bvh)
     # or a bundled name (resources.py: "akhter_drink", "cmu_mocap_bvh/scaled_131_01.bvh")
     sequence: Union[str, list] = "akhter_drink"
@@ -29,16 +36,16 @@ class TrainConfig:
     steps: int = 300
     batch: int = 16  # windows per step, over all processes together
     lr: float = 1e-3
-    lr_milestones: list = field(default_factory=list)  # fractions of `steps` where lr *= lr_gamma
+    lr_milestones: list = field(default_factory=lambda: [0.8])  # fractions of `steps` where lr *= lr_gamma
     lr_gamma: float = 0.1
     weight_decay: float = 0.0
     seed: int = 0
     device: str = "cpu"  # "cpu", "cuda" or "auto"; under torchrun each rank takes its own GPU
-    # loss (the paper's alpha = 9, beta = 0.1)
+    # loss
     alpha: float = 9.0
-    beta: float = 0.1
+    beta: float = 1.0
     use_nuclear: bool = True
-    nuclear_scale_free: bool = False  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
+    nuclear_scale_free: bool = True  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
     mean_loss_weight: float = 0.0
     use_canonicalization: bool = False
     # model
@@ -52,28 +59,88 @@ class TrainConfig:
     out_dir: str = "runs/demo"
     log_every: int = 25
     eval_every: int = 0  # 0: evaluate once, at the end
-    checkpoint_every: int = 0  # 0: one checkpoint, at the end
+    # a checkpoint every this many steps and at least every checkpoint_seconds (0: off), and
+    # always at the end and on SIGINT/SIGTERM: an interruption loses at most a minute of work
+    checkpoint_every: int = 500
+    checkpoint_seconds: float = 60.0
     plots: bool = True
     extras: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        problems = []
-        for name in ("window", "stride", "steps", "batch", "n_basis", "width", "log_every"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                problems.append(f"{name} must be a positive integer (got {getattr(self, name)!r})")
-        if self.gpa_backward not in GPA_BACKWARDS:
-            problems.append(f"gpa_backward must be one of {GPA_BACKWARDS} (got {self.gpa_backward!r})")
-        if not all(isinstance(m, (int, float)) and 0 < m < 1 for m in self.lr_milestones):
-            problems.append(f"lr_milestones must be fractions of the run in (0, 1) (got {self.lr_milestones!r})")
-        if self.device not in ("cpu", "cuda", "auto"):
-            problems.append(f"device must be 'cpu', 'cuda' or 'auto' (got {self.device!r})")
-        if not self.sequence_paths():
-            problems.append("sequence must name at least one file")
+        problems = [p for p in (_check(self, f.name) for f in fields(self)) if p]
         if problems:
-            raise ValueError("TrainConfig: " + "; ".join(problems))
+            raise ConfigError("config: " + "; ".join(problems))
 
     def sequence_paths(self) -> list:
         return [self.sequence] if isinstance(self.sequence, str) else list(self.sequence)
+
+
+# What each field means, for ``nrsfm train --help`` (help_text) and docs/nrsfm.md.
+FIELD_HELP = {
+    "sequence": "a sequence file (.npz, .csv, .json, .mat, .bvh) or bundled name, or a list of them",
+    "window": "frames per training window", "stride": "frames between window starts",
+    "augment_inplane": "max in-plane rotation augmentation, radians (C3DPO)",
+    "steps": "training steps", "batch": "windows per step (over all processes)", "lr": "Adam learning rate",
+    "lr_milestones": "fractions of the run where lr *= lr_gamma", "lr_gamma": "lr decay factor",
+    "weight_decay": "Adam weight decay", "seed": "random seed (same seed, same run on CPU)",
+    "device": "cpu, cuda or auto", "alpha": "weight of the reprojection term", "beta": "weight of the nuclear term",
+    "use_nuclear": "use the nuclear-norm term", "nuclear_scale_free": "nuclear norm / Frobenius norm (else / F)",
+    "mean_loss_weight": "weight of the paper's mean-shape loss (0: off)",
+    "use_canonicalization": "C3DPO's canonicalisation loss", "use_gpa": "the GPA layer in training",
+    "use_context": "the context (sequence) layer", "all_one_series": "context layer with an all-one series vector",
+    "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
+    "width": "hidden width of the networks", "out_dir": "the run folder", "log_every": "progress line every N steps",
+    "eval_every": "evaluate every N steps (0: at the end only)", "checkpoint_every": "checkpoint every N steps (0: off)",
+    "checkpoint_seconds": "checkpoint at least every T seconds (0: off)", "plots": "write PNG plots",
+    "extras": "free-form notes kept in config.json",
+}
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check(cfg, name: str):
+    """None, or what is wrong with the field ``name`` (the message names it)."""
+    v = getattr(cfg, name)
+    positive_ints = ("window", "stride", "steps", "batch", "n_basis", "width", "log_every")
+    if name in positive_ints:
+        return None if _is_int(v) and v >= 1 else f"{name} must be a positive integer (got {v!r})"
+    if name in ("seed", "eval_every", "checkpoint_every"):
+        return None if _is_int(v) and v >= 0 else f"{name} must be an integer >= 0 (got {v!r})"
+    if name in ("lr", "lr_gamma"):
+        return None if _is_number(v) and v > 0 else f"{name} must be a number > 0 (got {v!r})"
+    if name in ("augment_inplane", "weight_decay", "alpha", "beta", "mean_loss_weight", "checkpoint_seconds"):
+        return None if _is_number(v) and v >= 0 else f"{name} must be a number >= 0 (got {v!r})"
+    if name in ("use_nuclear", "nuclear_scale_free", "use_canonicalization", "use_gpa", "use_context",
+                "all_one_series", "plots"):
+        return None if isinstance(v, bool) else f"{name} must be true or false (got {v!r})"
+    if name == "lr_milestones":
+        ok = isinstance(v, list) and all(_is_number(m) and 0 < m < 1 for m in v)
+        return None if ok else f"lr_milestones must be a list of fractions of the run in (0, 1) (got {v!r})"
+    if name == "gpa_backward":
+        return None if v in GPA_BACKWARDS else f"gpa_backward must be one of {GPA_BACKWARDS} (got {v!r})"
+    if name == "device":
+        return None if v in ("cpu", "cuda", "auto") else f"device must be 'cpu', 'cuda' or 'auto' (got {v!r})"
+    if name == "sequence":
+        ok = (isinstance(v, str) and v) or (isinstance(v, list) and v and all(isinstance(s, str) and s for s in v))
+        return None if ok else f"sequence must be a file or bundled name, or a non-empty list of them (got {v!r})"
+    if name == "out_dir":
+        return None if isinstance(v, str) and v else f"out_dir must be a folder name (got {v!r})"
+    if name == "extras":
+        return None if isinstance(v, dict) else f"extras must be a JSON object (got {v!r})"
+    return None
+
+
+def help_text() -> str:
+    """Every config key with its default and meaning (``nrsfm train --help``)."""
+    defaults = TrainConfig()
+    return "\n".join(f"  {f.name:<22} {json.dumps(getattr(defaults, f.name)):<16} {FIELD_HELP.get(f.name, '')}"
+                     for f in fields(TrainConfig))
 
 
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
@@ -82,7 +149,7 @@ FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 def config_from_dict(values: dict, base: TrainConfig = None) -> TrainConfig:
     unknown = sorted(set(values) - FIELD_NAMES)
     if unknown:
-        raise ValueError(f"unknown config key(s) {unknown}; known: {sorted(FIELD_NAMES)}")
+        raise ConfigError(f"unknown config key(s) {unknown}; known: {sorted(FIELD_NAMES)}")
     return replace(base or TrainConfig(), **values)
 
 
@@ -92,14 +159,16 @@ def load_config(reference) -> TrainConfig:
     try:
         values = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+        raise ConfigError(f"config file {path} is not valid JSON: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {path} cannot be read: {exc}") from None
     if not isinstance(values, dict):
-        raise ValueError(f"config file {path} must hold a JSON object of TrainConfig fields")
+        raise ConfigError(f"config file {path} must hold a JSON object of TrainConfig fields")
     return config_from_dict(values)
 
 
 def save_config(cfg: TrainConfig, path) -> None:
-    Path(path).write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    atomic.write_json(path, asdict(cfg))
 
 
 def parse_overrides(items) -> dict:
@@ -109,7 +178,7 @@ def parse_overrides(items) -> dict:
     for item in items or []:
         key, sep, text = item.partition("=")
         if not sep:
-            raise ValueError(f"override {item!r} must look like key=value")
+            raise ConfigError(f"override {item!r} must look like key=value")
         try:
             values[key] = json.loads(text)
         except json.JSONDecodeError:

@@ -19,23 +19,34 @@ from . import metrics
 from .data import Sequence, make_windows
 
 
-def reconstruct(model, W: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(N, F, P, 2) windows -> (N, F, P, 3) camera-frame reconstructions (C3DPO protocol)."""
+def predict(model, W: torch.Tensor, mask: torch.Tensor) -> dict:
+    """The model's raw output on (N, F, P, 2) windows, in eval mode and without the GPA layer."""
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            out = model(W, mask, with_gpa=False)
+            return model(W, mask, with_gpa=False)
     finally:
         model.train(was_training)
-    recon = out["camera_shape"].clone()
+
+
+def reconstruct(model, W: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(N, F, P, 2) windows -> (N, F, P, 3) camera-frame reconstructions (C3DPO protocol)."""
+    return _observed_xy(predict(model, W, mask)["camera_shape"], W, mask)
+
+
+def _observed_xy(camera_shape, W, mask):
+    recon = camera_shape.clone()
     recon[..., :2] = torch.where(mask[..., None] > 0, W, recon[..., :2])
     return recon
 
 
 def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
-    ``mask`` (F, P)."""
+    ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
+    observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
+    ``W`` (F, P, 2) the normalised observations: the window normalisation is undone by
+    ``x * scale + centroid`` with the frame's visible 2-D centroid."""
     F = sequence.n_frames
     windows = make_windows(sequence, window, window)
     frames = [int(start) + torch.arange(window) for start in windows.start]
@@ -47,25 +58,40 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -
         W, mask, scale = torch.cat([W, tail.W]), torch.cat([mask, tail.mask]), torch.cat([scale, tail.scale])
         S = None if S is None else torch.cat([S, tail.S])
         frames.append(torch.arange(F - window, F))
-    recon = reconstruct(model, W.to(device), mask.to(device)).cpu()
-    pred = torch.zeros(F, *recon.shape[2:], dtype=recon.dtype)
-    gt = None if S is None else torch.zeros_like(pred)
-    frame_scale, frame_mask = torch.zeros(F, dtype=scale.dtype), torch.zeros(F, recon.shape[2], dtype=mask.dtype)
+    out = {k: v.cpu() for k, v in predict(model, W.to(device), mask.to(device)).items() if k in ("camera_shape", "rotation")}
+    windowed = {"pred": _observed_xy(out["camera_shape"], W, mask), "camera_shape": out["camera_shape"],
+                "W": W, "mask": mask, "scale": scale[:, None].expand(-1, window)}
+    if "rotation" in out:
+        windowed["rotation"] = out["rotation"]
+    if S is not None:
+        windowed["gt"] = S
+    result = {k: torch.zeros(F, *v.shape[2:], dtype=v.dtype) for k, v in windowed.items()}
     for i in reversed(range(len(frames))):  # earlier windows overwrite the tail's overlap
-        pred[frames[i]] = recon[i]
-        frame_scale[frames[i]] = scale[i]
-        frame_mask[frames[i]] = mask[i]
-        if gt is not None:
-            gt[frames[i]] = S[i]
-    return {"pred": pred, "gt": gt, "scale": frame_scale, "mask": frame_mask}
+        for k, v in windowed.items():
+            result[k][frames[i]] = v[i]
+    result.setdefault("gt", None)
+    return result
+
+
+def reprojection(recon: dict) -> torch.Tensor:
+    """Per frame: the mean distance over the visible points between the observation and the
+    model's reprojection, in normalised units (F,) (NaN for a frame without visible points)."""
+    err = (recon["W"] - recon["camera_shape"][..., :2]).norm(dim=-1).double()
+    mask = recon["mask"].double()
+    return (err * mask).sum(-1) / mask.sum(-1)
 
 
 def score(recon: dict, sequence: Sequence) -> dict:
-    """All metrics of one reconstructed sequence (needs ground truth)."""
+    """All metrics of one reconstructed sequence: the reprojection error always, the 3-D ones
+    where the sequence has ground truth."""
+    per_frame = reprojection(recon)
+    result = {"reprojection": float(per_frame[per_frame.isfinite()].mean())}
+    if recon["gt"] is None:
+        return result
     pred, gt, mask = recon["pred"], recon["gt"], recon["mask"]
     scale = recon["scale"][:, None, None].double()
     pred_units, gt_units = pred.double() * scale, gt.double() * scale
-    result = {
+    result |= {
         "mpjpe_best_flip": metrics.mpjpe_best_flip(pred, gt, mask),
         "stress": metrics.stress(pred, gt, mask),
         "e3d_none": metrics.e3d(pred_units, gt_units, "none", mask),
@@ -95,8 +121,6 @@ def evaluate(model, sequences, window: int, device="cpu") -> dict:
     """{sequence name: metrics}, plus "mean" over sequences when there are several."""
     results = {}
     for seq in sequences:
-        if seq.S is None:
-            continue
         results[seq.name] = score(reconstruct_sequence(model, seq, window, device), seq)
     if len(results) > 1:
         keys = set.intersection(*(set(r) for r in results.values()))

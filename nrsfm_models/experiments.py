@@ -20,7 +20,7 @@ DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 # 1e-3 with a x0.1 step at 80 % of the run, and the scale-free nuclear term with beta = 1 (the
 # paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
 # docs/results.md; its row is in the ablation table). the bundled config akhter.json is the same run.
-BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)
+BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)  # = the TrainConfig defaults
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
 DEMO_RUNS = {
@@ -59,7 +59,7 @@ def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: boo
     from .training import train
 
     cfg = replace(BASE, sequence=sequence, steps=steps, out_dir=str(out_dir), **overrides)
-    return train(cfg, progress=progress)
+    return train(cfg, progress=progress, overwrite=True)  # a fixed experiment: rerunning it replaces its runs
 
 
 def _run_job(job: tuple) -> dict:
@@ -80,8 +80,9 @@ def run_all(jobs: list, workers: int) -> list:
 
 
 def metrics_table(per_sequence: dict) -> str:
-    keys = ("mpjpe_best_flip", "stress", "e3d_flip", "e3d_rotation", "akhter_error")
-    lines = ["| sequence | MPJPE (best flip) | Stress | e3D (flip) | e3D (rotation) | Akhter/Dai |", "|---|---:|---:|---:|---:|---:|"]
+    keys = ("mpjpe_best_flip", "stress", "e3d_flip", "e3d_rotation", "akhter_error", "reprojection")
+    lines = ["| sequence | MPJPE (best flip) | Stress | e3D (flip) | e3D (rotation) | Akhter/Dai | reprojection |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for name, r in per_sequence.items():
         lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4f}" if k in r else "n/a" for k in keys) + " |")
     return "\n".join(lines)

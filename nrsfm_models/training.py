@@ -8,8 +8,9 @@ A run folder holds ``config.json`` (the full configuration), ``log.csv`` (one ro
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -18,32 +19,23 @@ from typing import Optional
 import numpy as np
 import torch
 
-from . import distributed
+from . import atomic, distributed
 from .checkpoint import load_checkpoint, load_weights, restore, save_checkpoint
 from .config import TrainConfig, config_from_dict, save_config
-from .data import concat_windows, load_akhter_mat, load_npz, make_windows, mocap_sequence
-from .data.sequence import DataError
+from .data import concat_windows, make_windows
+from .data.tracks import load_sequence
+from .errors import CheckpointError, ConfigError, Interrupted, NotARunFolder, RunFolderError
 from .evaluation import evaluate, reconstruct_sequence, report
 from .losses import nrsfm_loss
 from .models import NRSfMNet
 from .models.canonical import random_rotations
 from .progress import ProgressBar
-from .resources import sequence_path
+from .stopping import StopSignals
 
 LOG_COLUMNS = ("step", "loss", "reprojection", "nuclear", "canonicalization", "mean_shape", "lr", "seconds")
-
-
-def load_sequence(reference):
-    """A .mat (Akhter), .npz or .bvh (CMU mocap, 120 fps taken every 4th frame, with the seeded
-    trajectory cameras of data/cameras.py) sequence: a file or a bundled name (resources.py)."""
-    p = sequence_path(reference)
-    if p.suffix == ".bvh":
-        return mocap_sequence(p, every=4)
-    if p.suffix == ".mat":
-        return load_akhter_mat(p)
-    if p.suffix == ".npz":
-        return load_npz(p)
-    raise DataError(f"{reference}: unknown sequence format (expected .mat, .npz or .bvh)")
+# What a run writes (besides *.png): --overwrite removes exactly these, and nothing else.
+RESUME_FREE = frozenset({"log_every", "checkpoint_every", "checkpoint_seconds", "plots", "eval_every", "extras"})
+RUN_FILES = ("config.json", "log.csv", "eval.csv", "checkpoint.pt", "model.pt", "metrics.json", "eval_metrics.json")
 
 
 def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:
@@ -63,8 +55,10 @@ def load_run(run_dir) -> tuple:
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     if not config_path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not a run folder: no config.json")
-    cfg = config_from_dict(json.loads(config_path.read_text()))
+        raise NotARunFolder(f"{run_dir} is not a run folder: no config.json")
+    from .config import load_config
+
+    cfg = load_config(config_path)
     weights = run_dir / "model.pt" if (run_dir / "model.pt").is_file() else run_dir / "checkpoint.pt"
     state = load_weights(weights)
     n_points = state["predictor.shape_basis.bias"].numel() // 3
@@ -109,27 +103,59 @@ def _device(cfg: TrainConfig, ctx: distributed.Context) -> torch.device:
         return ctx.device
     if cfg.device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device is 'cuda' but this PyTorch sees no CUDA device (use device=cpu or auto)")
     return torch.device(cfg.device)
 
 
-def train(cfg: TrainConfig, progress: bool = True, resume: bool = False, until: Optional[int] = None) -> dict:
+def check_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> None:
+    """A non-empty run folder is only used to resume it, or replaced when asked: training into
+    it by mistake would otherwise destroy its logs and checkpoint."""
+    if resume and overwrite:
+        raise RunFolderError("--resume and --overwrite exclude each other")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise RunFolderError(f"run folder {out_dir} is a file")
+    busy = out_dir.is_dir() and any(out_dir.iterdir())
+    if busy and not resume and not overwrite:
+        raise RunFolderError(f"run folder {out_dir} is not empty: continue it with --resume, replace it with "
+                             "--overwrite, or choose another out_dir")
+
+
+def clear_run_folder(out_dir: Path) -> None:
+    for name in RUN_FILES:
+        (out_dir / name).unlink(missing_ok=True)
+    for png in out_dir.glob("*.png"):
+        png.unlink()
+
+
+def train(cfg: TrainConfig, progress: bool = True, resume: bool = False, until: Optional[int] = None,
+          overwrite: bool = False, max_seconds: Optional[float] = None) -> dict:
     """Trains ``cfg``; returns the final metrics (on rank 0; {} on the other ranks).
 
     ``resume`` continues from ``out_dir/checkpoint.pt``: the continued run reproduces the
-    uninterrupted one exactly on CPU. ``until`` stops after that step, as an interruption would
-    (with a checkpoint), e.g. to train in chunks under a job-time limit."""
+    uninterrupted one exactly on CPU. ``until`` stops after that step, and ``max_seconds``
+    after the step that passes that much training time, as an interruption would (with a
+    checkpoint; the result is then ``{"stopped_at": step}``). A non-empty ``out_dir`` needs
+    ``resume`` or ``overwrite``. SIGINT/SIGTERM write a checkpoint and raise Interrupted."""
+    if until is not None and (not isinstance(until, int) or until < 1):
+        raise ConfigError(f"until must be a step >= 1 (got {until!r})")
+    if max_seconds is not None and not max_seconds > 0:
+        raise ConfigError(f"max_seconds must be > 0 (got {max_seconds!r})")
     ctx = distributed.setup()
     deterministic = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:
-        return _train(cfg, ctx, progress, resume, until)
+        with StopSignals() as stop:
+            return _train(cfg, ctx, progress, resume, until, overwrite, max_seconds, stop)
     finally:
         torch.use_deterministic_algorithms(deterministic)
         distributed.teardown(ctx)
 
 
-def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: bool, until: Optional[int]) -> dict:
+def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: bool, until: Optional[int],
+           overwrite: bool, max_seconds: Optional[float], stop: StopSignals) -> dict:
     out_dir = Path(cfg.out_dir)
+    check_run_folder(out_dir, resume, overwrite)
     device = _device(cfg, ctx)
     local = ctx.shard(cfg.batch)
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
@@ -142,12 +168,16 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     first, elapsed_before = 1, 0.0
     if resume:
         state, wanted = load_checkpoint(out_dir / "checkpoint.pt"), asdict(cfg)
-        if state["config"] != wanted:
-            changed = sorted(k for k in state["config"] if state["config"][k] != wanted.get(k))
-            raise ValueError(f"resume: the configuration differs from the checkpoint's in {changed}")
+        # how often to checkpoint or log does not change the trajectory, and keys newer than
+        # the checkpoint keep their defaults
+        changed = sorted(k for k in state["config"] if k not in RESUME_FREE and state["config"][k] != wanted.get(k))
+        if changed:
+            raise CheckpointError(f"resume: the configuration differs from the checkpoint's in {changed}")
         restore(state, model=model, optimizer=optimizer, generator=generator)
         first, elapsed_before = state["step"] + 1, state["elapsed"]
     if ctx.is_main:
+        if overwrite:
+            clear_run_folder(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out_dir / "config.json")
         _truncate_log(out_dir / "log.csv", first - 1)
@@ -158,6 +188,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     last = cfg.steps if until is None else min(until, cfg.steps)
     bar = ProgressBar(cfg.steps, cfg.log_every, start=first - 1) if progress and ctx.is_main else None
     started = time.perf_counter() - elapsed_before
+    last_checkpoint = time.perf_counter()
     for step in range(first, last + 1):
         lr = learning_rate(cfg, step)
         for group in optimizer.param_groups:
@@ -187,11 +218,28 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
                 shown["mpjpe"] = summary["mpjpe_best_flip"]
             if bar is not None:
                 bar.update(step, **shown)
-        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == last:
+        now = time.perf_counter()
+        # every rank must agree on checkpointing and stopping (a barrier follows): any rank's
+        # signal or clock decides for all
+        flags = torch.tensor([float(stop.received is not None),
+                              float(bool(cfg.checkpoint_seconds) and now - last_checkpoint >= cfg.checkpoint_seconds),
+                              float(max_seconds is not None and now - started >= max_seconds)], dtype=torch.float64)
+        interrupted, timed, out_of_time = (ctx.mean(flags) > 0).tolist()
+        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == last or timed or interrupted \
+                or out_of_time:
             if ctx.is_main:
                 save_checkpoint(out_dir / "checkpoint.pt", step=step, model=model, optimizer=optimizer,
                                 generator=generator, elapsed=time.perf_counter() - started, config=asdict(cfg))
             ctx.barrier()
+            last_checkpoint = time.perf_counter()
+        if interrupted:
+            if bar is not None:
+                bar.stream.write("\n")
+            raise Interrupted(f"{stop.received or 'a signal'} at step {step}: checkpoint written to "
+                              f"{out_dir / 'checkpoint.pt'}; continue with --resume")
+        if out_of_time and step < last:
+            last = step
+            break
     if last < cfg.steps:
         return {"stopped_at": last} if ctx.is_main else {}
     result = _finish(cfg, model, sequences, device, out_dir, time.perf_counter() - started) if ctx.is_main else {}
@@ -200,30 +248,33 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
 
 
 def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dict:
-    torch.save(model.state_dict(), out_dir / "model.pt")
+    atomic.save_torch(out_dir / "model.pt", model.state_dict())
     scores = report(model, sequences, cfg.window, device)
     summary = _summary(scores["per_sequence"])
     result = {**summary, "train_seconds": seconds, "steps": cfg.steps, **scores}
     if summary:
         _append_row(out_dir / "eval.csv", ("step", *summary), {"step": cfg.steps, **summary})
+    atomic.write_json(out_dir / "metrics.json", result)  # before the plots: a plotting failure never loses it
     if cfg.plots:
         write_plots(model, sequences[0], cfg.window, out_dir, device)
-    (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
-def write_plots(model, sequence, window: int, out_dir: Path, device="cpu") -> None:
-    from .plots import plot_losses, plot_reconstructions, skeleton_edges
+def write_plots(model, sequence, window: int, out_dir: Path, device="cpu") -> bool:
+    """loss.png and (with ground truth) reconstruction.png; without matplotlib a one-line note
+    and False: plots are optional, the metrics are written before them."""
+    from .plots import have_matplotlib, plot_losses, plot_reconstructions, sequence_edges
 
+    if not have_matplotlib():
+        print("note: matplotlib is not installed; no plots written (pip install matplotlib)", file=sys.stderr)
+        return False
     if (out_dir / "log.csv").is_file():
         plot_losses(out_dir / "log.csv", out_dir / "loss.png")
     if sequence.S is not None:
         recon = reconstruct_sequence(model, sequence, window, device)
-        edges = sequence.extras.get("edges")
-        if edges is None:  # no skeleton in the file: bones from the body's world-frame median shape
-            body = sequence.extras.get("S_world", sequence.S)
-            edges = skeleton_edges(np.median(body - body.mean(1, keepdims=True), axis=0))
-        plot_reconstructions(recon["gt"].numpy(), recon["pred"].numpy(), out_dir / "reconstruction.png", edges=edges)
+        plot_reconstructions(recon["gt"].numpy(), recon["pred"].numpy(), out_dir / "reconstruction.png",
+                             edges=sequence_edges(sequence))
+    return True
 
 
 def _summary(per_sequence: dict) -> dict:
@@ -252,8 +303,9 @@ def _truncate_log(path: Path, keep_through: int) -> None:
     with path.open() as f:
         reader = csv.DictReader(f)
         kept = [r for r in reader if int(r["step"]) <= keep_through]
-    with path.open("w", newline="") as f:
-        if reader.fieldnames:
-            writer = csv.DictWriter(f, fieldnames=reader.fieldnames)
-            writer.writeheader()
-            writer.writerows(kept)
+    text = io.StringIO()
+    if reader.fieldnames:
+        writer = csv.DictWriter(text, fieldnames=reader.fieldnames)
+        writer.writeheader()
+        writer.writerows(kept)
+    atomic.write_text(path, text.getvalue())

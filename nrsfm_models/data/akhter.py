@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sequence import DataError, Sequence
+from .sequence import DataError, Sequence, guard_loader
 
 
 def _interleaved(rows: np.ndarray, dims: int, name: str, path: Path) -> np.ndarray:
@@ -16,6 +16,19 @@ def _interleaved(rows: np.ndarray, dims: int, name: str, path: Path) -> np.ndarr
     return rows.reshape(F, dims, P).transpose(0, 2, 1).astype(np.float64)
 
 
+@guard_loader
+def akhter_edges(mat: dict, n_points: int):
+    """The file's bones: ``list`` (E, 2), 1-based point numbers (MATLAB), as 0-based pairs."""
+    pairs = mat.get("list")
+    if pairs is None or pairs.ndim != 2 or pairs.shape[1] != 2 or not pairs.size:
+        return None
+    pairs = pairs.astype(np.int64) - 1
+    if pairs.min() < 0 or pairs.max() >= n_points:
+        return None  # not bone pairs of these points: drawing falls back to a spanning tree
+    return [tuple(map(int, e)) for e in pairs]
+
+
+@guard_loader
 def load_akhter_mat(path) -> Sequence:
     """Loads W, S (world frame), the cameras Rs, and returns S in the camera frame of W:
     S_cam = [r1; r2; r1 x r2] S, so S_cam[..., :2] = W. (dance has no Rs: its W is rows Y, Z of S.)"""
@@ -37,12 +50,17 @@ def load_akhter_mat(path) -> Sequence:
         raise DataError(f"{path}: W has {W.shape[:2]} (frames, points) but S has {S_world.shape[:2]}")
     F = W.shape[0]
     if "Rs" in mat:
+        if mat["Rs"].size != F * 6:
+            raise DataError(f"{path}: Rs must have 2F x 3 = {2 * F} x 3 entries; got shape {mat['Rs'].shape}")
         R = mat["Rs"].astype(np.float64).reshape(F, 2, 3)
     else:  # dance: a fixed camera looking along X
         R = np.broadcast_to(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), (F, 2, 3)).copy()
     R3 = np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)
     S_cam = np.einsum("fij,fpj->fpi", R3, S_world)
     extras = {"S_world": S_world}
+    edges = akhter_edges(mat, W.shape[1])
+    if edges is not None:
+        extras["edges"] = edges
     if "Shat" in mat:
         extras["S_akhter_recon"] = _interleaved(mat["Shat"], 3, "Shat", path)
     return Sequence(path.stem, W, np.ones(W.shape[:2], bool), S_cam, R, extras)

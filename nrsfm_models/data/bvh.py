@@ -13,7 +13,10 @@ from typing import Optional, Sequence as Seq
 
 import numpy as np
 
-from .sequence import DataError
+from .sequence import DataError, guard_loader
+
+
+CHANNELS = tuple(f"{a}{kind}" for kind in ("position", "rotation") for a in "XYZ")
 
 
 @dataclass
@@ -34,8 +37,10 @@ def _axis_rotation(axis: str, degrees: np.ndarray) -> np.ndarray:
         rows = [[o, z, z], [z, c, -s], [z, s, c]]
     elif axis == "Y":
         rows = [[c, z, s], [z, o, z], [-s, z, c]]
-    else:
+    elif axis == "Z":
         rows = [[c, -s, z], [s, c, z], [z, z, o]]
+    else:  # unreachable from a parsed file: _parse rejects other channel names
+        raise ValueError(f"rotation axis must be X, Y or Z; got {axis!r}")
     return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
@@ -69,12 +74,20 @@ def _parse(text: str, path: Path):
             i += 4
         elif t == "CHANNELS":
             n = int(tokens[i + 1])
-            channels.append(tokens[i + 2 : i + 2 + n])
+            names_ = tokens[i + 2 : i + 2 + n]
+            bad = [c for c in names_ if c not in CHANNELS]
+            if bad or len(names_) != n:
+                raise DataError(f"{path}: bad CHANNELS {names_} (each one of {', '.join(CHANNELS)})")
+            channels.append(names_)
             i += 2 + n
         else:
             raise DataError(f"{path}: unexpected token {t!r} in the hierarchy")
     if i >= len(tokens):
         raise DataError(f"{path}: no MOTION section")
+    if len(tokens) < i + 6 or tokens[i + 1] != "Frames:" or tokens[i + 3:i + 5] != ["Frame", "Time:"]:
+        raise DataError(f"{path}: the MOTION section must start 'Frames: N' 'Frame Time: T'")
+    if len(offsets) != len(names) or len(channels) != len(names) or stack:
+        raise DataError(f"{path}: malformed hierarchy (unbalanced braces, or a joint without OFFSET/CHANNELS)")
     n_frames = int(tokens[i + 2])
     frame_time = float(tokens[i + 5])
     values = np.array(tokens[i + 6 :], dtype=np.float64)
@@ -111,6 +124,7 @@ def forward_kinematics(skeleton: BvhSkeleton, motion: np.ndarray) -> np.ndarray:
     return pos
 
 
+@guard_loader
 def load_bvh(path, joints: Optional[Seq[str]] = None, *, end_sites: bool = False):
     """(positions (F, J', 3), joint names, skeleton). ``joints`` picks a subset by name (in the
     given order); by default all joints, without end sites unless ``end_sites``."""

@@ -13,7 +13,7 @@ from typing import Optional
 
 import numpy as np
 
-from .sequence import DataError, Sequence
+from .sequence import DataError, Sequence, guard_loader
 
 FRAME_KEYS = ("frame", "frame_id", "frame_idx")
 
@@ -32,6 +32,7 @@ def _frame_of(info, default: int) -> float:
     return float(default)
 
 
+@guard_loader
 def load_c3dpo_json(path, n_points: Optional[int] = None) -> list:
     """A list of :class:`Sequence`, one per (subject, action, camera...) group."""
     path = Path(path)
@@ -46,7 +47,7 @@ def load_c3dpo_json(path, n_points: Optional[int] = None) -> list:
         raise DataError(f"{path}: expected a non-empty list of entries (or {{'data': [...]}})")
     groups = {}
     for n, e in enumerate(entries):
-        if "kp_loc" not in e or "kp_vis" not in e:
+        if not isinstance(e, dict) or "kp_loc" not in e or "kp_vis" not in e:
             raise DataError(f"{path}: entry {n} lacks 'kp_loc' or 'kp_vis'")
         kp = np.asarray(e["kp_loc"], dtype=np.float64)
         vis = np.asarray(e["kp_vis"], dtype=np.float64)

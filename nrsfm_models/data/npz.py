@@ -5,11 +5,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .sequence import DataError, Sequence
+from .sequence import DataError, Sequence, guard_loader
 
 
+@guard_loader
 def load_npz(path, *, camera_frame: bool = True) -> Sequence:
-    """Loads W, S and mask. With ``camera_frame`` and an ``S_cam`` entry (the bundled Akhter
+    """Loads W, S and mask (NaN in W: a missing point, as a 0 in the mask), and ``edges``
+    (E, 2) 0-based bone pairs for drawing, where present. With ``camera_frame`` and an ``S_cam`` entry (the bundled Akhter
     copies), S is taken in the camera frame of W and the world-frame S is kept in
     ``extras["S_world"]``, beside Akhter et al.'s ``S_akhter_recon`` where the file has it."""
     path = Path(path)
@@ -28,10 +30,12 @@ def load_npz(path, *, camera_frame: bool = True) -> Sequence:
         S = data["S_cam"].astype(np.float64)
     elif "S" in data:
         S = data["S"].astype(np.float64)
-    cameras = data["R"].astype(np.float64) if "R" in data and data["R"].shape[1:] == (2, 3) else None
+    cameras = data["R"].astype(np.float64) if "R" in data and data["R"].shape == (W.shape[0], 2, 3) else None
     extras = {}
     if "S_cam" in data and "S" in data:
         extras["S_world"] = data["S"].astype(np.float64)
+    if "edges" in data:
+        extras["edges"] = [tuple(map(int, e)) for e in np.asarray(data["edges"]).reshape(-1, 2)]
     if "S_akhter_recon" in data:  # Akhter et al.'s own reconstruction, world frame
         extras["S_akhter_recon"] = data["S_akhter_recon"].astype(np.float64)
     return Sequence(path.stem, W, mask, S, cameras, extras)

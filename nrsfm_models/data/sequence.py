@@ -7,7 +7,10 @@ from typing import Optional
 import numpy as np
 
 
-class DataError(ValueError):
+from ..errors import UserError
+
+
+class DataError(UserError, ValueError):
     """A data file that is missing, corrupt or not what the loader expects."""
 
 
@@ -24,14 +27,29 @@ class Sequence:
     extras: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        """Checks the shapes, and makes missing points one convention for every loader: a point
+        is observed where the mask says so and its x and y are finite; an unobserved point gets
+        mask False, and a non-finite one W = 0, so NaN never reaches the model or the metrics."""
+        self.W = np.asarray(self.W)
+        if self.W.ndim != 3 or self.W.shape[-1] != 2 or not np.issubdtype(self.W.dtype, np.number):
+            raise DataError(f"{self.name}: W must be a numeric (F, P, 2) array; got {self.W.dtype} {self.W.shape}")
         F, P = self.W.shape[:2]
-        if self.W.shape != (F, P, 2):
-            raise DataError(f"{self.name}: W must have shape (F, P, 2); got {self.W.shape}")
+        if F < 1 or P < 1:
+            raise DataError(f"{self.name}: W has no frames or no points; got shape {self.W.shape}")
+        self.mask = np.asarray(self.mask)
         if self.mask.shape != (F, P):
             raise DataError(f"{self.name}: mask must have shape (F, P) = ({F}, {P}); got {self.mask.shape}")
-        if self.S is not None and self.S.shape != (F, P, 3):
-            raise DataError(f"{self.name}: S must have shape (F, P, 3) = ({F}, {P}, 3); got {self.S.shape}")
-        self.mask = self.mask.astype(bool)
+        if not (np.issubdtype(self.mask.dtype, np.number) or self.mask.dtype == bool):
+            raise DataError(f"{self.name}: mask must be boolean or numeric; got {self.mask.dtype}")
+        if self.S is not None and np.shape(self.S) != (F, P, 3):
+            raise DataError(f"{self.name}: S must have shape (F, P, 3) = ({F}, {P}, 3); got {np.shape(self.S)}")
+        W = self.W.astype(np.float64)
+        self.mask = np.nan_to_num(self.mask.astype(np.float64), nan=0.0) > 0
+        finite = np.isfinite(W).all(-1)
+        self.mask &= finite
+        self.W = np.where(finite[..., None], W, 0.0)
+        if not self.mask.any():
+            raise DataError(f"{self.name}: no observed point (every point is masked or NaN)")
 
     @property
     def n_frames(self) -> int:
@@ -40,3 +58,23 @@ class Sequence:
     @property
     def n_points(self) -> int:
         return self.W.shape[1]
+
+
+def guard_loader(load):
+    """Every failure of a loader on a malformed file becomes a DataError naming the file: the
+    parsers underneath (zip, pickle-free npz, scipy.io, json, csv, float()) raise a dozen types."""
+    import functools
+
+    @functools.wraps(load)
+    def guarded(path, *args, **kwargs):
+        try:
+            return load(path, *args, **kwargs)
+        except DataError:
+            raise
+        except (MemoryError, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            text = (str(exc).strip().splitlines() or [""])[0][:200]
+            raise DataError(f"{path}: malformed file ({type(exc).__name__}: {text})") from exc
+
+    return guarded

@@ -1,0 +1,89 @@
+"""``nrsfm reconstruct``: a user's 2-D tracks in, their 3-D reconstruction out, in the input's
+own units.
+
+The model works in normalised windows (each frame centred on its visible 2-D centroid, each
+window divided by the RMS of its visible points: data/windows.py). The export undoes both:
+S = x * scale + (cx, cy, 0), so S[..., :2] is the input W at every observed point, and S is in
+the camera frame of the input (orthographic: image x, y and depth z, depth centred on the
+frame's centroid; its sign is NRSfM's unavoidable ambiguity).
+
+The output ``.npz`` holds (F frames, P points):
+
+- ``S`` (F, P, 3) the reconstruction, camera frame, input units (NaN in frames with no observed point)
+- ``W`` (F, P, 2) the input tracks, NaN where missing; ``mask`` (F, P) observed points
+- ``rotations`` (F, 3, 3) per-frame camera rotations R: S (centred) = S_canonical R^T
+- ``reprojection_error`` (F,) mean distance, input units, between each observed point and the
+  model's own reprojection of it
+- ``scale`` (F,), ``centroid`` (F, 2) the normalisation that was undone
+- ``source``, ``model`` the input file and the run folder that made it
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import atomic
+from .data import Sequence
+from .errors import ConfigError
+
+KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid")
+
+
+def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu") -> dict:
+    """The reconstruction of every frame of ``sequence`` in its own units (module docstring)."""
+    from .evaluation import reconstruct_sequence, reprojection
+
+    window = min(window, sequence.n_frames)  # the model takes windows of any length
+    r = reconstruct_sequence(model, sequence, window, device)
+    mask = sequence.mask
+    counts = mask.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centroid = (sequence.W * mask[..., None]).sum(1) / counts[:, None]  # NaN where nothing is seen
+    scale = r["scale"].double().numpy()
+    offset = np.concatenate([centroid, np.zeros((len(centroid), 1))], 1)
+    S = r["pred"].double().numpy() * scale[:, None, None] + offset[:, None]
+    S[mask] = np.concatenate([sequence.W[mask], S[mask][:, 2:]], 1)  # exact input xy, no float32 round trip
+    W = np.where(mask[..., None], sequence.W, np.nan)
+    rotations = r["rotation"].double().numpy() if "rotation" in r else np.full((len(S), 3, 3), np.nan)
+    return {"S": S, "W": W, "mask": mask, "rotations": rotations,
+            "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid}
+
+
+def save_reconstruction(path, result: dict, source: str, model: str) -> None:
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ConfigError(f"--out must name an .npz file (got {path})")
+    atomic.save_npz(path, **{k: result[k] for k in KEYS}, source=np.array(str(source)), model=np.array(str(model)))
+
+
+def load_reconstruction(path) -> dict:
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+def auto_window(cfg, n_frames: int):
+    """A config whose windows fit a short sequence: window at most the frame count."""
+    from dataclasses import replace
+
+    if n_frames >= cfg.window:
+        return cfg
+    return replace(cfg, window=n_frames, stride=max(1, min(cfg.stride, n_frames // 4)))
+
+
+def scored(result: dict, sequence_with_truth: Sequence) -> dict:
+    """Errors of an exported reconstruction against ground truth S (F, P, 3), both in the
+    input's units, over the observed points: the mean per-point 3-D distance after centring each
+    frame, with depth's sign chosen per sequence (NRSfM's ambiguity), and relative to the
+    ground truth's mean per-point norm."""
+    gt, S, mask = sequence_with_truth.S, result["S"], result["mask"]
+    frames = mask.any(1)
+    gt, S, m = gt[frames], S[frames], mask[frames][..., None].astype(float)
+    centre = lambda x: x - (x * m).sum(1, keepdims=True) / m.sum(1, keepdims=True)
+    gt_c, best = centre(gt), None
+    for sign in (1, -1):
+        err = np.linalg.norm((centre(S * np.array([1, 1, sign])) - gt_c), axis=-1)[m[..., 0] > 0].mean()
+        best = err if best is None else min(best, err)
+    size = np.linalg.norm(gt_c, axis=-1)[m[..., 0] > 0].mean()
+    return {"mean_point_error": float(best), "relative_error": float(best / size)}
