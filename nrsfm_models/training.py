@@ -300,9 +300,15 @@ def _truncate_log(path: Path, keep_through: int) -> None:
     if keep_through == 0:
         path.unlink()
         return
-    with path.open() as f:
+    kept, previous = [], 0
+    with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        kept = [r for r in reader if int(r["step"]) <= keep_through]
+        for r in reader:  # a kill -9 mid-write can leave a cut last row: stop at the first bad one
+            step = r.get("step") or ""
+            if None in r.values() or None in r or not step.isdigit() or not previous < int(step) <= keep_through:
+                break
+            kept.append(r)
+            previous = int(step)
     text = io.StringIO()
     if reader.fieldnames:
         writer = csv.DictWriter(text, fieldnames=reader.fieldnames)

@@ -65,7 +65,7 @@ def save_tracks_csv(path, W: np.ndarray, mask: np.ndarray) -> None:
     """The inverse of load_tracks_csv: one row per observed point."""
     lines = ["frame,point,x,y"]
     for f, p in zip(*np.nonzero(mask)):
-        lines.append(f"{f},{p},{W[f, p, 0]!r},{W[f, p, 1]!r}")
+        lines.append(f"{f},{p},{float(W[f, p, 0])!r},{float(W[f, p, 1])!r}")
     Path(path).write_text("\n".join(lines) + "\n")
 
 
