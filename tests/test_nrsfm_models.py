@@ -90,6 +90,7 @@ def test_mocap_sequence_with_synthetic_cameras():
 
 def test_cli_config_overrides(tmp_path):
     from nrsfm_models.cli import config_from_args
+    from nrsfm_models.errors import ConfigError
 
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps({"steps": 7, "use_gpa": False}))
@@ -97,7 +98,7 @@ def test_cli_config_overrides(tmp_path):
     cfg = config_from_args(args)
     assert (cfg.steps, cfg.use_gpa, cfg.lr, cfg.gpa_backward) == (7, False, 0.01, "implicit")
     bad = type("A", (), {"config": None, "set": ["nope=1"]})()
-    with pytest.raises(SystemExit, match="unknown config key"):
+    with pytest.raises(ConfigError, match="unknown config key"):  # cli.main prints it as one line, status 2
         config_from_args(bad)
 
 

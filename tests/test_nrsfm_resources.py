@@ -73,15 +73,24 @@ def test_named_sequences_and_their_errors(elsewhere):
     assert "perspective_sparse/data_hulk.mat" not in resources.list_sequences()  # raw ToTem layout, no loader
 
 
-def test_cli_names_what_is_missing_without_a_traceback(elsewhere):
-    with pytest.raises(SystemExit, match="bundled configs: akhter, c3dpo"):
-        main(["train", "--config", "nope", "--quiet"])
-    with pytest.raises(SystemExit, match="bundled sequences: akhter_dance"):
-        main(["train", "--set", "sequence=nope", "--set", "steps=1", "--quiet"])
+def assert_user_error(capsys, argv, pattern):
+    """A user's mistake: one line on stderr matching ``pattern``, exit status 2, no traceback."""
+    import re
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and re.search(pattern, err) and len(err.strip().splitlines()) == 1, err
+
+
+def test_cli_names_what_is_missing_without_a_traceback(elsewhere, capsys):
+    assert_user_error(capsys, ["train", "--config", "nope", "--quiet"], "bundled configs: akhter, c3dpo")
+    assert_user_error(capsys, ["train", "--set", "sequence=nope", "--set", "steps=1", "--quiet"], "bundled sequences: akhter_dance")
     assert not (elsewhere / "runs").exists()  # nothing written before the sequence resolved
 
 
-def test_an_old_run_folder_with_data_paths_still_evaluates(elsewhere):
+def test_an_old_run_folder_with_data_paths_still_evaluates(elsewhere, capsys):
     """Run folders written before the data moved name it as data/npz/...: mapped onto the bundled
     copy, silently."""
     train(TrainConfig(sequence="akhter_yoga", out_dir="run", **TINY), progress=False)
@@ -93,8 +102,7 @@ def test_an_old_run_folder_with_data_paths_still_evaluates(elsewhere):
         warnings.simplefilter("error")
         main(["eval", "run", "--no-plots"])
     assert "akhter_yoga" in json.loads(Path("run/eval_metrics.json").read_text())["per_sequence"]
-    with pytest.raises(SystemExit, match="sequence 'nope'"):
-        main(["eval", "run", "--no-plots", "--sequence", "nope"])
+    assert_user_error(capsys, ["eval", "run", "--no-plots", "--sequence", "nope"], "sequence 'nope'")
 
 
 def _nrsfm(*args, cwd):
@@ -111,7 +119,7 @@ def test_the_command_trains_a_bundled_config_from_another_folder(tmp_path):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["sequence"] == "akhter_drink"
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["steps"] == 2
     missing = _nrsfm("train", "--config", "nope", cwd=tmp_path)
-    assert missing.returncode == 1 and "bundled configs: akhter" in missing.stderr
+    assert missing.returncode == 2 and "bundled configs: akhter" in missing.stderr
     assert "Traceback" not in missing.stderr
 
 
@@ -131,10 +139,9 @@ def test_a_zipped_install_extracts_real_files(tmp_path, monkeypatch):
     assert load_sequence("akhter_yoga").n_frames == 307
 
 
-def test_an_install_without_package_data_says_so(tmp_path, monkeypatch):
+def test_an_install_without_package_data_says_so(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(resources, "files", lambda package: tmp_path)
     with pytest.raises(resources.PackageDataMissing, match="installed without its package data"):
         resources.list_configs()
     for argv in (["train", "--config", "akhter"], ["train", "--set", "sequence=akhter_drink", "--quiet"]):
-        with pytest.raises(SystemExit, match="installed without its package data"):
-            main(argv)
+        assert_user_error(capsys, argv, "installed without its package data")
