@@ -16,12 +16,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import torch
 
 from . import atomic, distributed
 from .checkpoint import load_checkpoint, load_weights, restore, save_checkpoint
-from .config import TrainConfig, config_from_dict, save_config
+from .config import TrainConfig, save_config
 from .data import concat_windows, make_windows
 from .data.tracks import load_sequence
 from .errors import CheckpointError, ConfigError, Interrupted, NotARunFolder, RunFolderError
@@ -175,6 +174,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
             raise CheckpointError(f"resume: the configuration differs from the checkpoint's in {changed}")
         restore(state, model=model, optimizer=optimizer, generator=generator)
         first, elapsed_before = state["step"] + 1, state["elapsed"]
+    ctx.barrier()  # every rank has checked the run folder before rank 0 writes into it
     if ctx.is_main:
         if overwrite:
             clear_run_folder(out_dir)
