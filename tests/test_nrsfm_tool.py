@@ -81,7 +81,7 @@ def uninterrupted(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM", "SIGINT"])
 def test_an_interrupted_run_resumes_to_the_uninterrupted_numbers(tmp_path, how, uninterrupted):
     """kill -9 loses at most the steps since the last checkpoint; SIGTERM (and Ctrl-C) write one
     first. Either way --resume reaches exactly the numbers of an uninterrupted run."""
@@ -97,9 +97,9 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_numbers(tmp_path, how, 
     assert done < 300
     if how == "SIGKILL":
         assert proc.returncode == -signal.SIGKILL
-    else:  # a checkpoint of the very step it stopped at, and one line saying so
+    else:  # Ctrl-C or kill: a checkpoint of the very step it stopped at, and one line saying so
         assert proc.returncode == 130, err
-        assert err.strip().splitlines()[-1].startswith("nrsfm: stopped: SIGTERM at step ") and "--resume" in err
+        assert err.strip().splitlines()[-1].startswith(f"nrsfm: stopped: {how} at step ") and "--resume" in err
         assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == done
     again = cli("train", *keys, "--set", f"out_dir={run}")  # without --resume: refused, files kept
     assert again.returncode == 2 and "not empty" in again.stderr and len(again.stderr.strip().splitlines()) == 1
