@@ -294,3 +294,23 @@ def test_akhter_bones_come_from_the_file():
     mat = load_sequence("akhter2008/drink.mat")
     assert len(mat.extras["edges"]) == 53  # the file's `list`, not a 40-edge spanning tree
     assert sequence_edges(load_sequence("akhter_drink")) == mat.extras["edges"]
+
+
+def test_checkpoints_follow_the_step_and_time_intervals(tmp_path, monkeypatch):
+    import nrsfm_models.training as training
+
+    saved = []
+    real = training.save_checkpoint
+    monkeypatch.setattr(training, "save_checkpoint", lambda path, **kw: (saved.append(kw["step"]), real(path, **kw)))
+    base = TrainConfig(**TINY, checkpoint_every=0, checkpoint_seconds=0, out_dir=str(tmp_path / "a"))
+    train(base, progress=False)
+    assert saved == [8]  # both intervals off: only the final one
+    saved.clear()
+    train(replace(base, checkpoint_every=3, out_dir=str(tmp_path / "b")), progress=False)
+    assert saved == [3, 6, 8]
+    saved.clear()
+    train(replace(base, checkpoint_seconds=1e-9, out_dir=str(tmp_path / "c")), progress=False)
+    assert saved == list(range(1, 9))  # every step is past a (tiny) time interval
+    saved.clear()
+    assert train(replace(base, out_dir=str(tmp_path / "d")), progress=False, max_seconds=1e-9) == {"stopped_at": 1}
+    assert saved == [1] and not (tmp_path / "d" / "model.pt").exists()
