@@ -58,8 +58,10 @@ step "the extension imports no at::/c10::/torch:: symbol"
 
 mkdir -p "$work/run"
 cp -r tests "$work/run/tests"  # outside the source tree: nothing of the checkout on sys.path
+cp -r docs "$work/run/docs"    # test_gpa_modes.py checks docs/gpa.md's table against the registry
 LIBRARY_TESTS=(test_special_procrustes.py test_kabsch.py test_gpa.py test_prn.py test_degenerate.py
-               test_ops_generic.py test_layout.py test_backend.py test_op_registration.py test_abi.py)
+               test_ops_generic.py test_layout.py test_backend.py test_op_registration.py test_abi.py
+               test_precision.py test_gpa_modes.py)
 
 check_venv() {  # name, then the commands that put torch into the venv
   local name=$1 venv="$work/venv-$1"; shift
