@@ -18,8 +18,6 @@ inline OptionalTensor contiguous_optional(const OptionalTensor& t) {
   return has_value(t) ? OptionalTensor(torch::stable::contiguous(*t)) : std::nullopt;
 }
 
-// Absent weights get an empty (0,) gradient: the schemas return a Tensor, not an optional.
-
 struct PolarBuffers {
   int64_t B;
   Tensor M, R, factors;
@@ -66,7 +64,7 @@ struct KabschBackwardBuffers {
   Tensor X, Y;
   OptionalTensor w;
   Tensor grad_R, grad_t, grad_s, R, s, factors;
-  Tensor grad_X, grad_Y, grad_w;
+  Tensor grad_X, grad_Y, grad_w;  // grad_w is (0,) without weights: the schema returns a Tensor
   std::tuple<Tensor, Tensor, Tensor> outputs() const { return {grad_X, grad_Y, grad_w}; }
 };
 
@@ -124,7 +122,7 @@ struct StepBackwardBuffers {
   Tensor S, mean;
   OptionalTensor w;
   Tensor grad_aligned, grad_R, grad_t, R, factors;
-  Tensor grad_S, grad_w;
+  Tensor grad_S, grad_w;  // grad_w is (0,) without weights, as in KabschBackwardBuffers
   std::tuple<Tensor, Tensor> outputs() const { return {grad_S, grad_w}; }
 };
 
