@@ -125,7 +125,9 @@ def gpa(
     Sf = S.to(compute).expand(*batch, F, P, 3).reshape(-1, F, P, 3)
     wf = None if weights is None else weights.to(compute).expand(*batch, F, P).reshape(-1, F, P)
     options = gpa_modes.GPAOptions(float(tol), int(max_iter), bool(scale), bool(center), reference == "mean")
-    needs_grad = torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
+    # Forward mode needs the differentiable path too: a dual input carries a tangent, not requires_grad.
+    needs_grad = (torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
+                  or _has_tangent(S) or _has_tangent(weights))
     with torch.no_grad():
         fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *options)
     outs = mode.backward(Sf, wf, fixed_point, options) if needs_grad else fixed_point

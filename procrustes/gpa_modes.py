@@ -108,14 +108,14 @@ MODES: dict[str, BackwardMode] = {
             summary="one differentiable Procrustes step against the detached converged mean; cheap, the paper's choice",
             backward=gpa_one_step.one_step, derivative=STEP,
             outputs=("aligned", "rotations", "translations", "scales"),
-            weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=False,
+            weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=True,
         ),
         BackwardMode(
             name="unroll",
             summary="autograd through the iterations as executed; memory grows with n_iter",
             backward=gpa_unroll.unroll, derivative=ITERATIONS,
             outputs=("aligned", "rotations", "translations", "scales", "mean"),
-            weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=False,
+            weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=True,
         ),
         BackwardMode(
             name="implicit",

@@ -15,10 +15,11 @@ import torch
 
 from . import reference_gpa
 from .kabsch import kabsch
+from .ops.gpa_step import gpa_step
 
 
 def _fused_step(S, w, mean):
-    aligned, R, t, _ = torch.ops.procrustes.gpa_step(S, w, mean)  # fused C++ step and backward
+    aligned, R, t, _ = gpa_step(S, w, mean)  # fused C++ step and backward, every autodiff mode
     return aligned, R, t, torch.ones_like(t[..., 0])
 
 

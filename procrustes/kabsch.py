@@ -14,6 +14,7 @@ from typing import NamedTuple, Optional
 import torch
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
+from .ops.kabsch import kabsch as _kabsch_op
 from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
 
 MIN_POINTS = 3
@@ -90,7 +91,7 @@ def kabsch(
     """
     fn = "kabsch"
     Xf, Yf, wf, batch, out = _prepare(fn, X, Y, weights)
-    R, t, s, _ = torch.ops.procrustes.kabsch(Xf, Yf, wf, bool(scale), bool(allow_reflection))
+    R, t, s, _ = _kabsch_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
     return KabschResult(R.reshape(*batch, 3, 3).to(out), t.reshape(*batch, 3).to(out), s.reshape(batch).to(out))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
+from .ops.special_procrustes import special_procrustes as _special_procrustes_op
 from ._validation import check_floating_tensor, compute_dtypes
 
 
@@ -33,5 +34,5 @@ def special_procrustes(M: torch.Tensor, *, allow_reflection: bool = False) -> to
         raise ValueError(f"special_procrustes: M must have shape (..., 3, 3); got {tuple(M.shape)}")
     compute, out = compute_dtypes(M)
     batch = M.shape[:-2]
-    R, _ = torch.ops.procrustes.special_procrustes(M.to(compute).reshape(-1, 3, 3), bool(allow_reflection))
+    R, _ = _special_procrustes_op(M.to(compute).reshape(-1, 3, 3), bool(allow_reflection))
     return R.reshape(*batch, 3, 3).to(out)

@@ -14,8 +14,10 @@ from .reference import _safe_reciprocal, special_procrustes_svd
 
 
 def special_polar(C: torch.Tensor) -> torch.Tensor:
-    """Batched nearest rotations through the (differentiable) library op."""
-    return torch.ops.procrustes.special_procrustes(C.reshape(-1, 3, 3), False)[0].reshape(C.shape)
+    """Batched nearest rotations through the library op, differentiable in every mode."""
+    from .ops.special_procrustes import special_procrustes  # lazy: procrustes.ops imports this module
+
+    return special_procrustes(C.reshape(-1, 3, 3), False)[0].reshape(C.shape)
 
 
 def svd_polar(C: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,7 @@ import torch
 
 from .. import _library
 from ..reference_gpa import gpa_loop
-from ._autograd import contiguous_outputs
+from ._autograd import contiguous_outputs, register_batching_rule
 
 
 def reference_kernel(S, weights, tol, max_iter, scale, center, init_mean):
@@ -57,6 +57,7 @@ def _setup(ctx, inputs, output):
 
 
 torch.library.register_autograd(f"procrustes::{FORWARD}", _not_differentiable, setup_context=_setup)
+register_batching_rule(f"procrustes::{FORWARD}")
 
 
 def samples(device="cpu", dtype=torch.float64):

@@ -11,7 +11,9 @@ import torch
 from .. import _layout, _library
 from .. import reference as oracle
 from ..reference_gpa import centre_frames, pose_outputs, special_polar
-from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros
+from ._autograd import (contiguous_outputs, differentiate, first_order_grads, or_zeros, register_batching_rule,
+                        register_op_autograd)
+from ._functional import _OpSpec, differentiable_op
 from .special_procrustes import polar_vjp_from_factors
 
 
@@ -122,8 +124,17 @@ def _double_backward(ctx, gg_S, gg_w):
     return grads[0], grads[1], grads[2], grads[3], d_w, None, None, None
 
 
-torch.library.register_autograd(f"procrustes::{FORWARD}", _backward, setup_context=_setup)
-torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, setup_context=_backward_setup)
+register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.gpa(backward='one_step')")
+register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.gpa(backward='one_step')")
+register_batching_rule(f"procrustes::{FORWARD}")
+register_batching_rule(f"procrustes::{BACKWARD}")
+
+# The public route (every autodiff mode and torch.func transform): procrustes/ops/_functional.py.
+SPEC = _OpSpec(
+    torch.ops.procrustes.gpa_step.default, torch.ops.procrustes.gpa_step_backward.default, gpa_step_composite,
+    n_tensors=3, n_outputs=4, n_differentiable=3, saved_outputs=(1, 3), detached=(2,),
+)
+GPAStep, GPAStepBackward, gpa_step = differentiable_op(SPEC, "gpa_step")
 
 
 # Outputs that are unique functions of the inputs, so compiled and reference kernels must agree

@@ -9,8 +9,10 @@ import torch
 
 from .. import _layout, _library
 from .. import reference as oracle
-from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros
-from .special_procrustes import polar_vjp_from_factors
+from ._autograd import (contiguous_outputs, differentiate, first_order_grads, or_zeros, register_batching_rule,
+                        register_op_autograd)
+from ._functional import _OpSpec, differentiable_op
+from .special_procrustes import polar_vjp_from_factors, special_procrustes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -58,7 +60,7 @@ def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors
 def kabsch_composite(X, Y, weights=None, scale: bool = False, allow_reflection: bool = False):
     """(R, t, s) of kabsch from torch ops and the differentiable special_procrustes op."""
     _, _, x_mean, y_mean, _, _, M, x_var = oracle.weighted_moments(X, Y, weights)
-    R = torch.ops.procrustes.special_procrustes(M, allow_reflection)[0]
+    R = special_procrustes(M, allow_reflection)[0]
     # tr(R^T M) = sum(sigma'); its derivative in M is R, as R is stationary.
     s = oracle._umeyama_scale((R * M).sum((-2, -1)), x_var, scale)
     t = y_mean - s[..., None] * (R @ x_mean[..., None])[..., 0]
@@ -157,8 +159,17 @@ def _double_backward(ctx, gg_X, gg_Y, gg_w):
     return d_gR, d_gt, d_gs, d_X, d_Y, d_w, None, None, None, None, None
 
 
-torch.library.register_autograd(f"procrustes::{FORWARD}", _backward, setup_context=_setup)
-torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, setup_context=_backward_setup)
+register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.kabsch")
+register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.kabsch")
+register_batching_rule(f"procrustes::{FORWARD}")
+register_batching_rule(f"procrustes::{BACKWARD}")
+
+# The public route (every autodiff mode and torch.func transform): procrustes/ops/_functional.py.
+SPEC = _OpSpec(
+    torch.ops.procrustes.kabsch.default, torch.ops.procrustes.kabsch_backward.default, kabsch_composite,
+    n_tensors=3, n_outputs=4, n_differentiable=3, saved_outputs=(0, 2, 3),
+)
+Kabsch, KabschBackward, kabsch = differentiable_op(SPEC, "kabsch")
 
 
 # ---------------------------------------------------------------------------------------------

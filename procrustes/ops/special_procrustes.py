@@ -11,7 +11,8 @@ import torch
 
 from .. import _layout, _library
 from .. import reference as oracle
-from ._autograd import contiguous_outputs, differentiate, or_zeros
+from ._autograd import contiguous_outputs, differentiate, or_zeros, register_batching_rule, register_op_autograd
+from ._functional import _OpSpec, differentiable_op, linearized
 
 # Same constant as csrc/core/polar3.h: eps = POLAR_DAMPING * ||M||_F.
 POLAR_DAMPING = 1e-5
@@ -41,24 +42,36 @@ def polar_vjp_from_factors(grad_R, R, factors):
     return (Up @ Omega @ V.mT).to(dtype)
 
 
-def polar_vjp(grad_R, M, allow_reflection: bool = False):
-    """dL/dM = R [h]x with h = (tr(Y) I - Y)^{-1} vee(R^T G - G^T R), Y = sym(R^T M).
+def polar_derivative(T, M, R):
+    """J T for J = dR/dM, the derivative of the polar factor R of M: T = dM gives the JVP dR,
+    T = dL/dR the VJP dL/dM, because J is self-adjoint (docs/derivations.md, section 5):
 
-    tr(Y) I - Y has eigenvalues sigma'_i + sigma'_j, so this equals ``polar_vjp_from_factors``
-    (same damping); unlike it, it is a smooth function of (grad_R, M), with R from the
-    differentiable op. Runs in float64 whatever the input dtype: near a singular K the
-    damping eps^2 sits far below float32 rounding of K^2."""
-    dtype = M.dtype
-    M = M.double()
-    grad_R = grad_R.double()
-    R = torch.ops.procrustes.special_procrustes(M, allow_reflection)[0]
+        J T = R [h]x,  h = K^{-1} vee(R^T T - T^T R),  K = tr(Y) I - Y,  Y = sym(R^T M).
+
+    K has eigenvalues sigma'_i + sigma'_j, so this equals ``polar_vjp_from_factors`` (same
+    damping), but is a smooth function of (T, M, R): with R from the differentiable op it can be
+    differentiated again in either mode. Runs on M / c for a power of two c near max|M| (R does
+    not change, and J scales by 1/c exactly), in float64 whatever the input dtype: near a
+    singular K the damping eps^2 sits far below float32 rounding of K^2."""
+    dtype = T.dtype
+    M, T, R = M.double(), T.double(), R.double()
+    m = M.detach().abs().amax((-2, -1))
+    c = torch.where((m > 0) & torch.isfinite(m), torch.ldexp(torch.ones_like(m), torch.frexp(m)[1]), torch.ones_like(m))
+    c = c[..., None, None]
+    M = M / c
     Y = R.mT @ M
     Y = 0.5 * (Y + Y.mT)
     eye = torch.eye(3, dtype=M.dtype, device=M.device)
     K = Y.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye - Y
-    g = oracle.vee(R.mT @ grad_R - grad_R.mT @ R)
+    g = oracle.vee(R.mT @ T - T.mT @ R)
     eps = POLAR_DAMPING * M.detach().flatten(-2).norm(dim=-1)
-    return (R @ oracle.hat(oracle.damped_symmetric_solve(K, g, eps))).to(dtype)
+    return (R @ oracle.hat(oracle.damped_symmetric_solve(K, g, eps)) / c).to(dtype)
+
+
+def polar_vjp(grad_R, M, allow_reflection: bool = False):
+    """dL/dM of the polar factor as a smooth function of (grad_R, M): ``polar_derivative`` with R
+    from the differentiable op."""
+    return polar_derivative(grad_R, M, special_procrustes(M, allow_reflection)[0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,8 +139,42 @@ def _double_backward(ctx, grad_grad_M):
     return d_grad_R, d_M, None, None, None
 
 
-torch.library.register_autograd(f"procrustes::{FORWARD}", _backward, setup_context=_setup)
-torch.library.register_autograd(f"procrustes::{BACKWARD}", _double_backward, setup_context=_backward_setup)
+register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.special_procrustes")
+register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.special_procrustes")
+register_batching_rule(f"procrustes::{FORWARD}")
+register_batching_rule(f"procrustes::{BACKWARD}")
+
+
+# ---------------------------------------------------------------------------------------------
+# the public route: Functions for every autodiff mode and torch.func transform
+# ---------------------------------------------------------------------------------------------
+def _polar_jvp(tangents, tensors, saved, statics):
+    (dM,), (M,), R = tangents, tensors, saved[0]
+    return (polar_derivative(dM, M, R),)
+
+
+def _polar_first_order(grads, tensors, statics):
+    (M,), (allow_reflection,) = tensors, statics
+    return (polar_derivative(grads[0], M, special_procrustes(M, allow_reflection)[0]),)
+
+
+def _polar_backward_jvp(tangents, inputs, statics):
+    # The tangent of polar_derivative(g, M, R) with R's own tangent (given, or from M), in plain
+    # torch ops: see _functional._OpSpec on why no Function may be called here.
+    grad_R, M, R, _ = inputs
+    d_grad, d_M, d_R, _ = (torch.zeros_like(x) if d is None and x is not None and i < 2 else d
+                           for i, (d, x) in enumerate(zip(tangents, inputs)))
+    if d_R is None:
+        d_R = polar_derivative(d_M, M, R)
+    return linearized(polar_derivative, (grad_R, M, R), (d_grad, d_M, d_R))[0]
+
+
+SPEC = _OpSpec(
+    torch.ops.procrustes.special_procrustes.default, torch.ops.procrustes.special_procrustes_backward.default,
+    composite=None, n_tensors=1, n_outputs=2, n_differentiable=1, saved_outputs=(0, 1),
+    jvp=_polar_jvp, first_order=_polar_first_order, backward_jvp=_polar_backward_jvp,
+)
+SpecialProcrustes, SpecialProcrustesBackward, special_procrustes = differentiable_op(SPEC, "special_procrustes")
 
 
 # ---------------------------------------------------------------------------------------------
