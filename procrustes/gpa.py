@@ -65,12 +65,36 @@ def _has_tangent(t: Optional[torch.Tensor]) -> bool:
     return t is not None and fwAD.unpack_dual(t).tangent is not None
 
 
+def _active_transforms() -> set:
+    """The torch.func transforms this call runs under: a subset of {"vmap", "grad", "jvp"}."""
+    if torch.compiler.is_compiling():  # Dynamo cannot trace the interpreter stack; it runs no transform
+        return set()
+    try:
+        from torch._C._functorch import TransformType
+        from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
+    except ImportError:  # pragma: no cover - a torch without the private module
+        return set()
+    names = {TransformType.Vmap: "vmap", TransformType.Grad: "grad", TransformType.Jvp: "jvp"}
+    return {names[i.key()] for i in retrieve_all_functorch_interpreters() if i.key() in names}
+
+
 def _refuse_unsupported_autograd(mode, S, weights):
     """Raise where this call asks for a derivative the mode cannot give (never a silent zero)."""
     if not mode.weight_grad and weights is not None and weights.requires_grad and torch.is_grad_enabled():
         raise ValueError(
             f"gpa: backward={mode.name!r} gives weights no gradient, but the weights require grad; pass "
             f"weights.detach(), or use a mode with weight gradients: {', '.join(gpa_modes.names_with('weight_grad'))}"
+        )
+    transforms = _active_transforms()
+    if "vmap" in transforms and not mode.vmap:
+        raise NotImplementedError(
+            f"gpa: backward={mode.name!r} does not run under torch.func.vmap; gpa is batched already (any "
+            f"leading dims), or use a mode that does: {', '.join(gpa_modes.names_with('vmap')) or 'none'}"
+        )
+    if "grad" in transforms and not mode.torch_func:
+        raise NotImplementedError(
+            f"gpa: backward={mode.name!r} does not support the torch.func transforms grad, vjp and jacrev; use "
+            f"torch.autograd, or a mode that does: {', '.join(gpa_modes.names_with('torch_func')) or 'none'}"
         )
     if not mode.forward_ad and (_has_tangent(S) or _has_tangent(weights)):
         raise NotImplementedError(
@@ -119,15 +143,16 @@ def gpa(
         ``converged = False`` without touching the others.
     """
     batch, mode = _validate(S, weights, tol, max_iter, reference, backward, scale, center)
-    _refuse_unsupported_autograd(mode, S, weights)
+    # Forward mode needs the differentiable path too: a dual input carries a tangent, not requires_grad.
+    needs_grad = (torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
+                  or _has_tangent(S) or _has_tangent(weights))
+    if needs_grad:
+        _refuse_unsupported_autograd(mode, S, weights)
     F, P = S.shape[-3], S.shape[-2]
     compute, out_dtype = compute_dtypes(S, weights)
     Sf = S.to(compute).expand(*batch, F, P, 3).reshape(-1, F, P, 3)
     wf = None if weights is None else weights.to(compute).expand(*batch, F, P).reshape(-1, F, P)
     options = gpa_modes.GPAOptions(float(tol), int(max_iter), bool(scale), bool(center), reference == "mean")
-    # Forward mode needs the differentiable path too: a dual input carries a tangent, not requires_grad.
-    needs_grad = (torch.is_grad_enabled() and (S.requires_grad or (weights is not None and weights.requires_grad))
-                  or _has_tangent(S) or _has_tangent(weights))
     with torch.no_grad():
         fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *options)
     outs = mode.backward(Sf, wf, fixed_point, options) if needs_grad else fixed_point

@@ -67,6 +67,8 @@ class BackwardMode:
     weight_grad: bool  # weights that require grad receive their gradient (False: gpa() refuses them)
     double_backward: bool  # its gradient is itself differentiable (False: differentiating it raises)
     forward_ad: bool  # forward-mode AD, torch.func.jvp / dual tensors (False: gpa() refuses dual inputs)
+    torch_func: bool  # reverse mode under torch.func: grad, vjp, jacrev (False: gpa() refuses them)
+    vmap: bool  # runs under torch.func.vmap (False: gpa() refuses it; gpa is batched already)
     baseline: bool = False  # a published gradient reimplemented for comparison (PRN), not a layer mode
 
     def __post_init__(self):
@@ -109,6 +111,7 @@ MODES: dict[str, BackwardMode] = {
             backward=gpa_one_step.one_step, derivative=STEP,
             outputs=("aligned", "rotations", "translations", "scales"),
             weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=True,
+            torch_func=True, vmap=True,
         ),
         BackwardMode(
             name="unroll",
@@ -116,6 +119,7 @@ MODES: dict[str, BackwardMode] = {
             backward=gpa_unroll.unroll, derivative=ITERATIONS,
             outputs=("aligned", "rotations", "translations", "scales", "mean"),
             weights=True, scale=True, uncentered=True, weight_grad=True, double_backward=True, forward_ad=True,
+            torch_func=True, vmap=False,  # each sequence runs its own iteration count: data-dependent
         ),
         BackwardMode(
             name="implicit",
@@ -123,27 +127,29 @@ MODES: dict[str, BackwardMode] = {
             backward=gpa_implicit.implicit, derivative=FIXED_POINT,
             outputs=("aligned", "rotations", "translations", "mean"),
             weights=True, scale=False, uncentered=True, weight_grad=False, double_backward=False, forward_ad=False,
+            torch_func=False, vmap=False,
         ),
         BackwardMode(
             name="prn",
             summary="PRN's published dense-Jacobian gradient of aligned, Park et al. ECCV 2020",
             backward=prn.backward_prn, derivative=FIXED_POINT_INVARIANT, outputs=("aligned",),
             weights=False, scale=False, uncentered=False, weight_grad=False, double_backward=False,
-            forward_ad=False, baseline=True,
+            forward_ad=False, torch_func=False, vmap=False, baseline=True,
         ),
         BackwardMode(
             name="prn_vjp",
             summary="PRN's gradient of aligned as a vector-Jacobian product, without the dense Jacobian",
             backward=prn.backward_prn_vjp, derivative=FIXED_POINT_INVARIANT, outputs=("aligned",),
             weights=False, scale=False, uncentered=False, weight_grad=False, double_backward=False,
-            forward_ad=False, baseline=True,
+            forward_ad=False, torch_func=False, vmap=False, baseline=True,
         ),
     )
 }
 
 DEFAULT = "one_step"
 
-CAPABILITIES = ("weights", "scale", "uncentered", "weight_grad", "double_backward", "forward_ad")
+CAPABILITIES = ("weights", "scale", "uncentered", "weight_grad", "double_backward", "forward_ad", "torch_func",
+                "vmap")
 
 
 def names() -> tuple:
@@ -174,8 +180,8 @@ def capability_table() -> str:
     yes = lambda flag: "yes" if flag else "no"  # noqa: E731
     lines = [
         "| mode | exact derivative of | outputs with a gradient | weights | `scale=True` | `center=False` "
-        "| gradient to weights | double backward | forward AD |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| gradient to weights | double backward | forward AD | torch.func grad, vjp, jacrev | vmap |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in MODES.items():
         cells = [f"`{name}`", DERIVATIVES[m.derivative], ", ".join(m.outputs),
