@@ -27,3 +27,10 @@ def _require_extension():
     # this keeps the suite from ever passing on the fallback when CI asked for the C++ build.
     if os.environ.get("PROCRUSTES_REQUIRE_EXT") == "1":
         assert procrustes.backend() == "cpp", procrustes.extension_error()
+
+
+@pytest.fixture(autouse=True)
+def _run_in_an_empty_folder(tmp_path_factory, monkeypatch):
+    # No test may depend on the folder pytest was started from: a user's runs/ (left by
+    # `make demo`) or stray files there must never change an outcome.
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))

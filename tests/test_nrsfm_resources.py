@@ -140,7 +140,9 @@ def test_a_zipped_install_extracts_real_files(tmp_path, monkeypatch):
 
 
 def test_an_install_without_package_data_says_so(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(resources, "files", lambda package: tmp_path)
+    # From an empty folder: a runs/demo left by `make demo` must not answer first.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(resources, "files", lambda package: tmp_path / "package")
     with pytest.raises(resources.PackageDataMissing, match="installed without its package data"):
         resources.list_configs()
     for argv in (["train", "--config", "akhter"], ["train", "--set", "sequence=akhter_drink", "--quiet"]):

@@ -291,7 +291,8 @@ def test_using_threads_restores(harness):
     assert torch.get_num_threads() == before
 
 
-def test_environment_record_and_writer(harness, tmp_path):
+def test_environment_record_and_writer(harness, tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO_ROOT)  # the command is recorded as typed from the repository root
     run = harness.Run(["benchmarks/x.py", "--quick"], warn_backend=False)
     env = run.environment(torch_threads=1)
     for key in ("command", "cpu", "load_average_1min_at_start", "load_average_1min_at_end", "torch", "numpy",
