@@ -61,6 +61,10 @@ def refuse_forward_over_forward(name: str) -> None:
         )
 
 
+def _differentiable_output_shapes(ctx):
+    return ctx.output_shapes
+
+
 def _zeros_where_none(tangents, like):
     return tuple(torch.zeros_like(x) if d is None else d for d, x in zip(tangents, like))
 
@@ -181,14 +185,21 @@ def differentiable_op(spec: _OpSpec, name: str):
         def setup_context(ctx, inputs, output):
             tensors, ctx.statics = inputs[:n_t], inputs[n_t:]
             ctx.mark_non_differentiable(*output[n_d:])
+            # Not materialised: a zero gradient for the (large, float64) factors would cost a
+            # memset as big as the op's own work.
+            ctx.set_materialize_grads(False)
             ctx.save_for_backward(*tensors, *(output[i] for i in spec.saved_outputs))
             ctx.save_for_forward(*tensors, *(output[i] for i in spec.saved_outputs))
+            ctx.output_shapes = tuple((o.shape, o.dtype, o.device) for o in output[:n_d])
 
         @staticmethod
         def backward(ctx, *grad_outputs):
             saved = ctx.saved_tensors
             tensors = saved[:n_t]
-            result = Backward.apply(*grad_outputs[:n_d], *saved, *ctx.statics)
+            like = _differentiable_output_shapes(ctx)
+            grads = tuple(torch.zeros(shape, dtype=dtype, device=device) if g is None else g
+                          for g, (shape, dtype, device) in zip(grad_outputs[:n_d], like))
+            result = Backward.apply(*grads, *saved, *ctx.statics)
             result = result if isinstance(result, tuple) else (result,)
             per_input = [None] * n_t
             for i, r in zip(slots, result):
