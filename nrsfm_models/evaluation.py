@@ -2,9 +2,9 @@
 
 Protocol (C3DPO's): the reconstruction lives in the camera frame, R_f S~_f, with the observed xy
 of visible points in place of the reprojected ones; the model runs without the GPA layer. A
-sequence is cut into non-overlapping windows plus, when the frame count is not a multiple of
-the window, one last window ending at the final frame, of which only the uncovered frames are
-kept: every frame is scored exactly once.
+sequence is cut into windows that overlap by half and are given one depth sign, chained over
+their shared frames without ground truth (stitching.py); each frame is taken from the window
+where it is most central, so every frame is scored exactly once.
 
 Units: MPJPE and Stress in the normalised units of each frame's window (RMS of the visible 2-D
 points 1), comparable across sequences; e3D and the Akhter/Dai metric are scale-free and are
@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import metrics
-from .data import Sequence, make_windows
+from . import metrics, stitching
+from .data import Sequence, windows_at
 
 
 def predict(model, W: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -41,23 +41,22 @@ def _observed_xy(camera_shape, W, mask):
     return recon
 
 
-def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -> dict:
+def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True) -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
     ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
     observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
     ``W`` (F, P, 2) the normalised observations: the window normalisation is undone by
-    ``x * scale + centroid`` with the frame's visible 2-D centroid."""
+    ``x * scale + centroid`` with the frame's visible 2-D centroid; ``window_signs`` (N,) the
+    depth sign given to each window.
+
+    With ``overlap`` (the default) windows overlap by half and share one depth sign
+    (stitching.py); without it they tile the sequence, plus one last window ending at the final
+    frame, each with the sign the model gave it."""
     F = sequence.n_frames
-    windows = make_windows(sequence, window, window)
-    frames = [int(start) + torch.arange(window) for start in windows.start]
+    stride = max(1, window // 2) if overlap else window
+    starts = stitching.window_starts(F, window, stride)
+    windows = windows_at(sequence, window, starts)
     W, mask, S, scale = windows.W, windows.mask, windows.S, windows.scale
-    if frames[-1][-1] < F - 1:  # one more window that ends at the last frame
-        last = Sequence(sequence.name, sequence.W[F - window:], sequence.mask[F - window:],
-                        None if sequence.S is None else sequence.S[F - window:])
-        tail = make_windows(last, window, window)
-        W, mask, scale = torch.cat([W, tail.W]), torch.cat([mask, tail.mask]), torch.cat([scale, tail.scale])
-        S = None if S is None else torch.cat([S, tail.S])
-        frames.append(torch.arange(F - window, F))
     out = {k: v.cpu() for k, v in predict(model, W.to(device), mask.to(device)).items() if k in ("camera_shape", "rotation")}
     windowed = {"pred": _observed_xy(out["camera_shape"], W, mask), "camera_shape": out["camera_shape"],
                 "W": W, "mask": mask, "scale": scale[:, None].expand(-1, window)}
@@ -65,11 +64,10 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu") -
         windowed["rotation"] = out["rotation"]
     if S is not None:
         windowed["gt"] = S
-    result = {k: torch.zeros(F, *v.shape[2:], dtype=v.dtype) for k, v in windowed.items()}
-    for i in reversed(range(len(frames))):  # earlier windows overwrite the tail's overlap
-        for k, v in windowed.items():
-            result[k][frames[i]] = v[i]
+    signs = stitching.chained_signs(out["camera_shape"], mask, starts) if overlap else torch.ones(len(starts))
+    result = stitching.stitch(stitching.mirror_windows(windowed, signs), F, starts)
     result.setdefault("gt", None)
+    result["window_signs"] = signs
     return result
 
 

@@ -140,21 +140,23 @@ def test_batch_must_split_evenly_over_processes():
         Context(rank=0, world=2).shard(5)
 
 
-def test_sequence_reconstruction_scores_every_frame_once():
+@pytest.mark.parametrize("overlap", [True, False])
+def test_sequence_reconstruction_scores_every_frame_once(overlap):
+    from nrsfm_models import stitching
+    from nrsfm_models.data import windows_at
+
     rng = np.random.default_rng(0)
     S = rng.normal(size=(45, 6, 3))
     seq = Sequence("toy", S[..., :2].copy(), np.ones((45, 6), bool), S)
 
     class Oracle(torch.nn.Module):  # returns the windows' own ground truth, in order
         def forward(self, W, mask, with_gpa=None):
-            shape = torch.cat([W, self.depth[self.i:self.i + len(W)]], -1)
-            return {"camera_shape": shape}
+            return {"camera_shape": torch.cat([W, self.depth], -1)}
 
     oracle = Oracle()
-    windows = make_windows(seq, 16, 16)
-    tail = make_windows(Sequence("t", seq.W[-16:], seq.mask[-16:], seq.S[-16:]), 16, 16)
-    oracle.depth, oracle.i = torch.cat([windows.S, tail.S])[..., 2:], 0
-    recon = reconstruct_sequence(oracle, seq, 16)
+    starts = stitching.window_starts(45, 16, 8 if overlap else 16)
+    oracle.depth = windows_at(seq, 16, starts).S[..., 2:]
+    recon = reconstruct_sequence(oracle, seq, 16, overlap=overlap)
     assert recon["pred"].shape == (45, 6, 3)
     torch.testing.assert_close(recon["pred"], recon["gt"])
     unscaled = recon["gt"].double() * recon["scale"][:, None, None].double()

@@ -46,7 +46,12 @@ def make_windows(sequence: Sequence, length: int = 32, stride: Optional[int] = N
     F = sequence.n_frames
     if F < length:
         raise DataError(f"{sequence.name}: {F} frames, fewer than one window of {length}")
-    starts = np.arange(0, F - length + 1, stride)
+    return windows_at(sequence, length, np.arange(0, F - length + 1, stride), dtype)
+
+
+def windows_at(sequence: Sequence, length: int, starts, dtype=torch.float32) -> Windows:
+    """The windows of ``length`` frames that start at ``starts``, normalised (module docstring)."""
+    starts = np.asarray(starts, dtype=np.int64)
     idx = starts[:, None] + np.arange(length)[None]
     mask = sequence.mask[idx]
     W = _centre(sequence.W[idx], mask)
