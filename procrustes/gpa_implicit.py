@@ -2,28 +2,26 @@
 
 Implicit function theorem on the stationarity conditions g_i = sum_p w_ip a_ip x m_p = 0 with
 the output gauge (frame 1 never rotated, omega_1 = 0). The vector-Jacobian product solves one
-(3F - 3) x (3F - 3) symmetric system per sequence (Cholesky) and never forms the (3PF) x (3PF) Jacobian.
-Derivation: docs/gpa.md, section "implicit".
+(3F - 3) x (3F - 3) symmetric system per sequence and never forms the (3PF) x (3PF) Jacobian.
+The frames couple only through the mean, so the system is 3x3 block diagonal minus a Gram
+product of rank <= 3P: ``structured_solve`` solves it by Woodbury in O(F P^2 + P^3), linear in
+F; ``_dense_solve`` (Cholesky of the assembled system, O(F^2 P + F^3)) is the tested reference,
+the fallback for items the structured solve cannot vouch for, and the cheaper choice for few
+frames (``structured_is_cheaper``). Derivation: docs/gpa.md, section "implicit".
 """
 from __future__ import annotations
 
 import torch
 
 from ._double_backward import refuse_double_backward
-from .reference import _safe_reciprocal, vee
-from .reference_gpa import centre_frames
+from .reference import _safe_reciprocal, hat, vee
 
 # Relative shift of the linear solve: negligible for a well-posed fixed point (and removed by
 # one refinement step), while it keeps gradients finite where a frame's rotation is
 # undetermined (collinear frames), bounded by about 2 / (SOLVE_DAMPING |A|).
 SOLVE_DAMPING = 1e-7
-
-
-def _cross(a, b):
-    """a x b over the last dim, broadcasting without materialising expanded copies."""
-    a0, a1, a2 = a.unbind(-1)
-    b0, b1, b2 = b.unbind(-1)
-    return torch.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
+SOLVE_METHOD = "auto"  # solve_gauge_reduced's method: the tests and benchmarks switch it
+_SOLVE_DTYPE = torch.float64
 
 
 def negated_gauge_reduced_system(a, m, w, inv_W_point):
@@ -49,10 +47,11 @@ def negated_gauge_reduced_system(a, m, w, inv_W_point):
     return H
 
 
-def _solve(H, u):
+def _dense_solve(H, u):
     """lambda with -H lambda = u (H = -A^T; H is consumed). Shifted by eps I for the Cholesky
     factorisation (LU takes over for items where it fails: a loosely converged input), then
-    one refinement step against the unshifted system."""
+    one refinement step against the unshifted system. The reference the structured solve is
+    tested against, and its fallback."""
     eps = SOLVE_DAMPING * H.flatten(-2).norm(dim=-1).clamp_min(torch.finfo(H.dtype).tiny)
     H.diagonal(dim1=-2, dim2=-1).add_(eps[..., None])  # in place: these matrices are the big ones
     L, info = torch.linalg.cholesky_ex(H)
@@ -69,37 +68,232 @@ def _solve(H, u):
     return lam - solve(residual)
 
 
-def implicit_vjp(S, w, a, R, m, g_aligned, g_R, g_t, g_mean, center: bool):
-    """dL/dS for L depending on (aligned a, rotations R, translations t, mean m) at the fixed point."""
+# Backward-error bound of the structured solve: an item whose first Woodbury solve leaves a
+# residual above WOODBURY_BACKWARD_ERROR * (|H|_F |lambda| + |u|) goes to the dense solve. A
+# backward-stable dense Cholesky leaves about 1e-16 in float64; Woodbury comes close wherever
+# the capacitance matrix is well conditioned (measured: tests/test_gpa_implicit.py).
+WOODBURY_BACKWARD_ERROR = 1e-12
+
+
+def _cholesky3(D):
+    """Closed-form Cholesky D = L L^T of symmetric 3x3 blocks (..., 3, 3), elementwise over the
+    batch (one LAPACK call per 3x3 block would cost more than the whole solve). Returns the six
+    entries (i00, i10, i11, i20, i21, i22) of L^{-1} (lower triangular) and whether D is positive
+    definite. The entries are finite everywhere: a non-positive pivot is replaced by 1 and
+    reported."""
+    d00, d10, d11 = D[..., 0, 0], D[..., 1, 0], D[..., 1, 1]
+    d20, d21, d22 = D[..., 2, 0], D[..., 2, 1], D[..., 2, 2]
+    one = torch.ones_like(d00)
+    l00 = torch.where(d00 > 0, d00, one).sqrt()
+    l10, l20 = d10 / l00, d20 / l00
+    p1 = d11 - l10 * l10
+    l11 = torch.where(p1 > 0, p1, one).sqrt()
+    l21 = (d21 - l20 * l10) / l11
+    p2 = d22 - l20 * l20 - l21 * l21
+    l22 = torch.where(p2 > 0, p2, one).sqrt()
+    i00, i11, i22 = 1 / l00, 1 / l11, 1 / l22
+    i10 = -l10 * i00 / l11
+    i21 = -l21 * i11 / l22
+    i20 = -(l20 * i00 + l21 * i10) / l22
+    entries = (i00, i10, i11, i20, i21, i22)
+    pd = (d00 > 0) & (p1 > 0) & (p2 > 0) & torch.isfinite(torch.stack(entries, -1)).all(-1)
+    return entries, pd
+
+
+def _lower_and_hats(entries):
+    """From the entries of lower-triangular L^{-1}: L^{-1} (..., 3, 3) and the rows' cross-product
+    matrices [l_x]x stacked over x, (..., 9, 3)."""
+    i00, i10, i11, i20, i21, i22 = entries
+    z = torch.zeros_like(i00)
+    Linv = torch.stack((i00, z, z, i10, i11, z, i20, i21, i22), -1).unflatten(-1, (3, 3))
+    hats = torch.stack((z, z, z, z, z, -i00, z, i00, z,  # [(i00, 0, 0)]x
+                        z, z, i11, z, z, -i10, -i11, i10, z,  # [(i10, i11, 0)]x
+                        z, -i22, i21, i22, z, -i20, -i21, i20, z), -1).unflatten(-1, (9, 3))
+    return Linv, hats
+
+
+def _matvec3(M, x):
+    """M x for stacks of 3x3 matrices and 3-vectors, elementwise (cheaper than tiny bmm calls)."""
+    return (M * x[..., None, :]).sum(-1)
+
+
+def structured_solve(a, m, w, W_point, u):
+    """(lambda, ok): the gauge-reduced solve of _dense_solve(negated_gauge_reduced_system(...), u)
+    in O(F P^2 + P^3) per sequence, by Woodbury on the 3P-dimensional coupling through the mean
+    (docs/gpa.md, "implicit", "Structured solve").
+
+    a (B, F, P, 3), m (B, P, 3), w (B, F, P) or None (all ones), W_point = sum_i w_ip (B, P),
+    u (B, F-1, 3) (frames 2..F). Returns lambda (B, F-1, 3) and ok (B,): False for an item the
+    structured solve cannot vouch for (a 3x3 diagonal block or the capacitance matrix not
+    positive definite, a backward error above WOODBURY_BACKWARD_ERROR, non-finite values); the
+    caller solves those items densely.
+
+    With b_ip = w_ip a_ip / sqrt(W_p) and V (3n x 3P) the matrix of blocks V_ip = [b_ip]x, the
+    system is H = Delta - V V^T, Delta = blockdiag_i(tr(M_i) I - M_i^T), M_i = sum_p w_ip a_ip m_p^T.
+    It is shifted by eps I (eps = SOLVE_DAMPING |H|_F, as in _dense_solve) and factored as
+    (Delta_s + eps I) = L L^T (Delta_s: the symmetric part; 3x3 closed form) and the capacitance
+    S = I - Z^T Z, Z = L^{-1} V (3P x 3P Cholesky). V is never formed: V^T x and V t are two
+    products with b; only Z (the size of V) is, for the one O(F P^2) product Z^T Z."""
     B, F, P, _ = a.shape
-    weights = torch.ones_like(a[..., 0]) if w is None else w
-    inv_W_point = _safe_reciprocal(weights.sum(-2))
-    v = torch.zeros_like(a) if g_aligned is None else g_aligned.clone()
+    n = F - 1
+    eye3 = torch.eye(3, dtype=a.dtype, device=a.device)
+    sqrt_W = W_point.sqrt()
+    inv_sqrt_W = _safe_reciprocal(sqrt_W)
+    scale = inv_sqrt_W[:, None, :] if w is None else w[:, 1:] * inv_sqrt_W[:, None, :]
+    b = a[:, 1:] * scale[..., None]  # (B, n, P, 3)
+    bt = b.transpose(-1, -2).contiguous()  # (B, n, 3, P): b_ip,x at [i, x, p]
+    bt_rows = bt.view(B, 3 * n, P)
+    bp = b.transpose(1, 2).reshape(B, P, 3 * n)  # b_ip,x at [p, (i, x)]
+
+    def Vt(x):  # (V^T x)_p = sum_i [b_ip]x^T x_i = sum_i x_i x b_ip, (B, n, 3) -> (B, P, 3)
+        return -(bp @ hat(x).view(B, 3 * n, 3))
+
+    def V(t):  # (V t)_i = sum_p [b_ip]x t_p = sum_p b_ip x t_p, (B, P, 3) -> (B, n, 3)
+        C = (bt_rows @ t).view(B, n, 3, 3)  # sum_p b_ip t_p^T
+        return vee(C.mT - C)
+
+    M = (bt_rows @ (m * sqrt_W[..., None])).view(B, n, 3, 3)  # sum_p b_ip (sqrt(W_p) m_p)^T = M_i
+    trM = M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    Delta = trM[..., None, None] * eye3 - M.mT  # the diagonal blocks of H before the coupling: -D_i^T
+
+    # |H|_F without forming H: diagonal blocks Delta_i - (c_i I - E_i), E_i = sum_p b_ip b_ip^T,
+    # c_i = tr E_i; all blocks of V V^T together: |V V^T|^2 = |V^T V|^2 = |K|^2 + |G|^2, with
+    # K = sum_i vec(b_i) vec(b_i)^T (3P x 3P) and G_pq = sum_x K_(x,p),(x,q).
+    E = bt @ bt.mT
+    c = E.diagonal(dim1=-2, dim2=-1).sum(-1)
+    K = bt.view(B, n, 3 * P).mT @ bt.view(B, n, 3 * P)
+    K5 = K.view(B, 3, P, 3, P)
+    G = K5[:, 0, :, 0] + K5[:, 1, :, 1] + K5[:, 2, :, 2]
+    sq = lambda x, dims: torch.linalg.vector_norm(x, dim=dims).square()  # noqa: E731
+    diagonal = sq(Delta - c[..., None, None] * eye3 + E, (-3, -2, -1))
+    off_diagonal = sq(K, (-2, -1)) + sq(G, (-2, -1)) - c.square().sum(-1) - sq(E, (-3, -2, -1))
+    norm_H = (diagonal + off_diagonal.clamp_min(0)).sqrt()
+    eps = SOLVE_DAMPING * norm_H.clamp_min(torch.finfo(a.dtype).tiny)
+
+    Delta_s = 0.5 * (Delta + Delta.mT) + eps[:, None, None, None] * eye3
+    entries, ok = _cholesky3(Delta_s)
+    ok = ok.all(-1)
+    Linv, hats = _lower_and_hats(entries)
+    N = (Linv[..., :, :, None] * Linv[..., :, None, :]).sum(-3)  # L^{-T} L^{-1} = (Delta_s + eps I)^{-1}
+    # Z_i = L_i^{-1} [b_ip]x for all p at once: row x of L^{-1} [b]x is (l_x x b)^T, so the 9 x P
+    # block [(x, y), p] of Z_i is [l_x]x (stacked over x) times b_i^T.
+    Z = (hats @ bt).view(B, 3 * n, 3 * P)  # rows (i, x), columns (y, p)
+    capacitance = torch.baddbmm(torch.eye(3 * P, dtype=a.dtype, device=a.device), Z.mT, Z, alpha=-1.0)
+    LS, info = torch.linalg.cholesky_ex(capacitance)
+    ok = ok & (info == 0)
+
+    def solve(r):  # (Delta_s + eps I - V V^T)^{-1} r = N r + N V S^{-1} V^T N r   (Woodbury)
+        y = _matvec3(N, r)
+        t = Vt(y).mT.reshape(B, 3 * P, 1)  # ordered (y, p) like the columns of Z
+        s = torch.linalg.solve_triangular(LS.mT, torch.linalg.solve_triangular(LS, t, upper=False), upper=True)
+        s = s.view(B, 3, P).mT
+        return y + _matvec3(N, V(s))
+
+    lam0 = -solve(u)
+    coupled = V(Vt(lam0))
+    residual = u + _matvec3(Delta, lam0) - coupled  # u + H lam0 = u - A^T lam0, unshifted
+    factored = u + _matvec3(Delta_s, lam0) - coupled  # in the system that was factored
+    lam = lam0 - solve(residual)
+    norm = lambda x: torch.linalg.vector_norm(x, dim=(-2, -1))  # noqa: E731
+    ok = ok & (norm(factored) <= WOODBURY_BACKWARD_ERROR * (norm_H * norm(lam0) + norm(u)))
+    return lam, ok & torch.isfinite(lam).all(-1).all(-1)
+
+
+def structured_is_cheaper(F: int, P: int) -> bool:
+    """The rule that picks the solve (docs/gpa.md): multiply-adds of the dense path (the
+    (3n x P)(P x 3n) Gram product and the (3n)^3/3 Cholesky, n = F - 1) against the structured
+    one (Z^T Z, the Gram product K and the (3P)^3/3 Cholesky), times DENSE_COST_FACTOR."""
+    n = F - 1
+    dense = 9 * n * n * P + 9 * n ** 3
+    structured = 36 * n * P * P + 9 * P ** 3
+    return structured < DENSE_COST_FACTOR * dense
+
+
+DENSE_COST_FACTOR = 1.0
+
+
+def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
+    """lambda (B, F-1, 3) with A^T lambda = u on frames 2..F (omega_1 = 0), in float64.
+
+    method: "dense" (_dense_solve of the assembled (3F-3)^2 system), "structured" (Woodbury;
+    the items it cannot vouch for, and only those, are then solved densely) or "auto"
+    (structured_is_cheaper)."""
+    B, F, P, _ = a.shape
+    if method == "auto":
+        method = "structured" if structured_is_cheaper(F, P) else "dense"
+    if method not in ("dense", "structured"):
+        raise ValueError(f"method must be 'auto', 'dense' or 'structured'; got {method!r}")
+    if method == "structured":
+        lam, ok = structured_solve(a, m, w, W_point, u)
+        bad = (~ok).nonzero()[:, 0]
+        if bad.numel() == 0:
+            return lam
+        lam = lam.clone()
+    else:
+        lam, bad = torch.empty_like(u), None
+    idx = slice(None) if bad is None else bad
+    weights = torch.ones_like(a[idx][..., 0]) if w is None else w[idx]
+    H = negated_gauge_reduced_system(a[idx], m[idx], weights, _safe_reciprocal(W_point[idx]))
+    lam[idx] = _dense_solve(H, u[idx].reshape(-1, 3 * (F - 1))).view(-1, F - 1, 3)
+    return lam
+
+
+def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
+    """dL/dS for L depending on (aligned a, rotations R, translations t, mean m) at the fixed point.
+
+    O(F P) work in the inputs' dtype around the float64 solve (solve_gauge_reduced). Per-frame
+    3x3 products are matrix products, not cross products of broadcast tensors, and the
+    translations' R_i c_i is -t_i (scale=False), so the centroids are not recomputed."""
+    B, F, P, _ = a.shape
+    if w is None:
+        W_point = a.new_full((B, P), float(F))
+        W_frame = a.new_full((B, F), float(P))
+    else:
+        W_point, W_frame = w.sum(-2), w.sum(-1)
+    inv_W_point = _safe_reciprocal(W_point)
+    v = g_aligned
     if g_mean is not None:  # m_p = sum_k w_kp a_kp / W_p
-        v = v + (weights * inv_W_point[:, None, :])[..., None] * g_mean[:, None]
-    u = _cross(a, v).sum(-2)  # dL/domega_i through a_ip = R_i x_ip
-    c, _ = centre_frames(S, weights, center)
-    g_c = torch.zeros_like(c)
+        g_m = (g_mean * inv_W_point[..., None])[:, None]
+        g_m = g_m.expand(B, F, P, 3) if w is None else w[..., None] * g_m
+        v = g_m if v is None else v + g_m
+    u = a.new_zeros(B, F, 3)
+    if v is not None:  # dL/domega_i through a_ip = R_i x_ip: sum_p a_ip x v_ip = vee(C^T - C)
+        C = a.mT @ v
+        u = vee(C.mT - C)
     if g_R is not None:  # dR_i = [omega_i]x R_i
         u = u + vee(g_R @ R.mT - R @ g_R.mT)
+    g_c = None
     if g_t is not None and center:  # t_i = -R_i c_i
-        u = u - _cross((R @ c[..., None])[..., 0], g_t)
-        g_c = -(R.mT @ g_t[..., None])[..., 0]
+        u = u + torch.linalg.cross(t, g_t)
+        g_c = -_matvec3(R.mT, g_t)
     lam = torch.zeros_like(u)
     if F > 1:
-        H = negated_gauge_reduced_system(a, m, weights, inv_W_point)
-        lam_rest = _solve(H, u.reshape(B, 3 * F)[:, 3:])
-        lam = torch.cat((torch.zeros_like(u[:, :1]), lam_rest.reshape(B, F - 1, 3)), dim=1)
-    # B^T lambda, in O(FP): w_kp (m_p x lambda_k - z_p), z_p = sum_i w_ip a_ip x lambda_i / W_p
-    lam_b = lam[:, :, None, :]
-    z = torch.einsum("bfp,bfpx->bpx", weights, _cross(a, lam_b)) * inv_W_point[..., None]
-    Bt_lam = weights[..., None] * (_cross(m[:, None], lam_b) - z[:, None])
-    g_X = torch.einsum("bkji,bkpj->bkpi", R, v - Bt_lam)
-    if not center:
-        return g_X
-    inv_W_frame = _safe_reciprocal(weights.sum(-1))
-    g_c_total = g_c - g_X.sum(-2)
-    return g_X + (weights * inv_W_frame[..., None])[..., None] * g_c_total[:, :, None, :]
+        f64 = dict(dtype=_SOLVE_DTYPE if a.device.type != "mps" else a.dtype)  # MPS has no float64
+        lam[:, 1:] = solve_gauge_reduced(a.to(**f64), m.to(**f64), None if w is None else w.to(**f64),
+                                         W_point.to(**f64), u[:, 1:].to(**f64), SOLVE_METHOD).to(a.dtype)
+    # g_X_kp = R_k^T (v_kp - (B^T lambda)_kp), (B^T lambda)_kp = w_kp (m_p x lambda_k - z_p),
+    # z_p = sum_i w_ip a_ip x lambda_i / W_p. As rows: (m_p x lambda_k)^T R_k = m_p^T [lambda_k]x R_k
+    # and (a x lambda)^T = a^T [lambda]x, so every term is a matrix product.
+    hat_lam = hat(lam)
+    Phi = hat_lam @ R
+    wa = a if w is None else w[..., None] * a
+    z = (wa.transpose(1, 2).reshape(B, P, 3 * F) @ hat_lam.view(B, 3 * F, 3)) * inv_W_point[..., None]
+    coefficients = [z, m]  # g_X_kp = v_kp R_k + w_kp [z_p, m_p] [R_k; -Phi_k]
+    blocks = [R, -Phi]
+    if center:  # then through the centring: + (w_kp / W_k) (g_c,k - sum_q g_X_kq)
+        wz, wm = (z.sum(-2)[:, None], m.sum(-2)[:, None]) if w is None else (w @ z, w @ m)
+        sum_gX = _matvec3(R.mT, wz) - _matvec3(Phi.mT, wm)  # sum_q w_kq [z_q, m_q] [R_k; -Phi_k]
+        if v is not None:
+            sum_gX = sum_gX + _matvec3(R.mT, v.sum(-2))
+        h = -sum_gX if g_c is None else g_c - sum_gX
+        coefficients.append(a.new_ones(B, P, 1))
+        blocks.append((h * _safe_reciprocal(W_frame)[..., None])[:, :, None, :])
+    Q = torch.cat(blocks, -2)  # (B, F, 6 or 7, 3): all frames in one (P x 7)(7 x 3F) product per sequence
+    Y = torch.cat(coefficients, -1) @ Q.transpose(1, 2).reshape(B, Q.shape[-2], 3 * F)
+    Y = Y.view(B, P, F, 3).transpose(1, 2)
+    if w is not None:
+        Y = w[..., None] * Y
+    return Y if v is None else Y + v @ R
 
 
 class _ImplicitGPA(torch.autograd.Function):
@@ -108,15 +302,15 @@ class _ImplicitGPA(torch.autograd.Function):
     @staticmethod
     def forward(ctx, S, w, center, aligned, R, t, s, mean, n_iter, converged):
         ctx.center = center
-        ctx.save_for_backward(S, w, aligned, R, mean)
+        ctx.save_for_backward(S, w, aligned, R, t, mean)
         ctx.mark_non_differentiable(s, n_iter, converged)
         return aligned, R, t, s, mean, n_iter, converged
 
     @staticmethod
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
-        S, w, aligned, R, mean = ctx.saved_tensors
+        S, w, aligned, R, t, mean = ctx.saved_tensors
         with torch.no_grad():  # first order only: a second derivative is refused, not approximated
-            g_S = implicit_vjp(S, w, aligned, R, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
+            g_S = implicit_vjp(S, w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
         g_S = refuse_double_backward(g_S, "implicit", S, g_aligned, g_R, g_t, g_mean)
         return (g_S,) + (None,) * 9
 
