@@ -113,8 +113,8 @@ def _lower_and_hats(entries):
 
 
 def _matvec3(M, x):
-    """M x for stacks of 3x3 matrices and 3-vectors, elementwise (cheaper than tiny bmm calls)."""
-    return (M * x[..., None, :]).sum(-1)
+    """M x for stacks of 3x3 matrices and 3-vectors."""
+    return (M @ x[..., None])[..., 0]
 
 
 def structured_solve(a, m, w, W_point, u):
@@ -123,7 +123,8 @@ def structured_solve(a, m, w, W_point, u):
     (docs/gpa.md, "implicit", "Structured solve").
 
     a (B, F, P, 3), m (B, P, 3), w (B, F, P) or None (all ones), W_point = sum_i w_ip (B, P),
-    u (B, F-1, 3) (frames 2..F). Returns lambda (B, F-1, 3) and ok (B,): False for an item the
+    u (B, F-1, 3) (frames 2..F); everything is computed in u's dtype (a may be narrower: it is
+    cast as it is read). Returns lambda (B, F-1, 3) and ok (B,): False for an item the
     structured solve cannot vouch for (a 3x3 diagonal block or the capacitance matrix not
     positive definite, a backward error above WOODBURY_BACKWARD_ERROR, non-finite values); the
     caller solves those items densely.
@@ -136,14 +137,15 @@ def structured_solve(a, m, w, W_point, u):
     products with b; only Z (the size of V) is, for the one O(F P^2) product Z^T Z."""
     B, F, P, _ = a.shape
     n = F - 1
-    eye3 = torch.eye(3, dtype=a.dtype, device=a.device)
+    dtype = u.dtype
+    eye3 = torch.eye(3, dtype=dtype, device=u.device)
     sqrt_W = W_point.sqrt()
     inv_sqrt_W = _safe_reciprocal(sqrt_W)
     scale = inv_sqrt_W[:, None, :] if w is None else w[:, 1:] * inv_sqrt_W[:, None, :]
-    b = a[:, 1:] * scale[..., None]  # (B, n, P, 3)
-    bt = b.transpose(-1, -2).contiguous()  # (B, n, 3, P): b_ip,x at [i, x, p]
+    bt = u.new_empty(B, n, 3, P)  # b_ip,x at [i, x, p]; written in this layout (and dtype) in one pass
+    torch.mul(a[:, 1:].transpose(-1, -2), scale[:, :, None, :], out=bt)
     bt_rows = bt.view(B, 3 * n, P)
-    bp = b.transpose(1, 2).reshape(B, P, 3 * n)  # b_ip,x at [p, (i, x)]
+    bp = bt.permute(0, 3, 1, 2).reshape(B, P, 3 * n)  # b_ip,x at [p, (i, x)] (a view)
 
     def Vt(x):  # (V^T x)_p = sum_i [b_ip]x^T x_i = sum_i x_i x b_ip, (B, n, 3) -> (B, P, 3)
         return -(bp @ hat(x).view(B, 3 * n, 3))
@@ -158,27 +160,28 @@ def structured_solve(a, m, w, W_point, u):
 
     # |H|_F without forming H: diagonal blocks Delta_i - (c_i I - E_i), E_i = sum_p b_ip b_ip^T,
     # c_i = tr E_i; all blocks of V V^T together: |V V^T|^2 = |V^T V|^2 = |K|^2 + |G|^2, with
-    # K = sum_i vec(b_i) vec(b_i)^T (3P x 3P) and G_pq = sum_x K_(x,p),(x,q).
+    # K = sum_i vec(b_i) vec(b_i)^T (3P x 3P; |K| = |the n x n Gram of the vec(b_i)|, the smaller
+    # one is formed) and G_pq = sum_i b_ip . b_iq.
     E = bt @ bt.mT
     c = E.diagonal(dim1=-2, dim2=-1).sum(-1)
-    K = bt.view(B, n, 3 * P).mT @ bt.view(B, n, 3 * P)
-    K5 = K.view(B, 3, P, 3, P)
-    G = K5[:, 0, :, 0] + K5[:, 1, :, 1] + K5[:, 2, :, 2]
+    flat = bt.view(B, n, 3 * P)
+    K = flat @ flat.mT if n <= 3 * P else flat.mT @ flat
+    G = bt_rows.mT @ bt_rows
     sq = lambda x, dims: torch.linalg.vector_norm(x, dim=dims).square()  # noqa: E731
     diagonal = sq(Delta - c[..., None, None] * eye3 + E, (-3, -2, -1))
     off_diagonal = sq(K, (-2, -1)) + sq(G, (-2, -1)) - c.square().sum(-1) - sq(E, (-3, -2, -1))
     norm_H = (diagonal + off_diagonal.clamp_min(0)).sqrt()
-    eps = SOLVE_DAMPING * norm_H.clamp_min(torch.finfo(a.dtype).tiny)
+    eps = SOLVE_DAMPING * norm_H.clamp_min(torch.finfo(dtype).tiny)
 
     Delta_s = 0.5 * (Delta + Delta.mT) + eps[:, None, None, None] * eye3
     entries, ok = _cholesky3(Delta_s)
     ok = ok.all(-1)
     Linv, hats = _lower_and_hats(entries)
-    N = (Linv[..., :, :, None] * Linv[..., :, None, :]).sum(-3)  # L^{-T} L^{-1} = (Delta_s + eps I)^{-1}
+    N = Linv.mT @ Linv  # (Delta_s + eps I)^{-1}
     # Z_i = L_i^{-1} [b_ip]x for all p at once: row x of L^{-1} [b]x is (l_x x b)^T, so the 9 x P
     # block [(x, y), p] of Z_i is [l_x]x (stacked over x) times b_i^T.
     Z = (hats @ bt).view(B, 3 * n, 3 * P)  # rows (i, x), columns (y, p)
-    capacitance = torch.baddbmm(torch.eye(3 * P, dtype=a.dtype, device=a.device), Z.mT, Z, alpha=-1.0)
+    capacitance = torch.baddbmm(torch.eye(3 * P, dtype=dtype, device=u.device), Z.mT, Z, alpha=-1.0)
     LS, info = torch.linalg.cholesky_ex(capacitance)
     ok = ok & (info == 0)
 
@@ -200,20 +203,22 @@ def structured_solve(a, m, w, W_point, u):
 
 
 def structured_is_cheaper(F: int, P: int) -> bool:
-    """The rule that picks the solve (docs/gpa.md): multiply-adds of the dense path (the
-    (3n x P)(P x 3n) Gram product and the (3n)^3/3 Cholesky, n = F - 1) against the structured
-    one (Z^T Z, the Gram product K and the (3P)^3/3 Cholesky), times DENSE_COST_FACTOR."""
-    n = F - 1
-    dense = 9 * n * n * P + 9 * n ** 3
-    structured = 36 * n * P * P + 9 * P ** 3
-    return structured < DENSE_COST_FACTOR * dense
+    """The rule that picks the solve (docs/gpa.md): structured when F - 1 >= 0.85 P + 6.
+
+    The dense solve costs about 9 F^2 P + 9 F^3 multiply-adds and the structured one 36 F P^2 +
+    9 P^3 plus a fixed overhead of some 40 small batched operations; the line is where the two
+    cost the same in a measurement (1 thread, 2-core Xeon VM under load, B = 64, float64 solves):
+    F = 12, 24, 46-48 and about 90 for P = 5, 17, 50 and 100."""
+    return F - 1 >= STRUCTURED_FRAMES_PER_POINT * P + STRUCTURED_MIN_FRAMES
 
 
-DENSE_COST_FACTOR = 1.0
+STRUCTURED_FRAMES_PER_POINT = 0.85
+STRUCTURED_MIN_FRAMES = 6
 
 
 def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
-    """lambda (B, F-1, 3) with A^T lambda = u on frames 2..F (omega_1 = 0), in float64.
+    """lambda (B, F-1, 3) with A^T lambda = u on frames 2..F (omega_1 = 0), computed in u's
+    dtype (m, w and W_point in it too; a may be narrower).
 
     method: "dense" (_dense_solve of the assembled (3F-3)^2 system), "structured" (Woodbury;
     the items it cannot vouch for, and only those, are then solved densely) or "auto"
@@ -232,8 +237,9 @@ def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
     else:
         lam, bad = torch.empty_like(u), None
     idx = slice(None) if bad is None else bad
-    weights = torch.ones_like(a[idx][..., 0]) if w is None else w[idx]
-    H = negated_gauge_reduced_system(a[idx], m[idx], weights, _safe_reciprocal(W_point[idx]))
+    a_idx = a[idx].to(u.dtype)
+    weights = torch.ones_like(a_idx[..., 0]) if w is None else w[idx]
+    H = negated_gauge_reduced_system(a_idx, m[idx], weights, _safe_reciprocal(W_point[idx]))
     lam[idx] = _dense_solve(H, u[idx].reshape(-1, 3 * (F - 1))).view(-1, F - 1, 3)
     return lam
 
@@ -269,7 +275,7 @@ def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
     lam = torch.zeros_like(u)
     if F > 1:
         f64 = dict(dtype=_SOLVE_DTYPE if a.device.type != "mps" else a.dtype)  # MPS has no float64
-        lam[:, 1:] = solve_gauge_reduced(a.to(**f64), m.to(**f64), None if w is None else w.to(**f64),
+        lam[:, 1:] = solve_gauge_reduced(a, m.to(**f64), None if w is None else w.to(**f64),
                                          W_point.to(**f64), u[:, 1:].to(**f64), SOLVE_METHOD).to(a.dtype)
     # g_X_kp = R_k^T (v_kp - (B^T lambda)_kp), (B^T lambda)_kp = w_kp (m_p x lambda_k - z_p),
     # z_p = sum_i w_ip a_ip x lambda_i / W_p. As rows: (m_p x lambda_k)^T R_k = m_p^T [lambda_k]x R_k

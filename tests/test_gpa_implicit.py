@@ -211,11 +211,13 @@ class TestGradients:
         seen = []
         solve = gi.solve_gauge_reduced
 
-        def recording(*args, **kwargs):
-            seen.append({x.dtype for x in args if isinstance(x, torch.Tensor)})
-            return solve(*args, **kwargs)
+        def recording(a, m, w, W_point, u, method):  # the solve computes in u's dtype
+            seen.append({m.dtype, W_point.dtype, u.dtype})
+            lam = solve(a, m, w, W_point, u, method)
+            seen.append({lam.dtype})
+            return lam
 
         monkeypatch.setattr(gi, "solve_gauge_reduced", recording)
         x = converged(2, 40, 8, seed=25)[0].float().requires_grad_()
         (grad,) = torch.autograd.grad(_all_outputs_loss(3, 40, 8)(procrustes.gpa(x, backward="implicit")), x)
-        assert seen == [{F64}] and grad.dtype == torch.float32 and torch.isfinite(grad).all()
+        assert seen == [{F64}, {F64}] and grad.dtype == torch.float32 and torch.isfinite(grad).all()
