@@ -11,6 +11,8 @@ frames (``structured_is_cheaper``). Derivation: docs/gpa.md, section "implicit".
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ._double_backward import refuse_double_backward
@@ -202,18 +204,31 @@ def structured_solve(a, m, w, W_point, u):
     return lam, ok & torch.isfinite(lam).all(-1).all(-1)
 
 
-def structured_is_cheaper(F: int, P: int) -> bool:
-    """The rule that picks the solve (docs/gpa.md): structured when F - 1 >= 0.85 P + 6.
+def structured_is_cheaper(F: int, P: int, B: int = 64) -> bool:
+    """The rule that picks the solve for B sequences of F frames of P points (docs/gpa.md):
+    structured when F - 1 >= 0.85 P + 6 + max(0, 64 / sqrt(B) - 8).
 
-    The dense solve costs about 9 F^2 P + 9 F^3 multiply-adds and the structured one 36 F P^2 +
-    9 P^3 plus a fixed overhead of some 40 small batched operations; the line is where the two
-    cost the same in a measurement (1 thread, 2-core Xeon VM under load, B = 64, float64 solves):
-    F = 12, 24, 46-48 and about 90 for P = 5, 17, 50 and 100."""
-    return F - 1 >= STRUCTURED_FRAMES_PER_POINT * P + STRUCTURED_MIN_FRAMES
+    Per sequence the dense solve costs about 9 F^2 P + 9 F^3 multiply-adds and the structured
+    one 36 F P^2 + 9 P^3, plus a fixed cost of some 40 small batched operations that a small
+    batch does not amortise. The line is fitted to the measured crossovers (1 thread, 2-core Xeon
+    VM under load, float64 solves): F = 12, 24, 46-48, ~90 for P = 5, 17, 50, 100 at B = 64;
+    F ~ 21 at B = 256, ~36 at B = 8 (P = 17); F ~ 68, 80, 98 for P = 5, 17, 50 at B = 1."""
+    frames = STRUCTURED_FRAMES_PER_POINT * P + STRUCTURED_MIN_FRAMES + max(0.0, 64.0 / math.sqrt(max(B, 1)) - 8.0)
+    return F - 1 >= frames
 
 
 STRUCTURED_FRAMES_PER_POINT = 0.85
 STRUCTURED_MIN_FRAMES = 6
+
+
+def solve_method(F: int, P: int, method: str = "auto", B: int = 64) -> str:
+    """The solve that ``method`` ("auto", "dense" or "structured") means for B sequences of F
+    frames of P points."""
+    if method not in ("auto", "dense", "structured"):
+        raise ValueError(f"method must be 'auto', 'dense' or 'structured'; got {method!r}")
+    if method == "auto":
+        return "structured" if structured_is_cheaper(F, P, B) else "dense"
+    return method
 
 
 def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
@@ -224,11 +239,7 @@ def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
     the items it cannot vouch for, and only those, are then solved densely) or "auto"
     (structured_is_cheaper)."""
     B, F, P, _ = a.shape
-    if method == "auto":
-        method = "structured" if structured_is_cheaper(F, P) else "dense"
-    if method not in ("dense", "structured"):
-        raise ValueError(f"method must be 'auto', 'dense' or 'structured'; got {method!r}")
-    if method == "structured":
+    if solve_method(F, P, method, B) == "structured":
         lam, ok = structured_solve(a, m, w, W_point, u)
         bad = (~ok).nonzero()[:, 0]
         if bad.numel() == 0:

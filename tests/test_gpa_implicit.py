@@ -130,11 +130,15 @@ class TestStructuredSolve:
         torch.testing.assert_close(lam[[0, 3]], clean[[0, 3]], rtol=0, atol=0)
 
     def test_the_rule(self):
-        """Dense where its (3F)^3 is small against the 3P-dimensional capacitance, structured
-        from a few dozen frames on (docs/gpa.md)."""
-        assert not gi.structured_is_cheaper(2, 17) and not gi.structured_is_cheaper(8, 17)
-        assert gi.structured_is_cheaper(64, 17) and gi.structured_is_cheaper(128, 17)
-        assert not gi.structured_is_cheaper(32, 100) and gi.structured_is_cheaper(512, 100)
+        """Dense where its (3F)^3 is small against the 3P-dimensional capacitance (and, for small
+        batches, against the structured solve's fixed cost); structured from a few dozen frames
+        on (docs/gpa.md)."""
+        cheaper = gi.structured_is_cheaper
+        assert not cheaper(8, 17, 256) and not cheaper(16, 17, 256) and cheaper(32, 17, 256)
+        assert cheaper(64, 17, 64) and not cheaper(32, 100, 64) and cheaper(512, 100, 64)
+        assert not cheaper(32, 17, 1) and not cheaper(64, 17, 1) and cheaper(128, 17, 1)
+        assert gi.solve_method(8, 17, "structured", 256) == "structured"
+        assert gi.solve_method(128, 17, "dense", 256) == "dense"
         with pytest.raises(ValueError, match="method must be"):
             gi.solve_gauge_reduced(*system_inputs(converged(1, 3, 4, seed=0)[2], None), method="woodbury")
 
