@@ -37,7 +37,8 @@ Targets (B=256, F=32, P=17, 1 thread): ``auto`` backward / forward <= 1.5, and t
 
 How to run (from the repository root, with the extension built)::
 
-    python benchmarks/implicit_scaling.py                    # about 2 minutes on 2 cores
+    python benchmarks/implicit_scaling.py                    # about 1 minute on 2 cores
+    python benchmarks/implicit_scaling.py --rounds 3         # each F three times (a shared machine)
     python benchmarks/implicit_scaling.py --dtype float64 --frames 8,32,128 --no-write
 """
 from __future__ import annotations
@@ -144,6 +145,19 @@ def run_row(F, dtype, variants, switch, repeats, min_repeat_s):
     return row
 
 
+def combine_rounds(rounds):
+    """One row from the rounds of the same F: the round whose ``auto`` (else first variant)
+    backward / forward is the median, so every figure of the row comes from one back-to-back
+    measurement; all rounds' ratios are kept."""
+    ratios = rounds[0]["backward_over_forward"]
+    variant = "auto" if "auto" in ratios else next(iter(ratios))
+    ordered = sorted(rounds, key=lambda r: r["backward_over_forward"][variant])
+    row = dict(ordered[(len(ordered) - 1) // 2])
+    row["rounds"] = [{"load_1min_before": r["load_1min_before"], "backward_over_forward": r["backward_over_forward"],
+                      "backward_s": r["backward_s"], "forward_s": r["timings"]["forward"]["median_s"]} for r in rounds]
+    return row
+
+
 def slope(rows, variant, min_frames=0):
     pts = [(r["F"], r["backward_s"][variant]) for r in rows
            if r["F"] >= min_frames and r["backward_s"].get(variant, 0) > 0]
@@ -170,6 +184,8 @@ def render_markdown(payload):
               f"- total benchmark time: {payload['elapsed_s']:.1f} s",
               f"- inputs: B={B}, P={P}, {payload['dtype']}, gpa defaults (tol=1e-8, max_iter=100); loss "
               "`aligned.square().sum()`",
+              f"- rounds per F: {payload['rounds']} (the row shown is the round with the median auto backward / "
+              "forward; every round's ratios are listed below)",
               f"- `before` = procrustes/gpa_implicit.py at {payload['before_ref']}"
               + ("" if payload["before_loaded"] else " (NOT AVAILABLE: git show failed)"),
               "- `auto` solve per F: " + ", ".join(f"F={r['F']}: {r['solve']}" for r in rows), ""]
@@ -199,7 +215,15 @@ def render_markdown(payload):
               "| variant | slope, all F | slope, F >= 32 |", "|---|---:|---:|"]
     for v in variants:
         s_all, s_big = payload["slopes"][v], payload["slopes_from_32"][v]
-        lines.append(f"| {v} | {'-' if s_all is None else f'{s_all:.2f}'} | {'-' if s_big is None else f'{s_big:.2f}'} |")
+        cells = ["-" if x is None else f"{x:.2f}" for x in (s_all, s_big)]
+        lines.append(f"| {v} | {cells[0]} | {cells[1]} |")
+    if payload["rounds"] > 1:
+        lines += ["", "## Every round (backward / forward; load before the round)", "",
+                  "| F | round | load | " + " | ".join(variants) + " |", "|---:|---:|---:|" + "---:|" * len(variants)]
+        for r in rows:
+            for k, rnd in enumerate(r["rounds"]):
+                lines.append(f"| {r['F']} | {k + 1} | {rnd['load_1min_before']:.2f} | "
+                             + " | ".join(f"{rnd['backward_over_forward'][v]:.2f}" for v in variants) + " |")
     lines += ["", "## Gradient check", "", "max |grad - 2 (S - centroid)|:", "",
               "| F | " + " | ".join(variants) + " |", "|---:|" + "---:|" * len(variants)]
     for r in rows:
@@ -213,6 +237,9 @@ def parse_args(argv=None):
     parser.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {VARIANTS}")
     parser.add_argument("--before-ref", default=BEFORE_REF, help="git ref of the 'before' gpa_implicit.py")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="measure each F this many times (a shared machine); the row reported is the round with "
+                             "the median auto backward / forward")
     harness.add_standard_arguments(parser, repeats="timed repeats (default 5)",
                                    min_repeat_s="minimum repeat length in s (default 0.05)", threads=1)
     return parser.parse_args(argv)
@@ -240,11 +267,15 @@ def main(argv=None):
     rows = []
     for F in frames:
         started = time.perf_counter()
-        row = run_row(F, args.dtype, variants, switch, repeats, min_repeat_s)
-        rows.append(row)
-        print(f"  F={F:4d} load {row['load_1min_before']:.2f}: forward {row['timings']['forward']['median_s'] * 1e3:.2f} ms; "
-              + "; ".join(f"{v} bwd {row['backward_s'][v] * 1e3:.1f} ms ({row['backward_over_forward'][v]:.2f}x)"
-                          for v in variants) + f"  [{time.perf_counter() - started:.1f} s]", flush=True)
+        rounds = []
+        for _ in range(args.rounds):
+            rounds.append(run_row(F, args.dtype, variants, switch, repeats, min_repeat_s))
+            r = rounds[-1]
+            forward_ms = r["timings"]["forward"]["median_s"] * 1e3
+            print(f"  F={F:4d} load {r['load_1min_before']:.2f}: forward {forward_ms:.2f} ms;"
+                  + "; ".join(f" {v} bwd {r['backward_s'][v] * 1e3:.1f} ms ({r['backward_over_forward'][v]:.2f}x)"
+                              for v in variants) + f"  [{time.perf_counter() - started:.1f} s]", flush=True)
+        rows.append(combine_rounds(rounds))
     end = uptime()
     slopes = {v: slope(rows, v) for v in variants}
     slopes_from_32 = {v: slope(rows, v, 32) for v in variants}
@@ -260,7 +291,8 @@ def main(argv=None):
     payload = {"environment": run.environment(torch_threads=args.threads), "uptime_start": start, "uptime_end": end,
                "elapsed_s": run.elapsed_s, "dtype": args.dtype, "variants": variants, "before_ref": args.before_ref,
                "before_loaded": before is not None, "repeats": repeats, "min_repeat_s": min_repeat_s,
-               "rows": rows, "slopes": slopes, "slopes_from_32": slopes_from_32, "targets": targets}
+               "rounds": args.rounds, "rows": rows, "slopes": slopes, "slopes_from_32": slopes_from_32,
+               "targets": targets}
     for t in targets:
         value = "-" if t["measured"] is None else f"{t['measured']:.2f}"
         print(f"target {t['name']}: {value} (need {t['required']}) -> {'MET' if t['met'] else 'MISSED'}")
