@@ -14,7 +14,9 @@ Timing policy (:func:`time_call`)
 5. Reported: the median sample (``Timing.median_s``) and the spread (slowest / fastest sample;
    above :data:`NOISY_SPREAD` the tables flag the number with †: likely interference).
 
-Clock: ``time.perf_counter`` on the CPU; with a CUDA ``device``, CUDA events recorded around
+Clock: ``time.perf_counter`` on the CPU (``cpu_time=True``: ``time.process_time``, the process's
+CPU time, which leaves out the time another process holds the core on a shared machine, though
+not the slowdown from sharing caches and memory bandwidth); with a CUDA ``device``, CUDA events recorded around
 each repeat, after a ``torch.cuda.synchronize()`` (and after the warm-up), so a sample is GPU
 time of the whole inner loop. Threads: :func:`using_threads` (``torch.set_num_threads``, then
 restored); :data:`DEFAULT_THREADS` is torch's default, read when this module is imported.
@@ -107,7 +109,7 @@ class Timing:
                 "repeats": self.repeats, "spread": self.spread}
 
 
-def _timer(device) -> tuple[str, Callable[[Callable, int], float]]:
+def _timer(device, cpu_time: bool = False) -> tuple[str, Callable[[Callable, int], float]]:
     """(clock name, run(fn, n) -> seconds for n calls)."""
     if device is not None and torch.device(device).type == "cuda":
         def run_cuda(fn, n):
@@ -121,18 +123,21 @@ def _timer(device) -> tuple[str, Callable[[Callable, int], float]]:
             return start.elapsed_time(end) / 1e3
         return "cuda_event", run_cuda
 
+    clock = time.process_time if cpu_time else time.perf_counter
+
     def run_cpu(fn, n):
-        start = time.perf_counter()
+        start = clock()
         for _ in range(n):
             fn()
-        return time.perf_counter() - start
-    return "perf_counter", run_cpu
+        return clock() - start
+    return ("process_time" if cpu_time else "perf_counter"), run_cpu
 
 
 def time_call(fn: Callable[[], object], *, repeats: int = 5, min_repeat_s: float = 0.05, warmup: int = 1,
-              long_call_repeats=(), budget_s: Optional[float] = None, device=None) -> Timing:
-    """Time ``fn()`` by the policy in the module docstring; returns a :class:`Timing`."""
-    clock, run = _timer(device)
+              long_call_repeats=(), budget_s: Optional[float] = None, device=None, cpu_time: bool = False) -> Timing:
+    """Time ``fn()`` by the policy in the module docstring; returns a :class:`Timing`. ``cpu_time``
+    (CPU only): time.process_time, this process's CPU time, instead of the wall clock."""
+    clock, run = _timer(device, cpu_time)
     warm_s = 0.0
     for _ in range(max(1, warmup)):
         warm_s = run(fn, 1)

@@ -30,7 +30,10 @@ the machine may be shared, so compare variants within a row (they are measured b
 Gradient check: max |grad - 2 (S - centroid)|, the exact gradient of the loss (scale=False).
 
 Timing: ``benchmarks/harness.py``'s policy (median over repeats; calls > 0.1 s get at most 3
-repeats, > 0.5 s at most 2).
+repeats, > 0.5 s at most 2), on the wall clock, or with ``--cpu-time`` on this process's CPU time
+(``time.process_time``: on a machine shared with other jobs it leaves out the time they hold the
+core, not the slowdown from sharing caches and memory bandwidth). Results go to
+``benchmarks/results/implicit_scaling[_float64][_cpu_time].{md,json}``.
 
 Targets (B=256, F=32, P=17, 1 thread): ``auto`` backward / forward <= 1.5, and the slope of the
 ``auto`` backward time in F <= 1.1.
@@ -114,7 +117,7 @@ def uptime():
         return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def run_row(F, dtype, variants, switch, repeats, min_repeat_s):
+def run_row(F, dtype, variants, switch, repeats, min_repeat_s, cpu_time=False):
     S = make_sequences(F, dtype)
     X = S.clone().requires_grad_()
     expected = 2 * (S - S.mean(-2, keepdim=True))
@@ -129,7 +132,8 @@ def run_row(F, dtype, variants, switch, repeats, min_repeat_s):
 
     row = {"F": F, "P": P, "B": B, "dtype": dtype, "load_1min_before": os.getloadavg()[0], "timings": {},
            "grad_max_abs_error": {}, "solve": gpa_implicit.solve_method(F, P, "auto", B)}
-    kw = dict(repeats=repeats, min_repeat_s=min_repeat_s, long_call_repeats=harness.LONG_CALL_REPEATS)
+    kw = dict(repeats=repeats, min_repeat_s=min_repeat_s, long_call_repeats=harness.LONG_CALL_REPEATS,
+              cpu_time=cpu_time)
     row["timings"]["forward"] = harness.time_call(forward, **kw).to_dict()
     for variant in variants:
         switch.use(variant)
@@ -184,6 +188,8 @@ def render_markdown(payload):
               f"- total benchmark time: {payload['elapsed_s']:.1f} s",
               f"- inputs: B={B}, P={P}, {payload['dtype']}, gpa defaults (tol=1e-8, max_iter=100); loss "
               "`aligned.square().sum()`",
+              "- clock: " + ("time.process_time (CPU time of this process)" if payload["cpu_time"]
+                             else "time.perf_counter (wall)"),
               f"- rounds per F: {payload['rounds']} (the row shown is the round with the median auto backward / "
               "forward; every round's ratios are listed below)",
               f"- `before` = procrustes/gpa_implicit.py at {payload['before_ref']}"
@@ -237,6 +243,9 @@ def parse_args(argv=None):
     parser.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {VARIANTS}")
     parser.add_argument("--before-ref", default=BEFORE_REF, help="git ref of the 'before' gpa_implicit.py")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with time.process_time (this process's CPU time) instead of the wall clock: "
+                             "on a machine shared with other jobs it leaves out the time they hold the core")
     parser.add_argument("--rounds", type=int, default=1,
                         help="measure each F this many times (a shared machine); the row reported is the round with "
                              "the median auto backward / forward")
@@ -269,7 +278,7 @@ def main(argv=None):
         started = time.perf_counter()
         rounds = []
         for _ in range(args.rounds):
-            rounds.append(run_row(F, args.dtype, variants, switch, repeats, min_repeat_s))
+            rounds.append(run_row(F, args.dtype, variants, switch, repeats, min_repeat_s, args.cpu_time))
             r = rounds[-1]
             forward_ms = r["timings"]["forward"]["median_s"] * 1e3
             print(f"  F={F:4d} load {r['load_1min_before']:.2f}: forward {forward_ms:.2f} ms;"
@@ -291,13 +300,14 @@ def main(argv=None):
     payload = {"environment": run.environment(torch_threads=args.threads), "uptime_start": start, "uptime_end": end,
                "elapsed_s": run.elapsed_s, "dtype": args.dtype, "variants": variants, "before_ref": args.before_ref,
                "before_loaded": before is not None, "repeats": repeats, "min_repeat_s": min_repeat_s,
-               "rounds": args.rounds, "rows": rows, "slopes": slopes, "slopes_from_32": slopes_from_32,
-               "targets": targets}
+               "rounds": args.rounds, "cpu_time": args.cpu_time, "rows": rows, "slopes": slopes,
+               "slopes_from_32": slopes_from_32, "targets": targets}
     for t in targets:
         value = "-" if t["measured"] is None else f"{t['measured']:.2f}"
         print(f"target {t['name']}: {value} (need {t['required']}) -> {'MET' if t['met'] else 'MISSED'}")
     print("slopes: " + ", ".join(f"{v} {'-' if s is None else f'{s:.2f}'}" for v, s in slopes.items()))
-    stem = "implicit_scaling" if args.dtype == "float32" else f"implicit_scaling_{args.dtype}"
+    stem = "implicit_scaling" + ("" if args.dtype == "float32" else f"_{args.dtype}")
+    stem += "_cpu_time" if args.cpu_time else ""
     harness.write_results(stem, markdown=render_markdown(payload), payload=payload, json_path=args.json,
                           no_write=args.no_write)
     print(f"uptime: {end}; total {run.elapsed_s:.1f} s")
