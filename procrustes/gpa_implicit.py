@@ -219,6 +219,7 @@ def structured_is_cheaper(F: int, P: int, B: int = 64) -> bool:
 
 STRUCTURED_FRAMES_PER_POINT = 0.85
 STRUCTURED_MIN_FRAMES = 6
+STRUCTURED_CHUNK_BYTES = 6 * 2**20
 
 
 def solve_method(F: int, P: int, method: str = "auto", B: int = 64) -> str:
@@ -240,7 +241,13 @@ def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
     (structured_is_cheaper)."""
     B, F, P, _ = a.shape
     if solve_method(F, P, method, B) == "structured":
-        lam, ok = structured_solve(a, m, w, W_point, u)
+        # In batch chunks whose Z (9 (F-1) P numbers a sequence) stays near STRUCTURED_CHUNK_BYTES:
+        # the per-chunk working set then stays in cache (measured, B = 256, P = 17: 15-20 % faster
+        # at F = 64 and 128, the same at F = 32).
+        chunk = max(8, STRUCTURED_CHUNK_BYTES // (9 * (F - 1) * P * u.element_size()))
+        parts = [structured_solve(a[i:i + chunk], m[i:i + chunk], None if w is None else w[i:i + chunk],
+                                  W_point[i:i + chunk], u[i:i + chunk]) for i in range(0, B, chunk)]
+        lam, ok = parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
         bad = (~ok).nonzero()[:, 0]
         if bad.numel() == 0:
             return lam

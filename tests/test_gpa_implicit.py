@@ -117,6 +117,20 @@ class TestStructuredSolve:
         alone = gi.solve_gauge_reduced(*(x[:3] if x is not None else x for x in inputs), method="structured")
         assert torch.equal(lam[:3], alone)
 
+    def test_batch_chunks_change_nothing(self, monkeypatch):
+        """The structured solve runs in batch chunks (cache); chunks of 8 give the unchunked answer,
+        with a NaN item in one chunk and an indefinite one in another."""
+        _, _, result = converged(20, 12, 6, seed=9)
+        a, m, w, W_point, u = system_inputs(result, None)
+        a = a.clone()
+        a[3, 4, 1, 2] = float("nan")
+        a[13] = torch.randn(12, 6, 3, dtype=F64, generator=torch.Generator().manual_seed(1))
+        whole = gi.solve_gauge_reduced(a, m, w, W_point, u, method="structured")
+        monkeypatch.setattr(gi, "STRUCTURED_CHUNK_BYTES", 1)  # the minimum chunk, 8 sequences
+        chunked = gi.solve_gauge_reduced(a, m, w, W_point, u, method="structured")
+        torch.testing.assert_close(chunked, whole, rtol=1e-12, atol=0, equal_nan=True)
+        assert torch.isfinite(whole[[i for i in range(20) if i != 3]]).all()
+
     def test_non_finite_item_is_isolated(self):
         _, _, result = converged(4, 24, 7, seed=8)
         a, m, w, W_point, u = system_inputs(result, None)
