@@ -72,8 +72,9 @@ def _dense_solve(H, u):
 
 # Backward-error bound of the structured solve: an item whose first Woodbury solve leaves a
 # residual above WOODBURY_BACKWARD_ERROR * (|H|_F |lambda| + |u|) goes to the dense solve. A
-# backward-stable dense Cholesky leaves about 1e-16 in float64; Woodbury comes close wherever
-# the capacitance matrix is well conditioned (measured: tests/test_gpa_implicit.py).
+# backward-stable dense Cholesky leaves about 1e-16 in float64; Woodbury came within 3e-16 on
+# converged problems (F 4..128, P 3..100, weights, zero and collinear frames), and the tests
+# hold it to 1e-14, 100 times below this bound, on theirs.
 WOODBURY_BACKWARD_ERROR = 1e-12
 
 

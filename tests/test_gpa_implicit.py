@@ -72,9 +72,10 @@ class TestStructuredSolve:
     @pytest.mark.parametrize("F, P", [(2, 4), (3, 5), (8, 17), (33, 17), (64, 6), (12, 40)])
     @pytest.mark.parametrize("weights", ["none", "positive", "zeros"])
     @pytest.mark.parametrize("center", [True, False])
-    def test_matches_the_dense_solve(self, F, P, weights, center):
+    def test_matches_the_dense_solve(self, F, P, weights, center, monkeypatch):
         _, w, result = converged(3, F, P, seed=F * P, weights=weights, center=center)
         inputs = system_inputs(result, w)
+        monkeypatch.setattr(gi, "WOODBURY_BACKWARD_ERROR", 1e-14)  # 100x below the shipped bound
         lam, ok = gi.structured_solve(*inputs)
         assert ok.all()  # well-posed fixed points: no item needs the fallback
         assert relative(lam, dense_reference(*inputs)) < 1e-10
@@ -87,12 +88,13 @@ class TestStructuredSolve:
         lam, ok = gi.structured_solve(*inputs)
         assert ok.all() and relative(lam, dense_reference(*inputs)) < 1e-10
 
-    def test_degenerate_frames_stay_finite_and_agree(self):
+    def test_degenerate_frames_stay_finite_and_agree(self, monkeypatch):
         """Collinear or zero frames: a rotation about the line is undetermined and only the
         damping bounds it; the structured solve keeps the dense solve's damping exactly (the
         undetermined components are ~1e6 here, so agreement is limited by their conditioning)."""
         result = procrustes.gpa(degenerate_batch(), **TIGHT)
         inputs = system_inputs(result, None)
+        monkeypatch.setattr(gi, "WOODBURY_BACKWARD_ERROR", 1e-14)
         lam, ok = gi.structured_solve(*inputs)
         assert ok.all() and torch.isfinite(lam).all()
         assert relative(lam, dense_reference(*inputs)) < 1e-6
