@@ -49,6 +49,35 @@ AKHTER = ("drink", "pickup", "yoga", "stretch", "dance")
 # between segments of about 35 frames, which one global alignment cannot undo (docs/results.md).
 ACCURACY_WINDOWS = {"window": 64, "stride": 16, "batch": 8}
 BMM = {"drink": 0.0266, "pickup": 0.1731, "yoga": 0.1150, "stretch": 0.1034, "dance": 0.1864}  # Dai et al. 2012
+# the K (basis shapes) Dai et al. hand-picked per sequence for those numbers (their code's NRSFM_example.m), and
+# the sequence whose score they take in the camera frame (rotStruct = 1: dance has one fixed camera)
+BMM_K = {"drink": 12, "pickup": 12, "yoga": 10, "stretch": 11, "dance": 10}
+BMM_CAMERA_FRAME = ("dance",)
+
+
+def measured_bmm(name: str, K: int = None, **options) -> dict:
+    """Our BMM (nrsfm_models.baselines.bmm) on the bundled Akhter sequence ``name`` (one of
+    AKHTER), scored two ways with the Akhter/Dai metric: ``akhter_error`` as the deep model's
+    rows are (camera-frame reconstruction against camera-frame ground truth) and
+    ``akhter_error_dai`` as Dai et al. scored BMM (their world frame against the world-frame
+    ground truth; camera frame for dance). ``K``: default_rank's choice when None (no ground
+    truth used). A column of measured BMM numbers beside the published ``BMM``."""
+    import warnings
+
+    from . import metrics
+    from .baselines.bmm import BMMNotConverged, bmm
+    from .data.tracks import load_sequence
+
+    sequence = load_sequence(f"akhter2008/{name}.mat")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BMMNotConverged)  # reported in the returned "converged"
+        result = bmm(sequence, K, **options)
+    world = sequence.extras["S_world"]
+    dai_pred = result.S if name in BMM_CAMERA_FRAME else result.S_world
+    return {"K": result.K, "akhter_error": metrics.akhter_error(result.S, sequence.S),
+            "akhter_error_dai": metrics.akhter_error(dai_pred, world),
+            "e3d_orthogonal": metrics.e3d(result.S, sequence.S, "orthogonal"),
+            "converged": result.converged, "seconds": result.diagnostics["seconds"], "diagnostics": result.diagnostics}
 
 
 def _slug(text: str) -> str:

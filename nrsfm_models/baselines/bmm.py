@@ -34,6 +34,7 @@ basis coefficient (absorbed in S_world).
 """
 from __future__ import annotations
 
+import itertools
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ SQRT2 = np.sqrt(2.0)
 # the default rank rule: the smallest K whose rank-3K truncation leaves at most this fraction of
 # the centred measurements' Frobenius norm (default_rank); chosen without ground truth
 RANK_RESIDUAL = 1e-3
+REFINE_EIGENVECTORS = 5  # corrective_triple refines from every triple of this many leading eigenvectors
 
 
 class BMMNotConverged(RuntimeWarning):
@@ -246,12 +248,32 @@ def _trace_norm(N: np.ndarray, c: np.ndarray, d: int, index, max_iter: int, tol:
 
 
 def _orthonormality_residuals(Pi: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """Per frame ((|m1|^2 - |m2|^2), 2 m1.m2) / (|m1|^2 + |m2|^2) for the rows of Pi^_i G: zero
-    exactly when they are orthogonal and of equal length; invariant to the scale of G."""
+    """The orthonormality equations at Q = G G^T, per frame (|m1|^2 - |m2|^2, 2 m1.m2) for the
+    rows m1, m2 of Pi^_i G (A svec(Q) up to a factor 2 on the second), divided by the same
+    normalisation as the trace-norm step, <C, Q> = mean_i (|m1|^2 + |m2|^2): zero exactly when
+    every frame's rows are orthogonal and of equal length; invariant to the scale of G.
+
+    One scale for all frames, not one per frame: dividing each frame by its own |m1|^2 + |m2|^2
+    (a frame's relative error) has many more local minima (yoga, K = 10: from the trace-norm
+    start it stalled at an RMS residual 14x the minimum found this way, and 12 random starts
+    did no better)."""
     M = (Pi @ G).reshape(-1, 2, 3)
     n1, n2, m12 = (M[:, 0] ** 2).sum(1), (M[:, 1] ** 2).sum(1), (M[:, 0] * M[:, 1]).sum(1)
-    scale = n1 + n2 + 1e-300
-    return np.concatenate([(n1 - n2) / scale, 2 * m12 / scale])
+    scale = (n1 + n2).mean() + 1e-300
+    return np.concatenate([n1 - n2, 2 * m12]) / scale
+
+
+def _orthonormality_jacobian(Pi: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """(2F, 9K) derivative of _orthonormality_residuals with respect to G (row-major ravel)."""
+    a, b = Pi[0::2], Pi[1::2]
+    m1, m2 = a @ G, b @ G
+    n1, n2, m12 = (m1 ** 2).sum(1), (m2 ** 2).sum(1), (m1 * m2).sum(1)
+    scale = (n1 + n2).mean() + 1e-300
+    outer = lambda u, v: np.einsum("fi,fj->fij", u, v).reshape(len(u), -1)  # noqa: E731
+    dn1, dn2, dm12 = 2 * outer(a, m1), 2 * outer(b, m2), outer(a, m2) + outer(b, m1)
+    dscale = (dn1 + dn2).mean(0)
+    values = np.concatenate([n1 - n2, 2 * m12])
+    return (np.concatenate([dn1 - dn2, 2 * dm12]) - np.outer(values / scale, dscale)) / scale
 
 
 def _refine_triple(Pi: np.ndarray, G: np.ndarray, max_iter: int, tol: float) -> tuple:
@@ -259,7 +281,8 @@ def _refine_triple(Pi: np.ndarray, G: np.ndarray, max_iter: int, tol: float) -> 
 
     shape = G.shape
     before = float(np.sqrt(np.mean(_orthonormality_residuals(Pi, G) ** 2)))
-    fit = least_squares(lambda g: _orthonormality_residuals(Pi, g.reshape(shape)), G.ravel(), method="lm",
+    fit = least_squares(lambda g: _orthonormality_residuals(Pi, g.reshape(shape)), G.ravel(),
+                        jac=lambda g: _orthonormality_jacobian(Pi, g.reshape(shape)), method="lm",
                         xtol=tol, ftol=tol, gtol=tol, max_nfev=max_iter)
     G_new = fit.x.reshape(shape)
     G_new *= np.linalg.norm(G) / np.linalg.norm(G_new)  # the residuals ignore the scale of G
@@ -271,11 +294,13 @@ def _refine_triple(Pi: np.ndarray, G: np.ndarray, max_iter: int, tol: float) -> 
 
 def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float = 1e-7, refine: bool = True,
                       refine_max_iter: int = 2000, refine_tol: float = 1e-12) -> tuple:
-    """G_k (3K x 3) from Pi^ (2F x 3K) by Dai et al.'s trace-norm minimisation over the PSD
-    members of the orthonormality null space, then (``refine``) Gauss-Newton on the
-    orthonormality residuals. The normalisation that excludes Q = 0 is
-    sum_i tr(Pi^_i Q Pi^_i^T) = 2F (the mean squared length of the rows of Pi^_i G_k is 1):
-    unlike the code's sum of null-space coordinates it does not depend on the null-space basis."""
+    """G_k (3K x 3) from Pi^ (2F x 3K): Dai et al.'s trace-norm minimisation over the
+    orthonormality null space (:func:`_trace_norm`), its PSD rank-3 part, then (``refine``)
+    Levenberg-Marquardt on the orthonormality residuals of G (:func:`_orthonormality_residuals`).
+    The normalisation that excludes Q = 0 is <C, Q> = 1 with C = Pi^T Pi / 2F (the rows of
+    Pi^_i G_k have mean squared length 1): unlike the code's sum of null-space coordinates it
+    does not depend on the null-space basis, and on yoga and stretch it gave the lower residuals
+    and rotation errors of the two."""
     d = 3 * K
     index = _svec_index(d)
     A = _orthonormality_rows(Pi, index)
@@ -295,9 +320,22 @@ def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float 
     rest = np.abs(lam[3:])
     info["eigenvalues"] = [float(v) for v in lam[np.argsort(-np.abs(lam))][:6]]
     info["rank3_ratio"] = float(rest.max() / lam[2]) if len(rest) else 0.0  # 0 when Q is PSD of rank 3
-    G = V[:, :3] * np.sqrt(np.maximum(lam[:3], 0.0))
     if refine:
-        G, info["refine"] = _refine_triple(Pi, G, refine_max_iter, refine_tol)
+        # the trace-norm solution is rarely rank 3 on real tracks (lambda_4 / lambda_3 near 1), so its
+        # top three eigenvectors are only one plausible start: refine from every triple of the top
+        # five and keep the lowest residual (yoga, K = 12: the top three end in a local minimum
+        # with 4x the residual and ten times the rotation error of (0, 1, 3)'s)
+        top = [i for i in range(min(REFINE_EIGENVECTORS, d)) if lam[i] > 0]
+        fits = []
+        for triple in itertools.combinations(top, 3):
+            start = V[:, list(triple)] * np.sqrt(lam[list(triple)])
+            fits.append(_refine_triple(Pi, start, refine_max_iter, refine_tol) + (triple,))
+        G, info["refine"], triple = min(fits, key=lambda fit: fit[1]["rms_residual_after"])
+        info["refine"]["start"] = list(triple)
+        info["refine"]["starts"] = len(fits)
+        info["refine"]["unconverged_starts"] = sum(not fit[1]["converged"] for fit in fits)
+    else:
+        G = V[:, :3] * np.sqrt(lam[:3])
     info["rms_orthonormality_residual"] = float(np.sqrt(np.mean(_orthonormality_residuals(Pi, G) ** 2)))
     return G, info
 
@@ -334,11 +372,22 @@ def _unsharp(X: np.ndarray) -> np.ndarray:
     return X.reshape(len(X), 3, -1).transpose(0, 2, 1)
 
 
-def _svt(X: np.ndarray, tau: float) -> tuple:
+def _svt(X: np.ndarray, tau: float) -> np.ndarray:
+    """Singular value thresholding, argmin tau ||Y||_* + |Y - X|^2 / 2. For a tall X (F >> 3P,
+    e.g. drink's 1102 x 123) through the eigenvectors of the small Gram matrix X^T X, about
+    1.6x faster than the SVD; its singular values are exact only above ~1e-8 of the largest,
+    so a threshold below 1e-6 of it takes the SVD."""
+    if X.shape[0] > 2 * X.shape[1]:
+        lam, V = np.linalg.eigh(X.T @ X)
+        sigma = np.sqrt(np.maximum(lam, 0.0))
+        if tau >= 1e-6 * sigma[-1]:
+            keep = sigma > tau
+            V = V[:, keep]
+            return (X @ V * (1.0 - tau / sigma[keep])) @ V.T
     U, s, Vh = _svd(X)
     s = np.maximum(s - tau, 0.0)
     r = int((s > 0).sum())
-    return (U[:, :r] * s[:r]) @ Vh[:r], s
+    return (U[:, :r] * s[:r]) @ Vh[:r]
 
 
 def _nuclear_norm_shapes(Wc: np.ndarray, R: np.ndarray, max_iter: int, tol: float) -> tuple:
@@ -365,7 +414,7 @@ def _nuclear_norm_shapes(Wc: np.ndarray, R: np.ndarray, max_iter: int, tol: floa
     n = A.size
     for it in range(1, max_iter + 1):
         Y = A + lift(z)
-        X, _ = _svt(Y - U, 1.0 / rho)
+        X = _svt(Y - U, 1.0 / rho)
         X_relaxed = alpha * X + (1 - alpha) * Y
         z_old = z
         z = lower(X_relaxed - A + U)
