@@ -2,6 +2,8 @@
 
   reconstruct  your own 2-D tracks in, a 3-D reconstruction (.npz) out: with a trained run
                (``--model RUN_DIR``), or training one on the tracks first
+  baseline     the same with a classical method, no training: ``--method bmm`` (Dai et al.'s
+               block matrix method, CVPR 2012; complete tracks, frames in temporal order)
   train    train one configuration: ``--config NAME`` (a bundled config, e.g. akhter) or
            ``--config FILE.json``, ``--set key=value`` overrides,
            ``--resume`` (continue from the run folder's checkpoint), ``--until STEP``;
@@ -139,6 +141,85 @@ def _reconstruct(args) -> None:
         print(f"wrote {args.animation}")
 
 
+BASELINE_EPILOG = INPUT_FORMATS + """
+
+BMM needs every point in every frame (no missing points) and the frames in temporal order (the
+sign of each camera is fixed against the previous frame's).
+
+--K: the number of basis shapes. Default: the smallest K whose rank-3K truncation of the
+centred tracks leaves at most 0.1 % of their Frobenius norm (no ground truth used), at most
+what the tracks allow (3K <= min(2F, P - 1), 5K(K+1)/2 <= 2F).
+
+output (.npz; F frames, P points; input units, camera frame of the input):
+  S (F, P, 3)            the reconstruction: x, y are the input up to reprojection_error (BMM
+                         truncates its shapes to K bases), z the depth (centred per frame; its
+                         global sign is NRSfM's ambiguity)
+  S_world (F, P, 3)      the same shapes in BMM's own world frame: S = S_world @ rotations^T + centroid
+  W (F, P, 2), mask      the input
+  rotations (F, 3, 3)    per-frame camera rotations
+  reprojection_error (F) mean distance of the input points to the reconstruction's x, y
+  scale (F), centroid (F, 2)  the normalisation that was undone (one scale for the sequence)
+  K, converged           the rank used; whether every iterative step met its tolerance
+With ground truth in the tracks (.npz S, Akhter .mat), the Akhter/Dai metric and e3D are printed.
+optional: --csv, --png, --animation as for reconstruct
+"""
+
+
+def _baseline(args) -> None:
+    import time
+    import warnings
+
+    import numpy as np
+
+    from . import atomic, export, metrics
+    from .baselines.bmm import RANK_RESIDUAL, BMMNotConverged, bmm
+    from .plots import sequence_edges
+    from .data.tracks import load_sequence
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must name an .npz file (got {out})")
+    if args.K is not None and args.K < 1:
+        raise ConfigError(f"--K must be >= 1 (got {args.K})")
+    sequence = load_sequence(args.tracks)
+    started = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", BMMNotConverged)
+        result = bmm(sequence, args.K)
+    for w in caught:
+        print(f"nrsfm baseline: warning: {w.message}", file=sys.stderr)
+    seconds = time.perf_counter() - started
+    how = "--K" if args.K is not None else f"default: rank-3K residual <= {RANK_RESIDUAL:.1%}"
+    print(f"BMM on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} points), K = {result.K} ({how}), "
+          f"{seconds:.1f} s{'' if result.converged else ', NOT CONVERGED (see the warnings)'}", file=sys.stderr)
+    F = sequence.n_frames
+    offset = np.concatenate([result.centroid, np.zeros((F, 1))], 1)[:, None]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.save_npz(out, S=result.S + offset, S_world=result.S_world, W=sequence.W, mask=sequence.mask,
+                    rotations=result.rotations, reprojection_error=result.reprojection_error,
+                    scale=np.full(F, result.diagnostics["scale"]), centroid=result.centroid, K=np.array(result.K),
+                    converged=np.array(result.converged), source=np.array(str(args.tracks)),
+                    model=np.array(f"bmm K={result.K}"))
+    error = result.reprojection_error
+    print(f"wrote {out}: S {result.S.shape}, mean reprojection error {error.mean():.4g} (input units)")
+    if sequence.S is not None:
+        akhter = metrics.akhter_error(result.S, sequence.S)
+        line = (f"against the ground truth: Akhter/Dai {akhter:.4f} (camera frame), "
+                f"e3D {metrics.e3d(result.S, sequence.S, 'orthogonal'):.4f} (per-frame orthogonal alignment)")
+        if "S_world" in sequence.extras:  # Akhter et al.'s files: also Dai et al.'s own protocol
+            line += f", Akhter/Dai {metrics.akhter_error(result.S_world, sequence.extras['S_world']):.4f} (world frame)"
+        print(line)
+    edges = sequence_edges(sequence)
+    S = result.S + offset
+    if args.csv:
+        export.write_csv(args.csv, S, sequence.mask)
+        print(f"wrote {args.csv}")
+    if args.png and export.write_png(args.png, S, edges):
+        print(f"wrote {args.png}")
+    if args.animation and export.write_animation(args.animation, S, edges):
+        print(f"wrote {args.animation}")
+
+
 def _add_training_options(p, resume: bool = True) -> None:
     p.add_argument("--config", help="a bundled config's name (e.g. akhter, paper; a wrong name lists them) or a JSON "
                                     "file of config keys (below)")
@@ -176,6 +257,18 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--animation", help="also write a .gif (or .mp4) of the moving skeleton")
     _add_training_options(r, resume=False)
     _add_common(r)
+    b = sub.add_parser("baseline", help="2-D tracks in, a classical (untrained) 3-D reconstruction out",
+                       formatter_class=raw, epilog=BASELINE_EPILOG,
+                       description="Reconstruct 3-D from complete 2-D tracks with a classical NRSfM method: bmm = Dai, "
+                                   "Li and He, 'A Simple Prior-free Method for Non-Rigid Structure-from-Motion "
+                                   "Factorization', CVPR 2012 (docs/nrsfm.md).")
+    b.add_argument("tracks", help="the 2-D tracks (.npz, .csv, .json, .mat, .bvh) or a bundled name (akhter_drink)")
+    b.add_argument("--method", choices=("bmm",), default="bmm", help="the method (default %(default)s)")
+    b.add_argument("--K", type=int, help="the number of basis shapes (default: from the data, below)")
+    b.add_argument("--out", required=True, help="the reconstruction .npz to write")
+    b.add_argument("--csv", help="also write frame,point,X,Y,Z,observed rows")
+    b.add_argument("--png", help="also write a front and side view of the middle frame")
+    b.add_argument("--animation", help="also write a .gif (or .mp4) of the moving skeleton")
     t = sub.add_parser("train", help="train one configuration", formatter_class=raw,
                        epilog="config keys (JSON in --config files, or --set KEY=VALUE), with defaults:\n" + help_text()
                        + "\n\n" + INPUT_FORMATS + "\n\nA run checkpoints every checkpoint_every steps, every "
@@ -230,6 +323,8 @@ def main(argv=None) -> None:
 def _run(args) -> None:
     if args.command == "reconstruct":
         _reconstruct(args)
+    elif args.command == "baseline":
+        _baseline(args)
     elif args.command == "train":
         _train(args)
     elif args.command == "eval":

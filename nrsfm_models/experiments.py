@@ -52,6 +52,7 @@ BMM = {"drink": 0.0266, "pickup": 0.1731, "yoga": 0.1150, "stretch": 0.1034, "da
 # the K (basis shapes) Dai et al. hand-picked per sequence for those numbers (their code's NRSFM_example.m), and
 # the sequence whose score they take in the camera frame (rotStruct = 1: dance has one fixed camera)
 BMM_K = {"drink": 12, "pickup": 12, "yoga": 10, "stretch": 11, "dance": 10}
+BMM_ROTATION = {"drink": 0.0071, "pickup": 0.1210, "yoga": 0.0883, "stretch": 0.0676}  # their rotation errors, same K
 BMM_CAMERA_FRAME = ("dance",)
 
 
@@ -77,7 +78,21 @@ def measured_bmm(name: str, K: int = None, **options) -> dict:
     return {"K": result.K, "akhter_error": metrics.akhter_error(result.S, sequence.S),
             "akhter_error_dai": metrics.akhter_error(dai_pred, world),
             "e3d_orthogonal": metrics.e3d(result.S, sequence.S, "orthogonal"),
+            "camera_row_error": camera_row_error(result.rotations, sequence.cameras),
             "converged": result.converged, "seconds": result.diagnostics["seconds"], "diagnostics": result.diagnostics}
+
+
+def camera_row_error(rotations, cameras) -> float:
+    """Mean over frames of |R_i[:2] - C_i O|_F, the recovered camera rows (F, 3, 3) against the
+    true ones (F, 2, 3) after the one O in O(3) that fits them best (a reflection allowed: the
+    global depth ambiguity). Our diagnostic; Dai et al.'s "rotation error" comes from Akhter et
+    al.'s compareRotations, whose definition we have not checked against this one."""
+    import numpy as np
+
+    rows = np.asarray(rotations)[:, :2]
+    cameras = np.asarray(cameras)
+    U, _, Vt = np.linalg.svd(np.einsum("fji,fjk->ik", cameras, rows))
+    return float(np.linalg.norm(rows - cameras @ (U @ Vt), axis=(1, 2)).mean())
 
 
 def _slug(text: str) -> str:

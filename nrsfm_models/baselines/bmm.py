@@ -12,14 +12,16 @@ combination of K basis shapes. Stacked, W (2F x P) = Pi B with Pi (2F x 3K), Pi_
    c_ik R_i has two orthogonal rows of equal length. In Q_k = G_k G_k^T these conditions are
    linear (a^T Q a = b^T Q b, a^T Q b = 0 for the rows a, b of Pi^_i), so Q_k lies in the null
    space of a 2F x 3K(3K+1)/2 matrix, which has dimension 2K^2 - K (Xiao and Kanade's
-   ambiguity, proved by Akhter et al. 2009 to be harmless). Dai et al.'s observation: among the
-   members of that space the *positive semidefinite rank-3* ones are exactly the valid Q_k, and
-   minimising the trace norm over the PSD members (normalised to exclude 0) finds one, without
-   any prior on the shapes. Solved here by ADMM (:func:`_trace_norm_psd`); G_k is the rank-3
-   factor of the result, then refined by Gauss-Newton on the orthonormality residuals (as
-   Dai et al.'s code refines its SDP solution). R_i is the orthonormal 2 x 3 nearest to
-   Pi^_i G_k; its sign is fixed frame by frame (the paper's code: consecutive cameras turn by
-   less than 90 degrees), so frames must be in temporal order.
+   ambiguity; Akhter et al. 2009 showed it harmless for the rotations). Dai et al.'s
+   observation: the valid Q_k are the positive semidefinite rank-3 members of that space, and
+   minimising the trace norm over it (normalised to exclude 0) finds one without any prior on
+   the shapes. Solved here by ADMM (:func:`_trace_norm`); on real tracks the minimiser is not
+   exactly rank 3, so G_k is refined by Levenberg-Marquardt on the same orthonormality
+   equations at rank 3 (as Dai et al.'s code refines its SDP solution), started from each
+   triple of the minimiser's leading eigenvectors, the lowest residual kept
+   (:func:`corrective_triple`). R_i is the orthonormal 2 x 3 nearest to Pi^_i G_k; its sign is
+   fixed frame by frame (the paper's code: consecutive cameras turn by less than 90 degrees),
+   so frames must be in temporal order; the world frame is the first camera's.
 3. **Shape.** Given the R_i, min ||S#||_* subject to W = R S, where S# (F x 3P) holds frame i's
    X, Y, Z rows side by side: S# has rank K while the usual 3F x P arrangement has rank 3K, so
    its nuclear norm is the convex surrogate of the K-basis model. The constraint is solved
@@ -28,9 +30,9 @@ combination of K basis shapes. Stacked, W (2F x P) = Pi B with Pi (2F x 3K), Pi_
    (:func:`_nuclear_norm_shapes`). As in Dai et al.'s code, S# is finally truncated to rank K
    (``project_rank``; it costs a small reprojection error, reported).
 
-Ambiguities left, as in every orthographic NRSfM: one global rotation (the world frame of
-``S_world``), one global depth reflection of ``S`` (camera frame), and the scale of each
-basis coefficient (absorbed in S_world).
+Ambiguities left, as in every orthographic NRSfM: one global rotation (fixed here: the world
+frame of ``S_world`` is the first camera's) and one global depth reflection of ``S`` (camera
+frame); without temporal order, also one depth reflection per frame (the sign rule above).
 """
 from __future__ import annotations
 
@@ -108,8 +110,9 @@ def _tracks(W_or_tracks) -> np.ndarray:
         hint = " (a paper-layout 2F x P matrix M is M.reshape(F, 2, P).transpose(0, 2, 1))" if W.ndim == 2 else ""
         raise ConfigError(f"bmm: W_or_tracks must have shape (F, P, 2); got {W.shape}{hint}")
     if not np.isfinite(W).all():
-        raise DataError(f"bmm: W_or_tracks has {int((~np.isfinite(W)).sum())} non-finite value(s); BMM needs every point "
-                        "in every frame (complete tracks)")
+        bad = int((~np.isfinite(W)).sum())
+        raise DataError(f"bmm: W_or_tracks has {bad} non-finite value(s); BMM needs every point in every frame "
+                        "(complete tracks)")
     return W
 
 
@@ -276,24 +279,57 @@ def _orthonormality_jacobian(Pi: np.ndarray, G: np.ndarray) -> np.ndarray:
     return (np.concatenate([dn1 - dn2, 2 * dm12]) - np.outer(values / scale, dscale)) / scale
 
 
-def _refine_triple(Pi: np.ndarray, G: np.ndarray, max_iter: int, tol: float) -> tuple:
-    from scipy.optimize import least_squares
+def _levenberg_marquardt(fun, jac, x: np.ndarray, max_iter: int, tol: float) -> tuple:
+    """min |fun(x)|^2 by Levenberg-Marquardt (damping lam * (diag(J^T J) + 1e-12 max), so the
+    scale and rotation gauge of G, where J^T J is singular, stay harmless). Converged when a
+    nearly undamped (Gauss-Newton) step lowers the cost by less than ``tol`` relative, when the
+    RMS residual is below 1e-14 (``fun`` is scale-free here; on noise-free tracks progress along
+    the ambiguity directions, where the residual is flat to first order, stalls near 3e-15),
+    or when no step lowers the cost at all; a heavily damped small step is not
+    taken for convergence. In NumPy rather than SciPy's MINPACK: that one's results varied
+    from call to call with identical inputs (SciPy 1.17, these residuals: the ends differed by
+    up to 1e-7 in the rotations), which made bmm() unrepeatable."""
+    r = fun(x)
+    cost = float(r @ r)
+    lam, evaluations, converged = 1e-3, 1, False
+    for it in range(1, max_iter + 1):
+        J = jac(x)
+        H, g = J.T @ J, J.T @ r
+        damping = np.diag(H) + 1e-12 * np.diag(H).max() + 1e-300
+        while True:
+            step = np.linalg.solve(H + lam * np.diag(damping), -g)
+            x_new = x + step
+            r_new = fun(x_new)
+            evaluations += 1
+            cost_new = float(r_new @ r_new)
+            if cost_new <= cost:
+                break
+            lam *= 4.0
+            if lam > 1e16:  # no step lowers the cost: a minimum to rounding
+                return x, {"iterations": it, "evaluations": evaluations, "converged": True}
+        stalled = cost - cost_new <= tol * cost and lam <= 1e-3
+        x, r, cost = x_new, r_new, cost_new
+        lam = max(lam / 4.0, 1e-12)
+        if stalled or cost <= len(r) * 1e-28:  # scale-free residuals: 1e-14 RMS is as far as it gets
+            converged = True
+            break
+    return x, {"iterations": it, "evaluations": evaluations, "converged": converged}
 
+
+def _refine_triple(Pi: np.ndarray, G: np.ndarray, max_iter: int, tol: float) -> tuple:
     shape = G.shape
     before = float(np.sqrt(np.mean(_orthonormality_residuals(Pi, G) ** 2)))
-    fit = least_squares(lambda g: _orthonormality_residuals(Pi, g.reshape(shape)), G.ravel(),
-                        jac=lambda g: _orthonormality_jacobian(Pi, g.reshape(shape)), method="lm",
-                        xtol=tol, ftol=tol, gtol=tol, max_nfev=max_iter)
-    G_new = fit.x.reshape(shape)
-    G_new *= np.linalg.norm(G) / np.linalg.norm(G_new)  # the residuals ignore the scale of G
-    after = float(np.sqrt(np.mean(fit.fun ** 2)))
-    # MINPACK's status 1-4: a tolerance met; 0: the evaluation limit
-    return G_new, {"evaluations": int(fit.nfev), "converged": bool(fit.status > 0), "status": int(fit.status),
-                   "rms_residual_before": before, "rms_residual_after": after}
+    x, info = _levenberg_marquardt(lambda g: _orthonormality_residuals(Pi, g.reshape(shape)),
+                                   lambda g: _orthonormality_jacobian(Pi, g.reshape(shape)), G.ravel(), max_iter, tol)
+    G_new = x.reshape(shape)
+    G_new = G_new * (np.linalg.norm(G) / np.linalg.norm(G_new))  # the residuals ignore the scale of G
+    info["rms_residual_before"] = before
+    info["rms_residual_after"] = float(np.sqrt(np.mean(_orthonormality_residuals(Pi, G_new) ** 2)))
+    return G_new, info
 
 
 def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float = 1e-7, refine: bool = True,
-                      refine_max_iter: int = 2000, refine_tol: float = 1e-12) -> tuple:
+                      refine_max_iter: int = 500, refine_tol: float = 1e-12) -> tuple:
     """G_k (3K x 3) from Pi^ (2F x 3K): Dai et al.'s trace-norm minimisation over the
     orthonormality null space (:func:`_trace_norm`), its PSD rank-3 part, then (``refine``)
     Levenberg-Marquardt on the orthonormality residuals of G (:func:`_orthonormality_residuals`).
@@ -330,7 +366,11 @@ def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float 
         for triple in itertools.combinations(top, 3):
             start = V[:, list(triple)] * np.sqrt(lam[list(triple)])
             fits.append(_refine_triple(Pi, start, refine_max_iter, refine_tol) + (triple,))
-        G, info["refine"], triple = min(fits, key=lambda fit: fit[1]["rms_residual_after"])
+        # the first start within 1 % of the lowest residual: on noise-free data every start reaches
+        # ~1e-16, and an argmin over rounding noise would pick a different (equally valid) triple
+        # from one call to the next
+        lowest = min(fit[1]["rms_residual_after"] for fit in fits)
+        G, info["refine"], triple = next(fit for fit in fits if fit[1]["rms_residual_after"] <= 1.01 * lowest + 1e-15)
         info["refine"]["start"] = list(triple)
         info["refine"]["starts"] = len(fits)
         info["refine"]["unconverged_starts"] = sum(not fit[1]["converged"] for fit in fits)
@@ -356,7 +396,10 @@ def rotations_from_triple(Pi: np.ndarray, G: np.ndarray) -> tuple:
         if np.sum(R[i] * R[i - 1]) < np.sum((flip * R[i]) * R[i - 1]):  # tr(R_i^T R_{i-1}) vs the flipped one
             R[i] = flip * R[i]
             coef[i] = -coef[i]
-    return R, coef
+    # the global rotation is free (G_k -> G_k O leaves every residual unchanged, and the refinement
+    # ends anywhere on that orbit, differently from one call to the next at rounding level): fix
+    # it so that the world frame is the first camera's, R_0 = I
+    return R @ R[0].T, coef
 
 
 # ---------------------------------------------------------------------------------------------
@@ -444,6 +487,34 @@ def _project_rank(S: np.ndarray, K: int) -> np.ndarray:
     return _unsharp((U[:, :K] * s[:K]) @ Vh[:K])
 
 
+def shapes_from_rotations(W_or_tracks, rotations: np.ndarray, K: int, *, project_rank: bool = True,
+                          max_iter: int = 5000, tol: float = 1e-5) -> tuple:
+    """BMM's shape step alone, for known cameras ``rotations`` (F, 3, 3; only the first two rows
+    of each are used): (S_world (F, P, 3) with S_i = S_world_i @ R_i^T in the camera frame, info).
+    bmm() calls it with its recovered rotations; given the true ones it measures what the shape
+    step loses by itself."""
+    W = _tracks(W_or_tracks)
+    R = np.asarray(rotations, dtype=np.float64)
+    if R.shape != (W.shape[0], 3, 3):
+        raise ConfigError(f"bmm: rotations must have shape (F, 3, 3) = ({W.shape[0]}, 3, 3); got {R.shape}")
+    K = _check_rank(K, *W.shape[:2])
+    rows = R[:, :2]
+    if not np.allclose(rows @ rows.transpose(0, 2, 1), np.eye(2), atol=1e-8):
+        raise ConfigError("bmm: the first two rows of every rotation must be orthonormal")
+    R = np.concatenate([rows, np.cross(rows[:, 0], rows[:, 1])[:, None]], axis=1)
+    Wc = W - W.mean(1, keepdims=True)
+    scale = float(np.sqrt(np.mean(Wc ** 2)))
+    if scale == 0.0:
+        raise DataError("bmm: W_or_tracks is a single point per frame (every frame's points coincide)")
+    t = time.perf_counter()
+    S_world, info = _nuclear_norm_shapes(Wc / scale, R, max_iter, tol)  # tolerances assume unit-size data
+    if project_rank:
+        S_world = _project_rank(S_world, K)
+    info["project_rank"] = project_rank
+    info["seconds"] = time.perf_counter() - t
+    return S_world * scale, info
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -455,9 +526,13 @@ def bmm(W_or_tracks, K: int = None, *, project_rank: bool = True, refine: bool =
     ``W_or_tracks``: a :class:`~nrsfm_models.data.Sequence` (every point observed) or an
     (F, P, 2) array of image coordinates (frames in temporal order: the sign of each camera is
     fixed against the previous frame). ``K``: the number of basis shapes (default
-    :func:`default_rank`, from the data alone). The trace-norm and nuclear-norm ADMMs stop at
-    relative primal and dual residuals below ``corrective_tol`` / ``shape_tol``; one that
-    reaches its iteration limit instead warns (BMMNotConverged) and leaves ``converged`` False.
+    :func:`default_rank`, from the data alone). ``project_rank``: truncate S# to rank K at the
+    end, as Dai et al.'s code does; ``refine``: the Levenberg-Marquardt refinement of the
+    corrective triple (without it, the trace-norm solution's top three eigenvectors). The
+    trace-norm and nuclear-norm ADMMs stop at relative primal and dual residuals below
+    ``corrective_tol`` / ``shape_tol``, the refinement at a relative cost decrease of 1e-12; a
+    step that reaches its iteration limit instead warns (BMMNotConverged) and leaves
+    ``converged`` False. Deterministic: the same input gives the same output, bit for bit.
     """
     started = time.perf_counter()
     W = _tracks(W_or_tracks)
@@ -487,14 +562,8 @@ def bmm(W_or_tracks, K: int = None, *, project_rank: bool = True, refine: bool =
     diagnostics["corrective"]["seconds"] = time.perf_counter() - t
     diagnostics["corrective"]["coefficient_min_over_median"] = float(np.abs(coef).min() / np.median(np.abs(coef)))
 
-    t = time.perf_counter()
-    S_world, diagnostics["shape"] = _nuclear_norm_shapes(Wn, R, shape_max_iter, shape_tol)
-    if project_rank:
-        S_world = _project_rank(S_world, K)
-    diagnostics["shape"]["seconds"] = time.perf_counter() - t
-    diagnostics["shape"]["project_rank"] = project_rank
-
-    S_world = S_world * scale
+    S_world, diagnostics["shape"] = shapes_from_rotations(W, R, K, project_rank=project_rank,
+                                                          max_iter=shape_max_iter, tol=shape_tol)
     S = np.einsum("fij,fpj->fpi", R, S_world)
     reprojection = np.linalg.norm(S[..., :2] - Wc, axis=-1).mean(1)
     steps = {"trace-norm corrective step": diagnostics["corrective"]["trace_norm"],
