@@ -14,11 +14,14 @@ whatever threads NumPy's BLAS was given (run with OMP_NUM_THREADS=1 to match the
 Writes benchmarks/results/bmm_validation.{md,json}. Run:
     OMP_NUM_THREADS=1 python benchmarks/bmm_validation.py [--K-max 13] [--sequences drink ...]
         [--json PATH] [--no-write]
+    python benchmarks/bmm_validation.py --render benchmarks/results/bmm_validation.json  # the text only
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+from pathlib import Path
 
 import harness  # first: puts the in-tree package on sys.path
 import numpy as np
@@ -103,7 +106,11 @@ def markdown(results: dict, env: dict) -> str:
         published = f"{BMM_ROTATION[name]:.4f}" if name in BMM_ROTATION else "n/a"
         lines.append(f"| {name} | {r['dai_K']} | {run['camera_row_error']:.4f} | {published} | "
                      f"{run['akhter_error_dai']:.4f} | {r['true_cameras_akhter_error_dai']:.4f} |")
-    lines += ["",
+    lines += ["", "The refinement is not what falls short: started from the least-squares triple of the true cameras "
+              "(camera rows 0.0065 on yoga, 0.0081 on pickup), it ends in the same minimum as `bmm()` (0.1091, 0.1429; "
+              "measured once, not by this script). The minimiser of the orthonormality residual itself lies that far "
+              "from the truth on these tracks. Dance has one fixed camera (its W is rows Y, Z of S): BMM's per-frame "
+              "cameras absorb the dancer's own turning, so its two camera columns do not measure an error.", "",
               "## K sweep (Dai protocol / camera frame)", "",
               "| K | " + " | ".join(results) + " |", "|---:|" + "---:|" * len(results)]
     Ks = sorted({K for r in results.values() for K in r["runs"]})
@@ -124,8 +131,17 @@ def main() -> None:
     parser.add_argument("--K-min", type=int, default=2)
     parser.add_argument("--K-max", type=int, default=13, help="the sweep's largest K (capped per sequence by "
                                                                "max_rank; default %(default)s)")
+    parser.add_argument("--render", type=Path, metavar="JSON", help="rebuild the markdown from a saved "
+                                                                      "bmm_validation.json instead of measuring")
     harness.add_standard_arguments(parser)
     args = parser.parse_args()
+    if args.render:
+        payload = json.loads(args.render.read_text())
+        results, env = payload["results"], payload["environment"]
+        for r in results.values():
+            r["runs"] = {int(K): run for K, run in r["runs"].items()}
+        harness.write_results("bmm_validation", markdown=markdown(results, env), no_write=args.no_write)
+        return
     run = harness.Run()
     results = {name: sweep(name, args.K_min, args.K_max) for name in args.sequences}
     env = run.environment(omp_num_threads=os.environ.get("OMP_NUM_THREADS"), minutes=run.elapsed_s / 60)

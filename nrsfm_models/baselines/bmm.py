@@ -204,9 +204,10 @@ def _trace_norm(N: np.ndarray, c: np.ndarray, d: int, index, max_iter: int, tol:
     (c = svec(C)), by ADMM on Q (affine set) = Z (trace-norm prox: soft-thresholded
     eigenvalues). Returns (Z, info).
 
-    Without noise the minimiser is PSD and its trace norm its trace. Real tracks are not exactly
-    rank 3K, the computed null space only approximates the true one, and it need not hold any
-    PSD member at all (on pickup, K = 12, min tr(Q) over the PSD members stalls at a relative
+    On noise-free synthetic tracks the minimiser came out PSD, but of rank 4, not 3 (lambda_4 at
+    1-17 % of lambda_3), hence the refinement that follows. Real tracks are not exactly rank
+    3K, the computed null space only approximates the true one, and it need not hold any PSD
+    member at all (on pickup, K = 12, min tr(Q) over the PSD members stalls at a relative
     infeasibility of 1.5e-2), so, like Dai et al.'s SDP (which bounds the trace norm through
     [X Q; Q^T Y] >= 0, Q itself unconstrained), the PSD constraint is left to the rank-3
     extraction that follows."""
@@ -258,8 +259,8 @@ def _orthonormality_residuals(Pi: np.ndarray, G: np.ndarray) -> np.ndarray:
 
     One scale for all frames, not one per frame: dividing each frame by its own |m1|^2 + |m2|^2
     (a frame's relative error) has many more local minima (yoga, K = 10: from the trace-norm
-    start it stalled at an RMS residual 14x the minimum found this way, and 12 random starts
-    did no better)."""
+    start it stalled at an RMS residual 14x the minimum found this way, and the best of 12
+    random starts at 6x)."""
     M = (Pi @ G).reshape(-1, 2, 3)
     n1, n2, m12 = (M[:, 0] ** 2).sum(1), (M[:, 1] ** 2).sum(1), (M[:, 0] * M[:, 1]).sum(1)
     scale = (n1 + n2).mean() + 1e-300
@@ -335,8 +336,8 @@ def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float 
     Levenberg-Marquardt on the orthonormality residuals of G (:func:`_orthonormality_residuals`).
     The normalisation that excludes Q = 0 is <C, Q> = 1 with C = Pi^T Pi / 2F (the rows of
     Pi^_i G_k have mean squared length 1): unlike the code's sum of null-space coordinates it
-    does not depend on the null-space basis, and on yoga and stretch it gave the lower residuals
-    and rotation errors of the two."""
+    does not depend on the null-space basis, and on yoga (K = 9, 10, 12) it gave the lower
+    residuals and camera errors of the two."""
     d = 3 * K
     index = _svec_index(d)
     A = _orthonormality_rows(Pi, index)
@@ -359,8 +360,8 @@ def corrective_triple(Pi: np.ndarray, K: int, max_iter: int = 20000, tol: float 
     if refine:
         # the trace-norm solution is rarely rank 3 on real tracks (lambda_4 / lambda_3 near 1), so its
         # top three eigenvectors are only one plausible start: refine from every triple of the top
-        # five and keep the lowest residual (yoga, K = 12: the top three end in a local minimum
-        # with 4x the residual and ten times the rotation error of (0, 1, 3)'s)
+        # five and keep the lowest residual (yoga, K = 12: from the top three alone the residual
+        # ends 4.5x higher and the Akhter/Dai error at 1.40 instead of 0.138)
         top = [i for i in range(min(REFINE_EIGENVECTORS, d)) if lam[i] > 0]
         fits = []
         for triple in itertools.combinations(top, 3):
