@@ -115,3 +115,11 @@ def register_batching_rule(qualname: str) -> None:
         return (results[0], dims[0]) if single else (tuple(results), tuple(dims))
 
     torch.library.register_vmap(qualname, rule)
+
+
+def register_op_pair(forward: str, backward: str, first_order, second_order, public: str) -> None:
+    """An op and its backward op: each one's reverse mode (``(backward_fn, setup_context)``
+    pairs) with the forward-mode guard, and both batching rules."""
+    for name, (fn, setup) in ((forward, first_order), (backward, second_order)):
+        register_op_autograd(f"procrustes::{name}", fn, setup, public)
+        register_batching_rule(f"procrustes::{name}")

@@ -144,11 +144,18 @@ def differentiable_op(spec: _OpSpec, name: str):
             ctx.save_for_forward(*tensors)
 
         @staticmethod
-        def backward(ctx, *gg):
+        def _first_order(ctx):
+            """(grads, tensors, the first-order VJP as a smooth function, its varying inputs, its
+            float64 primals) at this node's saved inputs."""
             saved = ctx.saved_tensors
             grads, tensors = saved[:n_d], saved[n_d:n_d + n_t]
             fn, varying = spec.first_order(n_d, tensors, ctx.statics)
             primals = tuple(_wide(g) for g in grads) + tuple(_wide(tensors[i]) for i in varying)
+            return grads, tensors, fn, varying, primals
+
+        @staticmethod
+        def backward(ctx, *gg):
+            grads, tensors, fn, varying, primals = Backward._first_order(ctx)
             _, pull = torch.func.vjp(fn, *primals)
             out = pull(tuple(_wide(gg[slots.index(i)]) for i in varying))
             d_tensors = [None] * n_t
@@ -159,12 +166,10 @@ def differentiable_op(spec: _OpSpec, name: str):
 
         @staticmethod
         def jvp(ctx, *tangents):
-            saved = ctx.saved_tensors
             if spec.custom_backward_jvp is not None:
+                saved = ctx.saved_tensors
                 return spec.custom_backward_jvp(tangents[: len(saved)], saved, ctx.statics)
-            grads, tensors = saved[:n_d], saved[n_d:n_d + n_t]
-            fn, varying = spec.first_order(n_d, tensors, ctx.statics)
-            primals = tuple(_wide(g) for g in grads) + tuple(_wide(tensors[i]) for i in varying)
+            grads, tensors, fn, varying, primals = Backward._first_order(ctx)
             dirs = tuple(tangents[:n_d]) + tuple(tangents[n_d + i] for i in varying)
             dirs = tuple(_wide(d) for d in _zeros_where_none(dirs, primals))
             out = linearized(fn, primals, dirs)

@@ -11,8 +11,7 @@ import torch
 from .. import _layout, _library
 from .. import reference as oracle
 from ..reference_gpa import centre_frames, pose_outputs, special_polar
-from ._autograd import (contiguous_outputs, differentiate, first_order_grads, or_zeros, register_batching_rule,
-                        register_op_autograd)
+from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros, register_op_pair
 from ._functional import _OpSpec, differentiable_op
 from .special_procrustes import polar_vjp_from_factors
 
@@ -124,10 +123,7 @@ def _double_backward(ctx, gg_S, gg_w):
     return grads[0], grads[1], grads[2], grads[3], d_w, None, None, None
 
 
-register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.gpa(backward='one_step')")
-register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.gpa(backward='one_step')")
-register_batching_rule(f"procrustes::{FORWARD}")
-register_batching_rule(f"procrustes::{BACKWARD}")
+register_op_pair(FORWARD, BACKWARD, (_backward, _setup), (_double_backward, _backward_setup), "procrustes.gpa(backward='one_step')")
 
 # The public route (every autodiff mode and torch.func transform): procrustes/ops/_functional.py.
 SPEC = _OpSpec(

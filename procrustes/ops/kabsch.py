@@ -9,8 +9,7 @@ import torch
 
 from .. import _layout, _library
 from .. import reference as oracle
-from ._autograd import (contiguous_outputs, differentiate, first_order_grads, or_zeros, register_batching_rule,
-                        register_op_autograd)
+from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros, register_op_pair
 from ._functional import _OpSpec, differentiable_op
 from .special_procrustes import polar_vjp_from_factors, special_procrustes
 
@@ -159,10 +158,7 @@ def _double_backward(ctx, gg_X, gg_Y, gg_w):
     return d_gR, d_gt, d_gs, d_X, d_Y, d_w, None, None, None, None, None
 
 
-register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.kabsch")
-register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.kabsch")
-register_batching_rule(f"procrustes::{FORWARD}")
-register_batching_rule(f"procrustes::{BACKWARD}")
+register_op_pair(FORWARD, BACKWARD, (_backward, _setup), (_double_backward, _backward_setup), "procrustes.kabsch")
 
 # The public route (every autodiff mode and torch.func transform): procrustes/ops/_functional.py.
 SPEC = _OpSpec(

@@ -11,7 +11,7 @@ import torch
 
 from .. import _layout, _library
 from .. import reference as oracle
-from ._autograd import contiguous_outputs, differentiate, or_zeros, register_batching_rule, register_op_autograd
+from ._autograd import contiguous_outputs, differentiate, or_zeros, register_op_pair
 from ._functional import _OpSpec, differentiable_op, linearized
 
 # Same constant as csrc/core/polar3.h: eps = POLAR_DAMPING * ||M||_F.
@@ -139,10 +139,7 @@ def _double_backward(ctx, grad_grad_M):
     return d_grad_R, d_M, None, None, None
 
 
-register_op_autograd(f"procrustes::{FORWARD}", _backward, _setup, "procrustes.special_procrustes")
-register_op_autograd(f"procrustes::{BACKWARD}", _double_backward, _backward_setup, "procrustes.special_procrustes")
-register_batching_rule(f"procrustes::{FORWARD}")
-register_batching_rule(f"procrustes::{BACKWARD}")
+register_op_pair(FORWARD, BACKWARD, (_backward, _setup), (_double_backward, _backward_setup), "procrustes.special_procrustes")
 
 
 # ---------------------------------------------------------------------------------------------
