@@ -81,16 +81,6 @@ class BMMResult:
 # input
 
 
-
-def _admm_converged(x, z, z_now, z_old, u, rho, tol, n) -> bool:
-    """Boyd et al.'s stopping rule: primal residual |x - z| and dual residual rho |z_now - z_old|
-    both below tol times their natural scales (absolute floor 1e-3 sqrt(n))."""
-    primal = float(np.linalg.norm(x - z))
-    dual = rho * float(np.linalg.norm(z_now - z_old))
-    eps_pri = tol * (np.sqrt(n) * 1e-3 + max(np.linalg.norm(x), np.linalg.norm(z)))
-    eps_dual = tol * (np.sqrt(n) * 1e-3 + rho * np.linalg.norm(u))
-    return primal <= eps_pri and dual <= eps_dual
-
 def _svd(X: np.ndarray, compute_uv: bool = True, full_matrices: bool = False):
     """The SVD (thin by default); LAPACK's divide-and-conquer driver (NumPy's) fails to converge on the odd
     well-conditioned matrix (seen in the shape ADMM), so those fall back to the QR driver."""
@@ -244,7 +234,11 @@ def _trace_norm(N: np.ndarray, c: np.ndarray, d: int, index, max_iter: int, tol:
         z_old = z
         z = prox(x + u, 1.0 / rho)
         u += x - z
-        if _admm_converged(x, z, z, z_old, u, rho, tol, n):
+        r = float(np.linalg.norm(x - z))
+        s = rho * float(np.linalg.norm(z - z_old))
+        eps_pri = tol * (np.sqrt(n) * 1e-3 + max(np.linalg.norm(x), np.linalg.norm(z)))
+        eps_dual = tol * (np.sqrt(n) * 1e-3 + rho * np.linalg.norm(u))
+        if r <= eps_pri and s <= eps_dual:
             break
         if it % 10 == 0:  # residual balancing (Boyd et al. 2011, 3.4.1)
             if r > 10 * s:
@@ -470,7 +464,11 @@ def _nuclear_norm_shapes(Wc: np.ndarray, R: np.ndarray, max_iter: int, tol: floa
         z = lower(X_relaxed - A + U)
         Y = A + lift(z)
         U += X_relaxed - Y
-        if _admm_converged(X, Y, z, z_old, U, rho, tol, n):
+        r = float(np.linalg.norm(X - Y))
+        dual = rho * float(np.linalg.norm(z - z_old))
+        eps_pri = tol * (np.sqrt(n) * 1e-3 + max(np.linalg.norm(X), np.linalg.norm(Y)))
+        eps_dual = tol * (np.sqrt(n) * 1e-3 + rho * np.linalg.norm(U))
+        if r <= eps_pri and dual <= eps_dual:
             break
         if it % 10 == 0:
             if r > 10 * dual:
