@@ -4,7 +4,8 @@ small torch helpers the ops' reference kernels share.
 * ``*_svd``: the naive methods built on ``torch.linalg.svd`` (what users write by hand, and the
   benchmark baseline). Autograd through them is the generic SVD backward, which is NaN on
   repeated or vanishing singular values; the library never uses it for gradients.
-* helpers (``hat``, ``vee``, ``weighted_moments``, the damped reciprocals and solves).
+* helpers (``hat``, ``vee``, the zero-weight masks, ``weighted_moments``, the damped
+  reciprocals and solves).
 
 Each op's backward twin and smooth double-backward form live with the op, in
 ``procrustes.ops``. Shapes follow the flattened op convention but any leading dims work:
@@ -49,16 +50,36 @@ def _safe_reciprocal(x: torch.Tensor) -> torch.Tensor:
     return torch.where(positive, 1.0 / torch.where(positive, x, torch.ones_like(x)), torch.zeros_like(x))
 
 
+def zero_weight_masks(weights):
+    """Zero weights as masks (docs/api.md): (w, keep) with keep = (weights != 0) and w equal to
+    the weights but with gradient 0 where they are 0 (a mask is not a variable); (None, None)
+    for None. A NaN weight is not 0: it still poisons its item."""
+    if weights is None:
+        return None, None
+    keep = weights != 0
+    return torch.where(keep, weights, torch.zeros_like(weights)), keep
+
+
+def masked(keep, x):
+    """x (..., P, 3) with the points where ``keep`` (..., P) is False replaced by 0; x itself if
+    keep is None. Selected before any arithmetic: torch.where over a NaN branch would still give
+    NaN gradients (0 * NaN) to whatever produced it, and NaN * 0 in a sum is NaN too."""
+    return x if keep is None else torch.where(keep[..., None], x, torch.zeros_like(x))
+
+
 def weighted_moments(X, Y, weights):
     """Weight sum W, means, centred points, covariance M = sum w (y - ybar)(x - xbar)^T and
-    var(X) = sum w |x - xbar|^2. All weights zero: means are 0 (the documented convention)."""
-    w = torch.ones_like(X[..., 0]) if weights is None else weights
+    var(X) = sum w |x - xbar|^2. All weights zero: means are 0 (the documented convention).
+    Zero weights are masks: those points are 0 in the centred Xc, Yc and reach nothing, even
+    where their coordinates are NaN or Inf; the returned w has gradient 0 there."""
+    w, keep = zero_weight_masks(weights)
+    w = torch.ones_like(X[..., 0]) if w is None else w
     W = w.sum(-1)
     inv_W = _safe_reciprocal(W)
-    x_mean = (w[..., None] * X).sum(-2) * inv_W[..., None]
-    y_mean = (w[..., None] * Y).sum(-2) * inv_W[..., None]
-    Xc = X - x_mean[..., None, :]
-    Yc = Y - y_mean[..., None, :]
+    x_mean = (w[..., None] * masked(keep, X)).sum(-2) * inv_W[..., None]
+    y_mean = (w[..., None] * masked(keep, Y)).sum(-2) * inv_W[..., None]
+    Xc = masked(keep, X - x_mean[..., None, :])
+    Yc = masked(keep, Y - y_mean[..., None, :])
     M = (w[..., None] * Yc).mT @ Xc
     x_var = (w * Xc.square().sum(-1)).sum(-1)
     return w, W, x_mean, y_mean, Xc, Yc, M, x_var

@@ -1,8 +1,10 @@
 // Weighted Kabsch / Umeyama alignment of one point-set pair, forward and backward.
 //
 // Convention (points as rows): aligned = s * X R^T + t minimises sum_p w_p |s R x_p + t - y_p|^2.
-// Weights enter the objective once (not squared); a zero weight deletes the point. With all
-// weights zero the problem is empty and the result is R = I, t = 0, s = 1 with zero gradients.
+// Weights enter the objective once (not squared); a zero weight deletes the point: its
+// coordinates are masked (points.h), so even NaN or Inf there changes nothing, and its
+// gradients (coordinates and weight) are exactly 0. With all weights zero the problem is empty
+// and the result is R = I, t = 0, s = 1 with zero gradients.
 // Derivation of the backward: docs/derivations.md, section 3.
 #pragma once
 
@@ -44,12 +46,12 @@ PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y,
     const double wp = load_weight(w, p);
     negative = negative || wp < 0.0;
     W += wp;
-    sx0 += wp * static_cast<double>(X[3 * p]);
-    sx1 += wp * static_cast<double>(X[3 * p + 1]);
-    sx2 += wp * static_cast<double>(X[3 * p + 2]);
-    sy0 += wp * static_cast<double>(Y[3 * p]);
-    sy1 += wp * static_cast<double>(Y[3 * p + 1]);
-    sy2 += wp * static_cast<double>(Y[3 * p + 2]);
+    sx0 += wp * masked(wp, static_cast<double>(X[3 * p]));
+    sx1 += wp * masked(wp, static_cast<double>(X[3 * p + 1]));
+    sx2 += wp * masked(wp, static_cast<double>(X[3 * p + 2]));
+    sy0 += wp * masked(wp, static_cast<double>(Y[3 * p]));
+    sy1 += wp * masked(wp, static_cast<double>(Y[3 * p + 1]));
+    sy2 += wp * masked(wp, static_cast<double>(Y[3 * p + 2]));
   }
   const double inv_W = W > 0.0 ? 1.0 / W : 0.0;
   const double mx0 = sx0 * inv_W, mx1 = sx1 * inv_W, mx2 = sx2 * inv_W;
@@ -60,10 +62,13 @@ PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y,
   double var = 0.0;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    const double x0 = static_cast<double>(X[3 * p]) - mx0, x1 = static_cast<double>(X[3 * p + 1]) - mx1,
-                 x2 = static_cast<double>(X[3 * p + 2]) - mx2;
-    const double y0 = wp * (static_cast<double>(Y[3 * p]) - my0), y1 = wp * (static_cast<double>(Y[3 * p + 1]) - my1),
-                 y2 = wp * (static_cast<double>(Y[3 * p + 2]) - my2);
+    // Masked points centre to exactly 0, so nothing of them reaches the sums.
+    const double x0 = masked(wp, static_cast<double>(X[3 * p]) - mx0),
+                 x1 = masked(wp, static_cast<double>(X[3 * p + 1]) - mx1),
+                 x2 = masked(wp, static_cast<double>(X[3 * p + 2]) - mx2);
+    const double y0 = wp * masked(wp, static_cast<double>(Y[3 * p]) - my0),
+                 y1 = wp * masked(wp, static_cast<double>(Y[3 * p + 1]) - my1),
+                 y2 = wp * masked(wp, static_cast<double>(Y[3 * p + 2]) - my2);
     c00 += y0 * x0, c01 += y0 * x1, c02 += y0 * x2;
     c10 += y1 * x0, c11 += y1 * x1, c12 += y1 * x2;
     c20 += y2 * x0, c21 += y2 * x1, c22 += y2 * x2;
@@ -134,10 +139,13 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
                g20 = G(2, 0), g21 = G(2, 1), g22 = G(2, 2);
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
-    const double x0 = static_cast<double>(X[3 * p]) - mx0, x1 = static_cast<double>(X[3 * p + 1]) - mx1,
-                 x2 = static_cast<double>(X[3 * p + 2]) - mx2;
-    const double y0 = static_cast<double>(Y[3 * p]) - my0, y1 = static_cast<double>(Y[3 * p + 1]) - my1,
-                 y2 = static_cast<double>(Y[3 * p + 2]) - my2;
+    // Masked points: centred coordinates 0, so every gradient below is wp * (finite) = 0.
+    const double x0 = masked(wp, static_cast<double>(X[3 * p]) - mx0),
+                 x1 = masked(wp, static_cast<double>(X[3 * p + 1]) - mx1),
+                 x2 = masked(wp, static_cast<double>(X[3 * p + 2]) - mx2);
+    const double y0 = masked(wp, static_cast<double>(Y[3 * p]) - my0),
+                 y1 = masked(wp, static_cast<double>(Y[3 * p + 1]) - my1),
+                 y2 = masked(wp, static_cast<double>(Y[3 * p + 2]) - my2);
     // G^T y and G x: the covariance's gradient pulled back to the centred points.
     const double gty0 = g00 * y0 + g10 * y1 + g20 * y2;
     const double gty1 = g01 * y0 + g11 * y1 + g21 * y2;
@@ -152,8 +160,10 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
     grad_Y[3 * p + 1] = static_cast<scalar_t>(wp * (gx1 + ay1));
     grad_Y[3 * p + 2] = static_cast<scalar_t>(wp * (gx2 + ay2));
     if (grad_w != nullptr) {
-      grad_w[p] = static_cast<scalar_t>(y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) +
-                                        x0 * ax0 + x1 * ax1 + x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2);
+      // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
+      grad_w[p] = static_cast<scalar_t>(
+          masked(wp, y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 + x1 * ax1 +
+                         x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2));
     }
   }
 }

@@ -19,16 +19,18 @@ from .special_procrustes import polar_vjp_from_factors
 def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors, scale: bool):
     """Gradients (X, Y, weights) of kabsch from its saved factors, in one pass over the points;
     weights' gradient is empty when weights is None. Twin of csrc/core/kabsch.h's backward, in
-    the factors' dtype (float64, as the kernels); returned in X's dtype."""
+    the factors' dtype (float64, as the kernels); returned in X's dtype. Zero weights are masks:
+    those points' gradients (coordinates and weight) are exactly 0, whatever they hold."""
     dtype = X.dtype
     grad_R, grad_t, grad_s, X, Y, R, s = (a.to(factors.dtype) for a in (grad_R, grad_t, grad_s, X, Y, R, s))
     weights = None if weights is None else weights.to(factors.dtype)
     L = _layout.KABSCH
-    w = torch.ones_like(X[..., 0]) if weights is None else weights
+    w, keep = oracle.zero_weight_masks(weights)
+    w = torch.ones_like(X[..., 0]) if w is None else w
     x_mean, y_mean = L.get(factors, "x_mean"), L.get(factors, "y_mean")
     W, x_var = L.get(factors, "weight_sum"), L.get(factors, "x_var")
-    Xc = X - x_mean[..., None, :]
-    Yc = Y - y_mean[..., None, :]
+    Xc = oracle.masked(keep, X - x_mean[..., None, :])  # masked points: 0, so their gradients are w * finite = 0
+    Yc = oracle.masked(keep, Y - y_mean[..., None, :])
     grad_R_total = grad_R - s[..., None, None] * grad_t[..., :, None] * x_mean[..., None, :]
     grad_x_mean = -s[..., None] * (R.mT @ grad_t[..., None])[..., 0]
     grad_y_mean = grad_t
@@ -52,6 +54,7 @@ def kabsch_vjp_from_factors(grad_R, grad_t, grad_s, X, Y, weights, R, s, factors
             + (Xc * ax).sum(-1)
             + (Yc * ay).sum(-1)
         )
+        grad_w = torch.where(keep, grad_w, torch.zeros_like(grad_w))  # a mask is not a variable
     return grad_X.to(dtype), grad_Y.to(dtype), grad_w.to(dtype)
 
 
