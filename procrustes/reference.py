@@ -112,12 +112,13 @@ def special_procrustes_svd(M: torch.Tensor, allow_reflection: bool = False):
     return _nan_where(bad, R), _nan_where(bad, factors)
 
 
-def kabsch_factors(polar_factors, x_mean, y_mean, weight_sum, x_var):
-    """kabsch's saved state, ``_layout.KABSCH``."""
+def kabsch_factors(polar_factors, x_mean, y_mean, weight_sum, x_var, masked_items=None):
+    """kabsch's saved state, ``_layout.KABSCH``; ``masked_items``: the items with a zero weight."""
     L = _layout.POLAR
+    masked_items = torch.zeros_like(x_var) if masked_items is None else masked_items.to(x_var.dtype)
     return _layout.KABSCH.pack(
         V=L.get(polar_factors, "V"), sigma_p=L.get(polar_factors, "sigma_p"),
-        x_mean=x_mean, y_mean=y_mean, weight_sum=weight_sum, x_var=x_var,
+        x_mean=x_mean, y_mean=y_mean, weight_sum=weight_sum, x_var=x_var, masked=masked_items,
     )  # fmt: skip
 
 
@@ -127,7 +128,8 @@ def kabsch_svd(X, Y, weights=None, scale: bool = False, allow_reflection: bool =
     R, polar_factors = special_procrustes_svd(M, allow_reflection)
     s = _umeyama_scale(polar_factors[..., 3, :].sum(-1), x_var, scale)
     t = y_mean - s[..., None] * (R @ x_mean[..., None])[..., 0]
-    factors = kabsch_factors(polar_factors, x_mean, y_mean, W, x_var)
+    masked_items = None if weights is None else (weights == 0).any(-1)
+    factors = kabsch_factors(polar_factors, x_mean, y_mean, W, x_var, masked_items)
     bad = torch.isnan(R).any(-1).any(-1) | ~torch.isfinite(x_var + x_mean.sum(-1) + y_mean.sum(-1) + W)
     return _nan_where(bad, R), _nan_where(bad, t), _nan_where(bad, s), _nan_where(bad, factors)
 

@@ -24,7 +24,8 @@ struct KabschStats {
   double weight_sum = 0.0;  // W = sum_p w_p
   Vec3 x_mean = Vec3::Zero();
   Vec3 y_mean = Vec3::Zero();
-  double x_var = 0.0;  // sum_p w_p |x_p - xbar|^2
+  double x_var = 0.0;   // sum_p w_p |x_p - xbar|^2
+  bool masked = false;  // some weight is exactly 0: the point loops mask (points.h)
 };
 
 struct KabschMoments : KabschStats {
@@ -33,29 +34,44 @@ struct KabschMoments : KabschStats {
   bool negative_weight = false;
 };
 
-// Two passes (means, then centred moments): a single raw-moment pass would cancel
-// catastrophically for point sets far from the origin. Scalar accumulators, because this loop
-// is the only per-point work of the forward (see mat3.h on Eigen products at -O2).
-template <typename scalar_t>
-PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y, const scalar_t* w,
-                                           int64_t P) {
-  KabschMoments m;
+// The first pass: the weight sum, the weighted sums of the points, and whether some weight is
+// negative or zero.
+struct KabschSums {
   double W = 0.0, sx0 = 0.0, sx1 = 0.0, sx2 = 0.0, sy0 = 0.0, sy1 = 0.0, sy2 = 0.0;
-  bool negative = false;
+  bool negative = false, zero = false;
+};
+
+template <bool kMask, typename scalar_t>
+PROCRUSTES_HD KabschSums kabsch_sums(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P) {
+  KabschSums r;
+  double W = 0.0, sx0 = 0.0, sx1 = 0.0, sx2 = 0.0, sy0 = 0.0, sy1 = 0.0, sy2 = 0.0;
+  bool negative = false, zero = false;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
     negative = negative || wp < 0.0;
+    zero = zero || wp == 0.0;
     W += wp;
-    sx0 += wp * masked(wp, static_cast<double>(X[3 * p]));
-    sx1 += wp * masked(wp, static_cast<double>(X[3 * p + 1]));
-    sx2 += wp * masked(wp, static_cast<double>(X[3 * p + 2]));
-    sy0 += wp * masked(wp, static_cast<double>(Y[3 * p]));
-    sy1 += wp * masked(wp, static_cast<double>(Y[3 * p + 1]));
-    sy2 += wp * masked(wp, static_cast<double>(Y[3 * p + 2]));
+    sx0 += wp * masked_if<kMask>(wp, static_cast<double>(X[3 * p]));
+    sx1 += wp * masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]));
+    sx2 += wp * masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]));
+    sy0 += wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p]));
+    sy1 += wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 1]));
+    sy2 += wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 2]));
   }
+  r.W = W, r.sx0 = sx0, r.sx1 = sx1, r.sx2 = sx2, r.sy0 = sy0, r.sy1 = sy1, r.sy2 = sy2;
+  r.negative = negative, r.zero = zero;
+  return r;
+}
+
+// The second pass, over the points centred on the means of `sums`.
+template <bool kMask, typename scalar_t>
+PROCRUSTES_HD KabschMoments kabsch_centred(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
+                                           const KabschSums& sums) {
+  KabschMoments m;
+  const double W = sums.W;
   const double inv_W = W > 0.0 ? 1.0 / W : 0.0;
-  const double mx0 = sx0 * inv_W, mx1 = sx1 * inv_W, mx2 = sx2 * inv_W;
-  const double my0 = sy0 * inv_W, my1 = sy1 * inv_W, my2 = sy2 * inv_W;
+  const double mx0 = sums.sx0 * inv_W, mx1 = sums.sx1 * inv_W, mx2 = sums.sx2 * inv_W;
+  const double my0 = sums.sy0 * inv_W, my1 = sums.sy1 * inv_W, my2 = sums.sy2 * inv_W;
   // Named scalars, not an array: gcc -O2 keeps an accumulator array in memory, and the
   // store-to-load latency then bounds the loop (2.7x slower, measured).
   double c00 = 0, c01 = 0, c02 = 0, c10 = 0, c11 = 0, c12 = 0, c20 = 0, c21 = 0, c22 = 0;
@@ -63,12 +79,12 @@ PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y,
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
     // Masked points centre to exactly 0, so nothing of them reaches the sums.
-    const double x0 = masked(wp, static_cast<double>(X[3 * p]) - mx0),
-                 x1 = masked(wp, static_cast<double>(X[3 * p + 1]) - mx1),
-                 x2 = masked(wp, static_cast<double>(X[3 * p + 2]) - mx2);
-    const double y0 = wp * masked(wp, static_cast<double>(Y[3 * p]) - my0),
-                 y1 = wp * masked(wp, static_cast<double>(Y[3 * p + 1]) - my1),
-                 y2 = wp * masked(wp, static_cast<double>(Y[3 * p + 2]) - my2);
+    const double x0 = masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - mx0),
+                 x1 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - mx1),
+                 x2 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]) - mx2);
+    const double y0 = wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p]) - my0),
+                 y1 = wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 1]) - my1),
+                 y2 = wp * masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 2]) - my2);
     c00 += y0 * x0, c01 += y0 * x1, c02 += y0 * x2;
     c10 += y1 * x0, c11 += y1 * x1, c12 += y1 * x2;
     c20 += y2 * x0, c21 += y2 * x1, c22 += y2 * x2;
@@ -80,10 +96,30 @@ PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y,
   m.cov << c00, c01, c02, c10, c11, c12, c20, c21, c22;
   const double total = W + var + mx0 + mx1 + mx2 + my0 + my1 + my2 + c00 + c01 + c02 + c10 + c11 + c12 + c20 + c21 + c22;
   m.x_var = var;
-  // Any NaN/Inf in the item's points or weights reaches this sum.
+  // Any NaN/Inf in the item's (unmasked) points or weights reaches this sum.
   m.finite = std::isfinite(total);
-  m.negative_weight = negative;
+  m.negative_weight = sums.negative;
+  m.masked = sums.zero;
   return m;
+}
+
+// Two passes (means, then centred moments): a single raw-moment pass would cancel
+// catastrophically for point sets far from the origin. Scalar accumulators, because this loop
+// is the only per-point work of the forward (see mat3.h on Eigen products at -O2).
+//
+// Zero weights: the first pass runs plain (0 * a finite coordinate is exactly 0, so finite
+// values at masked points change nothing), the second masks where the item has a zero weight.
+// Only a non-finite result with zero weights present (NaN, Inf, or a square that overflows at a
+// masked point) repeats the first pass masked: no extra pass for the items that need none.
+template <typename scalar_t>
+PROCRUSTES_HD KabschMoments kabsch_moments(const scalar_t* X, const scalar_t* Y, const scalar_t* w,
+                                           int64_t P) {
+  KabschSums sums = kabsch_sums<false>(X, Y, w, P);
+  if (!sums.zero) return kabsch_centred<false>(X, Y, w, P, sums);
+  KabschMoments m = kabsch_centred<true>(X, Y, w, P, sums);
+  if (m.finite) return m;
+  sums = kabsch_sums<true>(X, Y, w, P);
+  return kabsch_centred<true>(X, Y, w, P, sums);
 }
 
 struct KabschSolution {
@@ -107,9 +143,9 @@ PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scal
 }
 
 // Gradients of one item, in one pass over its points. `R`, `s` are the forward's outputs;
-// `V`, `sigma_p` and `m` are what it saved.
-template <typename scalar_t>
-PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
+// `V`, `sigma_p` and `m` are what it saved (m.masked: the item has zero weights).
+template <bool kMask, typename scalar_t>
+PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
                                         const Mat3& grad_R, const Vec3& grad_t, double grad_s,
                                         const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
                                         const KabschStats& m, bool with_scale, scalar_t* grad_X,
@@ -140,12 +176,12 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
   for (int64_t p = 0; p < P; ++p) {
     const double wp = load_weight(w, p);
     // Masked points: centred coordinates 0, so every gradient below is wp * (finite) = 0.
-    const double x0 = masked(wp, static_cast<double>(X[3 * p]) - mx0),
-                 x1 = masked(wp, static_cast<double>(X[3 * p + 1]) - mx1),
-                 x2 = masked(wp, static_cast<double>(X[3 * p + 2]) - mx2);
-    const double y0 = masked(wp, static_cast<double>(Y[3 * p]) - my0),
-                 y1 = masked(wp, static_cast<double>(Y[3 * p + 1]) - my1),
-                 y2 = masked(wp, static_cast<double>(Y[3 * p + 2]) - my2);
+    const double x0 = masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - mx0),
+                 x1 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - mx1),
+                 x2 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]) - mx2);
+    const double y0 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p]) - my0),
+                 y1 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 1]) - my1),
+                 y2 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 2]) - my2);
     // G^T y and G x: the covariance's gradient pulled back to the centred points.
     const double gty0 = g00 * y0 + g10 * y1 + g20 * y2;
     const double gty1 = g01 * y0 + g11 * y1 + g21 * y2;
@@ -162,10 +198,24 @@ PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, co
     if (grad_w != nullptr) {
       // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
       grad_w[p] = static_cast<scalar_t>(
-          masked(wp, y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 + x1 * ax1 +
+          masked_if<kMask>(wp, y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 + x1 * ax1 +
                          x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2));
     }
   }
+}
+
+template <typename scalar_t>
+PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
+                                        const Mat3& grad_R, const Vec3& grad_t, double grad_s,
+                                        const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
+                                        const KabschStats& m, bool with_scale, scalar_t* grad_X,
+                                        scalar_t* grad_Y, scalar_t* grad_w) {
+  if (m.masked)
+    kabsch_backward_points<true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X, grad_Y,
+                                 grad_w);
+  else
+    kabsch_backward_points<false>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X, grad_Y,
+                                  grad_w);
 }
 
 }  // namespace core

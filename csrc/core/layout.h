@@ -36,8 +36,9 @@ struct PolarFactors {
   }
 };
 
-// kabsch: the polar rows, then xbar, ybar and (W, var(X), 0), so the backward makes a single
-// pass over the points.
+// kabsch: the polar rows, then xbar, ybar and (W, var(X), masked), so the backward makes a
+// single pass over the points; masked = 1 where the item holds a zero weight (its backward
+// then runs the masked point loop, points.h), else 0.
 struct KabschFactors {
   static constexpr int kRows = 7;
   static constexpr int kXMean = 4, kYMean = 5, kStats = 6;
@@ -51,7 +52,7 @@ struct KabschFactors {
     store_vec3(stats.y_mean, p + 3 * kYMean);
     p[3 * kStats + 0] = static_cast<T>(stats.weight_sum);
     p[3 * kStats + 1] = static_cast<T>(stats.x_var);
-    p[3 * kStats + 2] = static_cast<T>(0);
+    p[3 * kStats + 2] = static_cast<T>(stats.masked ? 1 : 0);
   }
   template <typename T>
   PROCRUSTES_HD static KabschFactors load(const T* p) {
@@ -61,24 +62,27 @@ struct KabschFactors {
     f.stats.y_mean = load_vec3(p + 3 * kYMean);
     f.stats.weight_sum = static_cast<double>(p[3 * kStats + 0]);
     f.stats.x_var = static_cast<double>(p[3 * kStats + 1]);
+    f.stats.masked = static_cast<double>(p[3 * kStats + 2]) != 0.0;
     return f;
   }
 };
 
-// gpa_step, per frame: the polar rows, the frame's weighted centroid c, and (W, 0, 0).
+// gpa_step, per frame: the polar rows, the frame's weighted centroid c, and (W, masked, 0),
+// masked = 1 where the frame holds a zero weight, else 0.
 struct StepFactors {
   static constexpr int kRows = 6;
   static constexpr int kCentroid = 4, kStats = 5;
   PolarFactors polar;
   Vec3 centroid;
   double weight_sum = 0.0;
+  bool masked = false;
 
   template <typename T>
   PROCRUSTES_HD void store(T* p) const {
     polar.store(p);
     store_vec3(centroid, p + 3 * kCentroid);
     p[3 * kStats + 0] = static_cast<T>(weight_sum);
-    p[3 * kStats + 1] = static_cast<T>(0);
+    p[3 * kStats + 1] = static_cast<T>(masked ? 1 : 0);
     p[3 * kStats + 2] = static_cast<T>(0);
   }
   template <typename T>
@@ -87,6 +91,7 @@ struct StepFactors {
     f.polar = PolarFactors::load(p);
     f.centroid = load_vec3(p + 3 * kCentroid);
     f.weight_sum = static_cast<double>(p[3 * kStats + 0]);
+    f.masked = static_cast<double>(p[3 * kStats + 1]) != 0.0;
     return f;
   }
 };
