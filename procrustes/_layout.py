@@ -56,9 +56,10 @@ KABSCH = Layout(
     {"V": slice(0, 3), "sigma_p": 3, "x_mean": 4, "y_mean": 5, "weight_sum": (6, 0), "x_var": (6, 1),
      "masked": (6, 2)},
 )
-# "masked": 1 where the item holds a zero weight, else 0; the C++ backward then runs its masked
-# point loop (csrc/core/points.h).
-STEP = Layout("StepFactors", 6, {"V": slice(0, 3), "sigma_p": 3, "centroid": 4, "weight_sum": (5, 0)})
+# "masked": 1 where the item (point set, frame) holds a zero weight, else 0; the C++ backward
+# then runs its masked point loop (csrc/core/points.h).
+STEP = Layout("StepFactors", 6, {"V": slice(0, 3), "sigma_p": 3, "centroid": 4, "weight_sum": (5, 0),
+                                 "masked": (5, 1)})
 
 LAYOUTS = (POLAR, KABSCH, STEP)
 

@@ -4,13 +4,17 @@ Implicit function theorem on the stationarity conditions g_i = sum_p w_ip a_ip x
 the output gauge (frame 1 never rotated, omega_1 = 0). The vector-Jacobian product solves one
 (3F - 3) x (3F - 3) symmetric system per sequence (Cholesky) and never forms the (3PF) x (3PF) Jacobian.
 Derivation: docs/gpa.md, section "implicit".
+
+Zero weights are masks: a masked point's aligned output enters the system through its weight
+only (so not at all), and its own cotangent as usual, except that a zero one adds nothing (not
+0 * NaN) where the aligned point is NaN.
 """
 from __future__ import annotations
 
 import torch
 
 from ._double_backward import refuse_double_backward
-from .reference import _safe_reciprocal, vee
+from .reference import _safe_reciprocal, masked, vee, zero_weight_masks
 from .reference_gpa import centre_frames
 
 # Relative shift of the linear solve: negligible for a well-posed fixed point (and removed by
@@ -72,12 +76,15 @@ def _solve(H, u):
 def implicit_vjp(S, w, a, R, m, g_aligned, g_R, g_t, g_mean, center: bool):
     """dL/dS for L depending on (aligned a, rotations R, translations t, mean m) at the fixed point."""
     B, F, P, _ = a.shape
-    weights = torch.ones_like(a[..., 0]) if w is None else w
+    weights, keep = zero_weight_masks(w)
+    weights = torch.ones_like(a[..., 0]) if weights is None else weights
     inv_W_point = _safe_reciprocal(weights.sum(-2))
     v = torch.zeros_like(a) if g_aligned is None else g_aligned.clone()
     if g_mean is not None:  # m_p = sum_k w_kp a_kp / W_p
         v = v + (weights * inv_W_point[:, None, :])[..., None] * g_mean[:, None]
-    u = _cross(a, v).sum(-2)  # dL/domega_i through a_ip = R_i x_ip
+    a_used = a if keep is None else masked(keep | (v != 0).any(-1), a)  # unused masked outputs: nothing
+    a = masked(keep, a)  # every other use of a is weighted
+    u = _cross(a_used, v).sum(-2)  # dL/domega_i through a_ip = R_i x_ip
     c, _ = centre_frames(S, weights, center)
     g_c = torch.zeros_like(c)
     if g_R is not None:  # dR_i = [omega_i]x R_i

@@ -8,12 +8,15 @@ The step runs on one of three code paths, picked by the options (same math on ea
   and backward);
 * ``center=True, scale=True``: the fused ``kabsch`` op plus Gower's rescaling in torch;
 * ``center=False``: torch ops and the differentiable polar op.
+
+Zero weights are masks on every path (docs/api.md): see ``procrustes.reference_gpa``.
 """
 from __future__ import annotations
 
 import torch
 
 from . import reference_gpa
+from .reference import masked, zero_weight_masks
 from .kabsch import kabsch
 
 
@@ -25,21 +28,24 @@ def _fused_step(S, w, mean):
 def _kabsch_step(S, w, mean):
     # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
     # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
-    weights = torch.ones_like(S[..., 0]) if w is None else w
+    weights, keep = zero_weight_masks(w)
+    weights = torch.ones_like(S[..., 0]) if weights is None else weights
     c, X = reference_gpa.centre_frames(S, weights, True)
-    norm2 = (weights * X.square().sum(-1)).sum(-1)
-    R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=True)
+    norm2 = (weights * masked(keep, X).square().sum(-1)).sum(-1)
+    R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=True)  # the kabsch op masks by itself
     s = reference_gpa.gower_rescale(s, norm2)
-    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
+    aligned, t = reference_gpa.pose_outputs(X, c, R, s, keep)
     return aligned, R, t, s
 
 
 def _uncentred_step(S, w, mean, scale: bool):
-    weights = torch.ones_like(S[..., 0]) if w is None else w
+    weights, keep = zero_weight_masks(w)
+    weights = torch.ones_like(S[..., 0]) if weights is None else weights
     c, X = reference_gpa.centre_frames(S, weights, False)
-    norm2 = (weights * X.square().sum(-1)).sum(-1)
-    R, s = reference_gpa.fit_frames(X, weights, mean, norm2, scale, reference_gpa.special_polar)
-    aligned, t = reference_gpa.pose_outputs(X, c, R, s)
+    X_weighted = masked(keep, X)
+    norm2 = (weights * X_weighted.square().sum(-1)).sum(-1)
+    R, s = reference_gpa.fit_frames(X_weighted, weights, mean, norm2, scale, reference_gpa.special_polar)
+    aligned, t = reference_gpa.pose_outputs(X, c, R, s, keep)
     return aligned, R, t, s
 
 

@@ -46,11 +46,9 @@ def test_kabsch_low_precision_gradient_matches_float64(scale, dtype):
 
 
 # unroll differentiates the pure-PyTorch loop, which runs in the input dtype: its float32
-# covariances overflow from about 1e19 (issue 11: scale the inputs before the loop).
-UNROLL_OVERFLOWS = pytest.mark.xfail(strict=True, reason="the unroll loop computes in float32 (issue 11)")
-GPA_CASES = [(scale, "one_step") for scale in SCALES] + [
-    pytest.param(scale, "unroll", marks=UNROLL_OVERFLOWS) if scale >= 1e19 else (scale, "unroll") for scale in SCALES
-]
+# covariances overflowed from about 1e19 until the loop ran on the data times an exact power of
+# two per sequence (reference_gpa.exact_unit, issue 11).
+GPA_CASES = [(scale, backward) for backward in ("one_step", "unroll") for scale in SCALES]
 
 
 @pytest.mark.parametrize("scale, backward", GPA_CASES)

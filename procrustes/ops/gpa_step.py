@@ -3,6 +3,11 @@ the differentiable part of the GPA layer's one_step mode) and its backward.
 
 Kernels: csrc/ops/cpu/gpa_step.cpp and csrc/ops/cuda/gpa_step.cu over csrc/core/gpa_step.h.
 Saved state: ``_layout.STEP``. Derivation: the header of csrc/core/gpa_step.h and docs/gpa.md.
+
+Zero weights are masks (docs/api.md): a point of weight 0 in frame i reaches neither the
+frame's centroid nor its covariance, whatever it or the reference there holds, and gets no
+gradient from them (nor does its weight); only its own ``aligned`` is computed from its given
+coordinates, and an unused one (zero cotangent) reaches no gradient at all.
 """
 from __future__ import annotations
 
@@ -10,17 +15,26 @@ import torch
 
 from .. import _layout, _library
 from .. import reference as oracle
+from ..reference import masked, zero_weight_masks
 from ..reference_gpa import centre_frames, pose_outputs, special_polar
 from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros
 from .special_procrustes import polar_vjp_from_factors
 
 
+def _covariance(w, keep, mean, X):
+    """sum_p w_ip m_p x~_ip^T per frame, with masked points (and the reference there) left out."""
+    if keep is None:
+        return torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X)
+    return torch.einsum("bfp,bfpi,bfpj->bfij", w, masked(keep, mean[:, None].expand_as(X)), masked(keep, X))
+
+
 def gpa_step_composite(S, weights, mean, polar=special_polar):
     """(aligned, R, t) from torch ops and the differentiable polar op (centred frames, no scale)."""
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    w, keep = zero_weight_masks(weights)
+    w = torch.ones_like(S[..., 0]) if w is None else w
     c, X = centre_frames(S, w, True)
-    R = polar(torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X))
-    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
+    R = polar(_covariance(w, keep, mean, X))
+    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]), keep)
     return aligned, R, t
 
 
@@ -30,14 +44,15 @@ def reference_kernel(S, weights, mean):
         raise ValueError("gpa_step: weights must be non-negative; got a negative weight")
     dtype, wide = S.dtype, _layout.FACTOR_DTYPE
     S, mean = S.to(wide), mean.to(wide)
-    w = torch.ones_like(S[..., 0]) if weights is None else weights.to(wide)
+    w, keep = zero_weight_masks(None if weights is None else weights.to(wide))
+    w = torch.ones_like(S[..., 0]) if w is None else w
     c, X = centre_frames(S, w, True)
-    C = torch.einsum("bfp,bpi,bfpj->bfij", w, mean, X)
-    R, polar_factors = oracle.special_procrustes_svd(C)
-    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]))
+    R, polar_factors = oracle.special_procrustes_svd(_covariance(w, keep, mean, X))
+    aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]), keep)
     P = _layout.POLAR
     factors = _layout.STEP.pack(
-        V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), centroid=c, weight_sum=w.sum(-1)
+        V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), centroid=c, weight_sum=w.sum(-1),
+        masked=(w == 0).any(-1).to(w.dtype),
     )
     return contiguous_outputs((aligned.to(dtype), R.to(dtype), t.to(dtype), factors))
 
@@ -47,19 +62,25 @@ def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R,
     dtype, wide = S.dtype, _layout.FACTOR_DTYPE
     grad_aligned, grad_R, grad_t, S, mean, R, factors = (
         a.to(wide) for a in (grad_aligned, grad_R, grad_t, S, mean, R, factors))
-    weights = None if weights is None else weights.to(wide)
-    w = torch.ones_like(S[..., 0]) if weights is None else weights
+    w, keep = zero_weight_masks(None if weights is None else weights.to(wide))
+    w = torch.ones_like(S[..., 0]) if w is None else w
     c, W = _layout.STEP.get(factors, "centroid"), _layout.STEP.get(factors, "weight_sum")
     X = S - c[..., None, :]
-    G_R = grad_R + grad_aligned.mT @ X - grad_t[..., :, None] * c[..., None, :]
+    frame_mean = mean[:, None].expand_as(X)
+    X_used = X
+    if keep is not None:  # masked: out of every weighted sum; unused masked outputs add nothing to G_R
+        X_used = masked(keep | (grad_aligned != 0).any(-1), X)
+        X, frame_mean = masked(keep, X), masked(keep, frame_mean)
+    G_R = grad_R + grad_aligned.mT @ X_used - grad_t[..., :, None] * c[..., None, :]
     G_C = polar_vjp_from_factors(G_R, R, _layout.polar_part(factors))
-    g_X = grad_aligned @ R + w[..., None] * torch.einsum("bfji,bpj->bfpi", G_C, mean)
+    g_X = grad_aligned @ R + w[..., None] * torch.einsum("bfji,bfpj->bfpi", G_C, frame_mean)
     h = -(R.mT @ grad_t[..., None])[..., 0] - g_X.sum(-2)
     inv_W = oracle._safe_reciprocal(W)
     grad_S = g_X + (w * inv_W[..., None])[..., None] * h[..., None, :]
     if weights is None:
         return contiguous_outputs((grad_S.to(dtype), S.new_empty(0, dtype=dtype)))
-    grad_w = torch.einsum("bpi,bfij,bfpj->bfp", mean, G_C, X) + (X * h[..., None, :]).sum(-1) * inv_W[..., None]
+    grad_w = torch.einsum("bfpi,bfij,bfpj->bfp", frame_mean, G_C, X) + (X * h[..., None, :]).sum(-1) * inv_W[..., None]
+    grad_w = torch.where(keep, grad_w, torch.zeros_like(grad_w))  # a mask is not a variable
     return contiguous_outputs((grad_S.to(dtype), grad_w.to(dtype)))
 
 

@@ -42,10 +42,11 @@ GpaOutputs gpa(const Tensor& S_in, const OptionalTensor& w_in, double tol, int64
       const core::GpaScratch sc = core::gpa_scratch_at(buffer.data(), F, P);
       for (int64_t b = begin; b < end; ++b) {
         const T* wb = w_ptr == nullptr ? nullptr : w_ptr + F * P * b;
-        if (any_negative(wb, F * P)) negative_weight.raise();
+        const WeightScan scan = scan_weights(wb, F * P);
+        if (scan.negative) negative_weight.raise();
         const core::GpaStatus status =
-            core::gpa_sequence(s_ptr + 3 * F * P * b, wb, F, P, options, sc, a_ptr + 3 * F * P * b, r_ptr + 9 * F * b,
-                               t_ptr + 3 * F * b, sc_ptr + F * b, m_ptr + 3 * P * b);
+            core::gpa_sequence(s_ptr + 3 * F * P * b, wb, F, P, scan.zero, options, sc, a_ptr + 3 * F * P * b,
+                               r_ptr + 9 * F * b, t_ptr + 3 * F * b, sc_ptr + F * b, m_ptr + 3 * P * b);
         n_ptr[b] = status.n_iter;
         c_ptr[b] = status.converged;
       }

@@ -36,16 +36,17 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
       Mat3 C[kLanes];
       Vec3 c[kLanes];
       double W[kLanes];
-      bool finite[kLanes];
+      bool finite[kLanes], masked[kLanes];
       for (int l = 0; l < kLanes; ++l) {
         C[l].setZero();
         finite[l] = true;
+        masked[l] = false;
         if (l >= lanes) continue;
         const int64_t n = n0 + l;
         const T* wn = w_ptr == nullptr ? nullptr : w_ptr + P * n;
         if (any_negative(wn, P)) negative_weight.raise();
-        C[l] = core::gpa_step_covariance(s_ptr + 3 * P * n, wn, m_ptr + 3 * P * (n / F), P, c[l], W[l]);
-        finite[l] = std::isfinite(C[l].sum() + c[l].sum() + W[l]);
+        C[l] = core::gpa_step_covariance(s_ptr + 3 * P * n, wn, m_ptr + 3 * P * (n / F), P, c[l], W[l], masked[l],
+                                         finite[l]);
         if (!finite[l]) C[l].setZero();  // keeps the interleaved solve cheap; the outputs are NaN
       }
       core::Polar3 polar[kLanes];
@@ -61,7 +62,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
         }
         core::store_mat3(polar[l].R, r_ptr + 9 * n);
         core::gpa_step_write(s_ptr + 3 * P * n, c[l], polar[l].R, P, a_ptr + 3 * P * n, t_ptr + 3 * n);
-        StepFactors{{polar[l].V, polar[l].sigma_p}, c[l], W[l]}.store(f_ptr + kF * n);
+        StepFactors{{polar[l].V, polar[l].sigma_p}, c[l], W[l], masked[l]}.store(f_ptr + kF * n);
       }
     });
   });
@@ -93,7 +94,7 @@ std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, cons
       core::gpa_step_backward_frame(s_ptr + 3 * P * n, w_ptr == nullptr ? nullptr : w_ptr + P * n,
                                     m_ptr + 3 * P * (n / F), P, ga_ptr + 3 * P * n, core::load_mat3(gr_ptr + 9 * n),
                                     core::load_vec3(gt_ptr + 3 * n), core::load_mat3(r_ptr + 9 * n), sf.polar.V,
-                                    sf.polar.sigma_p, sf.centroid, sf.weight_sum, gs_ptr + 3 * P * n,
+                                    sf.polar.sigma_p, sf.centroid, sf.weight_sum, sf.masked, gs_ptr + 3 * P * n,
                                     gw_ptr == nullptr ? nullptr : gw_ptr + P * n);
     });
   });

@@ -44,6 +44,24 @@ struct ErrorFlag {
   bool get() const { return raised.load(); }
 };
 
+// One scan of a block of weights: is any negative (an error), is any exactly zero (a mask).
+struct WeightScan {
+  bool negative = false, zero = false;
+};
+
+template <typename T>
+WeightScan scan_weights(const T* w, int64_t n) {
+  WeightScan scan;
+  if (w == nullptr) return scan;
+  bool negative = false, zero = false;
+  for (int64_t k = 0; k < n; ++k) {
+    negative = negative || w[k] < T(0);
+    zero = zero || w[k] == T(0);
+  }
+  scan.negative = negative, scan.zero = zero;
+  return scan;
+}
+
 template <typename T>
 bool any_negative(const T* w, int64_t n) {
   if (w == nullptr) return false;

@@ -50,13 +50,29 @@ __global__ void gpa_kernel(const T* S, const T* w, int64_t F, int64_t P, core::G
   T* mb = mean + 3 * P * b;
   core::GpaScratch sc = core::gpa_scratch_at(scratch + core::gpa_scratch_doubles(F, P) * b, F, P);
 
-  double local = 0.0;
-  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) local += core::gpa_centre_frame(Sb, wb, P, opt.center, i, sc);
-  bool bad_weight = false;
+  bool bad_weight = false, zero_weight = false;
   if (wb != nullptr)
-    for (int64_t k = threadIdx.x; k < F * P; k += blockDim.x) bad_weight = bad_weight || wb[k] < T(0);
+    for (int64_t k = threadIdx.x; k < F * P; k += blockDim.x) {
+      bad_weight = bad_weight || wb[k] < T(0);
+      zero_weight = zero_weight || wb[k] == T(0);
+    }
   if (bad_weight) atomicOr(negative_weight, 1);
-  const double total = block_sum(local + (bad_weight ? std::numeric_limits<double>::quiet_NaN() : 0.0), buffer);
+  // Block-uniform: the sequence holds a zero weight, so its input passes mask (csrc/core/gpa.h).
+  const bool masks = __syncthreads_or(zero_weight) != 0;
+  double local = 0.0, local_largest = 0.0;
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) {
+    local += masks ? core::gpa_frame_centroid<true>(Sb, wb, P, opt.center, i, sc)
+                   : core::gpa_frame_centroid<false>(Sb, wb, P, opt.center, i, sc);
+    local_largest = fmax(local_largest, sc.norm2[i]);
+  }
+  // One exact power of two for the whole sequence (csrc/core/gpa.h), then the centring pass.
+  const core::ExactScale unit = core::exact_scale(block_max(local_largest, buffer));
+  double local_norm2 = 0.0;
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x)
+    local_norm2 += masks ? core::gpa_centre_frame<true>(Sb, wb, P, unit.down, i, sc)
+                         : core::gpa_centre_frame<false>(Sb, wb, P, unit.down, i, sc);
+  const double total =
+      block_sum(local + local_norm2 + (bad_weight ? std::numeric_limits<double>::quiet_NaN() : 0.0), buffer);
   if (!isfinite(total)) {  // block-uniform: every thread leaves here together
     if (threadIdx.x == 0) {
       core::gpa_fill_nan(F, P, ab, rb, tb, sb, mb);
@@ -65,8 +81,11 @@ __global__ void gpa_kernel(const T* S, const T* w, int64_t F, int64_t P, core::G
     }
     return;
   }
-  for (int64_t p = threadIdx.x; p < P; p += blockDim.x) core::gpa_init_point(wb, F, P, opt.init_mean, p, sc);
-  __syncthreads();
+  const double sum_norm2 = block_sum(local_norm2, buffer);
+  double local_weights = 0.0;
+  for (int64_t p = threadIdx.x; p < P; p += blockDim.x)
+    local_weights += core::gpa_init_point(wb, F, P, opt.init_mean, p, sc);
+  const double threshold = core::gpa_threshold(opt.tol, sum_norm2, block_sum(local_weights, buffer));
 
   int64_t iterations = 0;
   bool done = false;
@@ -83,15 +102,15 @@ __global__ void gpa_kernel(const T* S, const T* w, int64_t F, int64_t P, core::G
     sc.M = sc.M_next;
     sc.M_next = tmp;
     iterations = it;
-    if ((seen > 0.0 ? change / (3.0 * seen) : 0.0) < opt.tol) {
+    if (core::gpa_stop(core::gpa_mean_change(change, seen), opt.tol, threshold)) {
       done = true;
       break;
     }
   }
   gpa_fit_frames_block(wb, sc, F, P, opt.scale, buffer);  // the last fit against the final mean
   const Mat3 Q = core::load_rotation(sc.R).transpose();
-  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) core::gpa_write_frame(Q, P, i, sc, ab, rb, tb, sb);
-  for (int64_t p = threadIdx.x; p < P; p += blockDim.x) core::gpa_write_point(Q, sc.M, p, mb);
+  for (int64_t i = threadIdx.x; i < F; i += blockDim.x) core::gpa_write_frame(Q, Sb, P, i, sc, ab, rb, tb, sb);
+  for (int64_t p = threadIdx.x; p < P; p += blockDim.x) core::gpa_write_point(Q, sc.M, unit.up, p, mb);
   if (threadIdx.x == 0) {
     n_iter[b] = iterations;
     converged[b] = done;

@@ -22,10 +22,11 @@ __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N
   flag_if_negative(wn, P, negative_weight);
   Vec3 c;
   double W;
-  const Mat3 C = core::gpa_step_covariance(S + 3 * P * n, wn, mean + 3 * P * (n / F), P, c, W);
+  bool masked, finite;
+  const Mat3 C = core::gpa_step_covariance(S + 3 * P * n, wn, mean + 3 * P * (n / F), P, c, W, masked, finite);
   constexpr int64_t kF = 3 * StepFactors::kRows;
   double* f = factors + kF * n;
-  if (!isfinite(C.sum() + c.sum() + W)) {
+  if (!finite) {
     core::fill_nan(R + 9 * n, 9);
     core::fill_nan(aligned + 3 * P * n, 3 * P);
     core::fill_nan(t + 3 * n, 3);
@@ -35,7 +36,7 @@ __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N
   const core::Polar3 polar = core::polar3(C, false);
   core::store_mat3(polar.R, R + 9 * n);
   core::gpa_step_write(S + 3 * P * n, c, polar.R, P, aligned + 3 * P * n, t + 3 * n);
-  StepFactors{{polar.V, polar.sigma_p}, c, W}.store(f);
+  StepFactors{{polar.V, polar.sigma_p}, c, W, masked}.store(f);
 }
 
 template <typename T>
@@ -47,7 +48,7 @@ __global__ void gpa_step_backward_kernel(const T* ga, const T* gR, const T* gt, 
   core::gpa_step_backward_frame(S + 3 * P * n, w == nullptr ? nullptr : w + P * n, mean + 3 * P * (n / F), P,
                                 ga + 3 * P * n, core::load_mat3(gR + 9 * n), core::load_vec3(gt + 3 * n),
                                 core::load_mat3(R + 9 * n), f.polar.V, f.polar.sigma_p, f.centroid, f.weight_sum,
-                                gS + 3 * P * n, gw == nullptr ? nullptr : gw + P * n);
+                                f.masked, gS + 3 * P * n, gw == nullptr ? nullptr : gw + P * n);
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const OptionalTensor& w_in,

@@ -48,6 +48,19 @@ __device__ inline double block_sum(double v, double* buffer) {
   return total;
 }
 
+// Maximum over the block, returned to every thread (same buffer contract as block_sum).
+__device__ inline double block_max(double v, double* buffer) {
+  buffer[threadIdx.x] = v;
+  __syncthreads();
+  for (int stride = blockDim.x / 2; stride > 0; stride >>= 1) {
+    if (threadIdx.x < stride) buffer[threadIdx.x] = fmax(buffer[threadIdx.x], buffer[threadIdx.x + stride]);
+    __syncthreads();
+  }
+  const double largest = buffer[0];
+  __syncthreads();
+  return largest;
+}
+
 // Negative weights raise ValueError on the GPU as on the CPU: kernels set a device flag, and
 // the launcher reads it back. That read synchronises the stream, but only when weights were
 // passed (without weights there is nothing to check).
