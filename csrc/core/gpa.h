@@ -105,7 +105,8 @@ PROCRUSTES_HD double gpa_frame_centroid(const scalar_t* S, const scalar_t* w, in
   for (int64_t p = 0; p < P; ++p) {
     const double wp = gpa_weight(w, P, i, p);
     const scalar_t* x = S + 3 * (P * i + p);
-    const double x0 = masked_if<kMask>(wp, static_cast<double>(x[0])), x1 = masked_if<kMask>(wp, static_cast<double>(x[1])),
+    const double x0 = masked_if<kMask>(wp, static_cast<double>(x[0])),
+                 x1 = masked_if<kMask>(wp, static_cast<double>(x[1])),
                  x2 = masked_if<kMask>(wp, static_cast<double>(x[2]));
     W += wp;
     s0 += wp * x0;

@@ -129,13 +129,15 @@ PROCRUSTES_HD void gpa_step_backward_points(const scalar_t* X, const scalar_t* w
     const double wp = load_weight(w, p);
     const Vec3 v(static_cast<double>(grad_aligned[3 * p]), static_cast<double>(grad_aligned[3 * p + 1]),
                  static_cast<double>(grad_aligned[3 * p + 2]));
-    const Vec3 mp(masked_if<kMask>(wp, static_cast<double>(m[3 * p])), masked_if<kMask>(wp, static_cast<double>(m[3 * p + 1])),
+    const Vec3 mp(masked_if<kMask>(wp, static_cast<double>(m[3 * p])),
+                  masked_if<kMask>(wp, static_cast<double>(m[3 * p + 1])),
                   masked_if<kMask>(wp, static_cast<double>(m[3 * p + 2])));
     const Vec3 g = mul_t(R, v) + wp * mul_t(GC, mp);
     sum_gx += g;
     for (int k = 0; k < 3; ++k) grad_X[3 * p + k] = static_cast<scalar_t>(g(k));
     if (grad_w != nullptr) {
-      const Vec3 xt(masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - c(0)), masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - c(1)),
+      const Vec3 xt(masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - c(0)),
+                    masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - c(1)),
                     masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]) - c(2)));
       grad_w[p] = static_cast<scalar_t>(dot3(mp, mul(GC, xt)));  // 0 where masked
     }

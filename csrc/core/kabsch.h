@@ -197,9 +197,9 @@ PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, 
     grad_Y[3 * p + 2] = static_cast<scalar_t>(wp * (gx2 + ay2));
     if (grad_w != nullptr) {
       // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
-      grad_w[p] = static_cast<scalar_t>(
-          masked_if<kMask>(wp, y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 + x1 * ax1 +
-                         x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2));
+      const double gw = y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 +
+                        x1 * ax1 + x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2;
+      grad_w[p] = static_cast<scalar_t>(masked_if<kMask>(wp, gw));
     }
   }
 }
