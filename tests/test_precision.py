@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import procrustes
-from procrustes.testing import point_pairs, random_rotations
+from procrustes.testing import gpa_sequences, point_pairs, random_rotations
 
 SCALES = [1e-25, 1e-20, 1e-10, 1.0, 1e10, 1e19, 1e25]
 
@@ -129,3 +129,50 @@ def test_kabsch_on_elongated_exact_clouds(length):
     R = random_rotations(100, seed=24)
     K = procrustes.kabsch(X, X @ R.mT + 2.0)
     assert (K.rotation - R).abs().max() < 1e-15 * length * 20
+
+
+# GPA's stopping test is relative to the data's size and its iteration runs on the data times an
+# exact power of two per sequence (csrc/core/gpa.h, reference_gpa.exact_unit): before, tol was
+# absolute, so at 1e-60 GPA stopped after one iteration with a wrong rotation (converged=True)
+# and at 1e60 it never converged, and the squared sums over- or underflowed beyond about 1e154.
+GPA_SCALES = [(torch.float64, c) for c in (1e-150, 1e-100, 1e-60, 1e-20, 1e20, 1e60, 1e100, 1e150)] + [
+    (torch.float32, c) for c in (1e-15, 1e-8, 1e8, 1e15)]
+GPA_SCALE_OPTIONS = [(False, True, False), (True, True, False), (False, False, True)]  # scale, center, init_mean
+
+
+def _gpa_kernel(kernel):
+    from procrustes.ops import gpa as gpa_op
+
+    return torch.ops.procrustes.gpa if kernel == "compiled" else gpa_op.reference_kernel
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+@pytest.mark.parametrize("options", GPA_SCALE_OPTIONS, ids=["plain", "scale", "uncentred-mean"])
+@pytest.mark.parametrize("dtype, c", GPA_SCALES, ids=[f"{str(d)[6:]}-{c:g}" for d, c in GPA_SCALES])
+def test_gpa_is_scale_equivariant(kernel, options, dtype, c):
+    data = gpa_sequences(3, 6, 9, deformation=0.2, weights=True, missing=0.2, seed=30)
+    S, w = data.S, data.weights
+    run = _gpa_kernel(kernel)
+    unit = run(S.to(dtype), w.to(dtype), 1e-8, 100, *options)
+    scaled = run((S * c).to(dtype), w.to(dtype), 1e-8, 100, *options)
+    assert unit[6].all() and scaled[6].all()  # both converged ...
+    assert torch.equal(unit[5], scaled[5]) and (unit[5] > 1).all()  # ... after the same iterations
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    for k in (1, 3):  # rotations, scales: unitless
+        assert (scaled[k].double() - unit[k].double()).abs().max() < tol
+    for k in (0, 2, 4):  # aligned, translations, mean: in the data's units
+        assert (scaled[k].double() / c - unit[k].double()).abs().max() < tol * 10
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+@pytest.mark.parametrize("c", [1e-150, 1e-60, 1.0, 1e60, 1e150])
+def test_gpa_converged_means_converged_at_every_scale(kernel, c):
+    """converged=True: the rotations are those of a tightly converged run (to about sqrt(tol))."""
+    data = gpa_sequences(3, 6, 9, deformation=0.2, seed=31)
+    run = _gpa_kernel(kernel)
+    tight = run(data.S, None, 1e-26, 3000, False, True, False)
+    loose = run(data.S * c, None, 1e-8, 100, False, True, False)
+    assert tight[6].all() and loose[6].all()
+    assert (loose[1] - tight[1]).abs().max() < 1e-4
+    never = run(data.S * c, None, 0.0, 7, False, True, False)  # tol = 0 runs max_iter, not converged
+    assert (never[5] == 7).all() and not never[6].any()
