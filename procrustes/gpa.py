@@ -94,9 +94,20 @@ def gpa(
 
     Args:
         S: (..., F, P, 3) sequences of F frames of P points (rows); any leading batch dims.
-        weights: optional (..., F, P), non-negative; 0 marks a point absent from a frame.
-        tol: stop when the mean squared change of the reference (per coordinate, over points
-            present in some frame, in squared data units) falls below ``tol``.
+        weights: optional (..., F, P), non-negative. A zero weight is a mask (a point absent
+            from a frame): it influences no output and gets exactly zero gradient (coordinates
+            and weight), even where its coordinates are NaN or Inf; only its own ``aligned``
+            is computed from them, as the frame's pose applied to the given point (so NaN where
+            it is NaN), and never leaks elsewhere. ``reference="first"`` starts from 0 at points
+            missing from frame 1; a point missing from every frame has ``mean`` 0. See
+            docs/api.md, "Zero weights are masks".
+        tol: relative stopping tolerance: stop when the mean squared change of the reference
+            (per coordinate, over points present in some frame) is at most ``tol`` times the
+            squared size of the sequence's data, sum_ip w_ip |x~_ip|^2 / (3 sum_ip w_ip) (the
+            weighted mean squared centred coordinate), so that ``c * S`` runs the same
+            iterations as ``S`` for any scale ``c``. For data of unit spread (size 1) it is
+            the absolute test of earlier versions, the paper's 1e-8. ``tol=0`` always runs
+            ``max_iter`` iterations.
         max_iter: iteration cap; a sequence that reaches it has ``converged = False``.
         scale: also fit per-frame scales (with Gower's constraint that the scaled frames keep
             the inputs' total sum of squares).
@@ -115,8 +126,10 @@ def gpa(
 
     Returns:
         :class:`GPAResult`. Gauge: the free global rotation is fixed by ``rotations[..., 0] = I``
-        (frame 1 is never rotated). A non-finite sequence gives NaN outputs and
-        ``converged = False`` without touching the others.
+        (frame 1 is never rotated). A non-finite sequence (NaN or Inf at a point of non-zero
+        weight, or in a weight) gives NaN outputs and ``converged = False`` without touching
+        the others. Coordinates of any float64 magnitude (tested from 1e-150 to 1e150) give
+        the same rotations and iterations, the other outputs scaled alike.
     """
     batch, mode = _validate(S, weights, tol, max_iter, reference, backward, scale, center)
     _refuse_unsupported_autograd(mode, S, weights)

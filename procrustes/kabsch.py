@@ -77,8 +77,11 @@ def kabsch(
     Args:
         X, Y: (..., P, 3) corresponding points as rows, P >= 3; batch dims broadcast.
         weights: optional (..., P), non-negative. They enter the objective once (not
-            squared); a zero weight is exactly the same as deleting the point. If every weight
-            of an item is zero the problem is empty: R = I, t = 0, s = 1, zero gradients.
+            squared). A zero weight is a mask: exactly the same as deleting the point, even
+            where its coordinates are NaN or Inf, and the gradients of its coordinates and of
+            the zero weight itself are exactly 0 (docs/api.md, "Zero weights are masks"). If
+            every weight of an item is zero the problem is empty: R = I, t = 0, s = 1, zero
+            gradients.
         scale: also fit a similarity scale (Umeyama). A collapsed X (all points equal) gives s = 1.
         allow_reflection: allow det(R) = -1.
 
@@ -86,7 +89,8 @@ def kabsch(
         :class:`KabschResult` (rotation (..., 3, 3), translation (..., 3), scale (...)).
 
     Raises ``TypeError`` for non-floating inputs and ``ValueError`` for wrong shapes, devices,
-    negative weights or P < 3. A NaN or Inf in one item makes that item's outputs NaN only.
+    negative weights or P < 3. A NaN or Inf in one item (other than at a zero-weight point)
+    makes that item's outputs NaN only.
     """
     fn = "kabsch"
     Xf, Yf, wf, batch, out = _prepare(fn, X, Y, weights)
@@ -103,6 +107,7 @@ def align_points(
     allow_reflection: bool = False,
 ) -> torch.Tensor:
     """X aligned onto Y: ``s * X @ R^T + t`` with (R, t, s) from :func:`kabsch`; shape of the
-    broadcast batch (..., P, 3)."""
+    broadcast batch (..., P, 3). Points of zero weight are aligned too, from their given
+    coordinates (NaN where they are NaN), without influencing the pose."""
     R, t, s = kabsch(X, Y, weights, scale=scale, allow_reflection=allow_reflection)
     return s[..., None, None] * (X.to(R.dtype) @ R.mT) + t[..., None, :]
