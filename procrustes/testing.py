@@ -389,11 +389,14 @@ def orthonormality_error(R: torch.Tensor) -> torch.Tensor:
 
 
 def kabsch_objective(X, Y, R, t, s, weights=None) -> torch.Tensor:
-    """sum_p w_p |s R x_p + t - y_p|^2, in float64."""
+    """sum_p w_p |s R x_p + t - y_p|^2, in float64. Zero weights are masks, as in the library:
+    those points add exactly nothing, even where they are NaN or Inf."""
     X, Y, R, t, s = (a.double() for a in (X, Y, R, t, s))
     res = s[..., None, None] * (X @ R.mT) + t[..., None, :] - Y
     sq = res.square().sum(-1)
-    return (sq if weights is None else weights.double() * sq).sum(-1)
+    if weights is None:
+        return sq.sum(-1)
+    return (weights.double() * torch.where(weights != 0, sq, torch.zeros_like(sq))).sum(-1)
 
 
 def nuclear_norm(aligned: torch.Tensor) -> torch.Tensor:

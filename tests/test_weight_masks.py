@@ -459,3 +459,14 @@ def test_nan_weight_still_poisons_only_its_item():
     r = procrustes.gpa(S, ws)
     assert torch.isnan(r.rotations[1]).all() and torch.isfinite(r.rotations[[0, 2]]).all()
     assert not r.converged[1]
+
+
+def test_testing_kabsch_objective_masks_too():
+    from procrustes.testing import kabsch_objective
+
+    X, Y, w, keep = _kabsch_inputs(17)
+    R, t, s = procrustes.kabsch(X, Y, w)
+    clean = kabsch_objective(X, Y, R, t, s, w)
+    dirty = kabsch_objective(poison(X, keep, "nan"), poison(Y, keep, "inf"), R, t, s, w)
+    assert torch.isfinite(dirty).all()
+    torch.testing.assert_close(dirty, clean, atol=0, rtol=0)
