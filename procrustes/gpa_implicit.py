@@ -8,6 +8,10 @@ product of rank <= 3P: ``structured_solve`` solves it by Woodbury in O(F P^2 + P
 F; ``_dense_solve`` (Cholesky of the assembled system, O(F^2 P + F^3)) is the tested reference,
 the fallback for items the structured solve cannot vouch for, and the cheaper choice for few
 frames (``structured_is_cheaper``). Derivation: docs/gpa.md, section "implicit".
+
+Zero weights are masks: a masked point's aligned output enters the system through its weight
+only (so not at all), and its own cotangent as usual, except that a zero one adds nothing (not
+0 * NaN) where the aligned point is NaN.
 """
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ import math
 import torch
 
 from ._double_backward import refuse_double_backward
-from .reference import _safe_reciprocal, hat, vee
+from .reference import _safe_reciprocal, hat, masked, vee, zero_weight_masks
 
 # Relative shift of the linear solve: negligible for a well-posed fixed point (and removed by
 # one refinement step), while it keeps gradients finite where a frame's rotation is
@@ -270,6 +274,7 @@ def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
     3x3 products are matrix products, not cross products of broadcast tensors, and the
     translations' R_i c_i is -t_i (scale=False), so the centroids are not recomputed."""
     B, F, P, _ = a.shape
+    w, keep = zero_weight_masks(w)
     if w is None:
         W_point = a.new_full((B, P), float(F))
         W_frame = a.new_full((B, F), float(P))
@@ -282,8 +287,10 @@ def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
         g_m = g_m.expand(B, F, P, 3) if w is None else w[..., None] * g_m
         v = g_m if v is None else v + g_m
     u = a.new_zeros(B, F, 3)
+    a_used = a if keep is None or v is None else masked(keep | (v != 0).any(-1), a)  # unused masked outputs: nothing
+    a = masked(keep, a)  # every other use of a is weighted
     if v is not None:  # dL/domega_i through a_ip = R_i x_ip: sum_p a_ip x v_ip = vee(C^T - C)
-        C = a.mT @ v
+        C = a_used.mT @ v
         u = vee(C.mT - C)
     if g_R is not None:  # dR_i = [omega_i]x R_i
         u = u + vee(g_R @ R.mT - R @ g_R.mT)
