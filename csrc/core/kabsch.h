@@ -143,13 +143,16 @@ PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scal
 }
 
 // Gradients of one item, in one pass over its points. `R`, `s` are the forward's outputs;
-// `V`, `sigma_p` and `m` are what it saved (m.masked: the item has zero weights).
-template <bool kMask, typename scalar_t>
+// `V`, `sigma_p` and `m` are what it saved. kMask: the item holds a zero weight (m.masked,
+// points.h); kWeighted: weights were given (without, w and grad_w are null and every w_p is 1,
+// so the compiler drops the weight loads and products: with several instantiations of this
+// loop gcc no longer unswitched it on w == nullptr by itself, which cost the unweighted
+// backward 20 % more instructions, measured with callgrind).
+template <bool kMask, bool kWeighted, typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
-                                        const Mat3& grad_R, const Vec3& grad_t, double grad_s,
-                                        const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
-                                        const KabschStats& m, bool with_scale, scalar_t* grad_X,
-                                        scalar_t* grad_Y, scalar_t* grad_w) {
+                                          const Mat3& grad_R, const Vec3& grad_t, double grad_s, const Mat3& R,
+                                          double s, const Mat3& V, const Vec3& sigma_p, const KabschStats& m,
+                                          bool with_scale, scalar_t* grad_X, scalar_t* grad_Y, scalar_t* grad_w) {
   // t = ybar - s R xbar
   Mat3 grad_R_total = grad_R;
   for (int i = 0; i < 3; ++i)
@@ -174,7 +177,7 @@ PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, 
   const double g00 = G(0, 0), g01 = G(0, 1), g02 = G(0, 2), g10 = G(1, 0), g11 = G(1, 1), g12 = G(1, 2),
                g20 = G(2, 0), g21 = G(2, 1), g22 = G(2, 2);
   for (int64_t p = 0; p < P; ++p) {
-    const double wp = load_weight(w, p);
+    const double wp = kWeighted ? load_weight(w, p) : 1.0;
     // Masked points: centred coordinates 0, so every gradient below is wp * (finite) = 0.
     const double x0 = masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - mx0),
                  x1 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - mx1),
@@ -195,27 +198,31 @@ PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, 
     grad_Y[3 * p] = static_cast<scalar_t>(wp * (gx0 + ay0));
     grad_Y[3 * p + 1] = static_cast<scalar_t>(wp * (gx1 + ay1));
     grad_Y[3 * p + 2] = static_cast<scalar_t>(wp * (gx2 + ay2));
-    if (grad_w != nullptr) {
-      // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
+    if (kWeighted && grad_w != nullptr) {
       const double gw = y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 +
                         x1 * ax1 + x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2;
+      // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
       grad_w[p] = static_cast<scalar_t>(masked_if<kMask>(wp, gw));
     }
   }
 }
 
+// grad_w is given exactly when w is (as both launchers do).
 template <typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
                                         const Mat3& grad_R, const Vec3& grad_t, double grad_s,
                                         const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
                                         const KabschStats& m, bool with_scale, scalar_t* grad_X,
                                         scalar_t* grad_Y, scalar_t* grad_w) {
-  if (m.masked)
-    kabsch_backward_points<true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X, grad_Y,
-                                 grad_w);
+  if (w == nullptr)
+    kabsch_backward_points<false, false>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale,
+                                         grad_X, grad_Y, grad_w);
+  else if (!m.masked)
+    kabsch_backward_points<false, true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X,
+                                        grad_Y, grad_w);
   else
-    kabsch_backward_points<false>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X, grad_Y,
-                                  grad_w);
+    kabsch_backward_points<true, true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X,
+                                       grad_Y, grad_w);
 }
 
 }  // namespace core
