@@ -15,7 +15,7 @@ import torch
 
 from ._double_backward import refuse_double_backward
 from .reference import _safe_reciprocal, masked, vee, zero_weight_masks
-from .reference_gpa import centre_frames
+from .reference_gpa import centre_frames, exact_unit
 
 # Relative shift of the linear solve: negligible for a well-posed fixed point (and removed by
 # one refinement step), while it keeps gradients finite where a frame's rotation is
@@ -123,7 +123,14 @@ class _ImplicitGPA(torch.autograd.Function):
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
         S, w, aligned, R, mean = ctx.saved_tensors
         with torch.no_grad():  # first order only: a second derivative is refused, not approximated
-            g_S = implicit_vjp(S, w, aligned, R, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
+            # The system is quadratic in the points: solve it on the points times an exact power
+            # of two per sequence, so that it neither over- nor underflows at any magnitude. The
+            # VJP is unchanged when S, aligned and mean are scaled by d and g_R by d too (R is
+            # scale-free, so its derivative in the points scales by 1/d).
+            down, _ = exact_unit(aligned, None if w is None else w != 0)
+            d = down[:, None, None, None]
+            g_S = implicit_vjp(S * d, w, aligned * d, R, mean * d[:, 0], g_aligned,
+                               None if g_R is None else g_R * d, g_t, g_mean, ctx.center)
         g_S = refuse_double_backward(g_S, "implicit", S, g_aligned, g_R, g_t, g_mean)
         return (g_S,) + (None,) * 9
 

@@ -18,6 +18,7 @@ import torch
 
 from ._double_backward import refuse_double_backward
 from .reference import hat
+from .reference_gpa import exact_unit
 
 
 def _gauge_rows(F, dtype, device):
@@ -124,7 +125,11 @@ class _PRNGradient(torch.autograd.Function):
         S, aligned, R = ctx.saved_tensors
         if g_aligned is None:
             return (None,) * 9  # inputs: S, dense and the 7 fixed-point tensors
+        # The gradient of aligned is unchanged when aligned is scaled, and its systems are
+        # quadratic in it: build them on aligned times an exact power of two per sequence, so
+        # they neither over- nor underflow at any magnitude (reference_gpa.exact_unit).
         with torch.no_grad():  # first order only: a second derivative is refused, not approximated
+            aligned = aligned * exact_unit(aligned, None)[0][:, None, None, None]
             if ctx.dense:
                 grads = []
                 for a_b, R_b, v_b in zip(aligned, R, g_aligned):

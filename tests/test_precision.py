@@ -176,3 +176,27 @@ def test_gpa_converged_means_converged_at_every_scale(kernel, c):
     assert (loose[1] - tight[1]).abs().max() < 1e-4
     never = run(data.S * c, None, 0.0, 7, False, True, False)  # tol = 0 runs max_iter, not converged
     assert (never[5] == 7).all() and not never[6].any()
+
+
+@pytest.mark.parametrize("backward", list(procrustes.gpa_modes.MODES))
+@pytest.mark.parametrize("c", [1e-150, 1e-60, 1e60, 1e150])
+def test_gpa_gradients_are_scale_equivariant(backward, c):
+    """The gradient of a scale-free loss of c * S is that of S over c, in every backward mode:
+    implicit and the PRN modes build systems quadratic in the points, which overflowed from
+    about 1e100 (NaN) or lost accuracy below 1e-100 until they ran on the points times an
+    exact power of two per sequence."""
+    data = gpa_sequences(2, 5, 8, deformation=0.2, seed=3)
+    G = torch.randn(data.S.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    tight = dict(tol=1e-20, max_iter=500) if procrustes.gpa_modes.MODES[backward].derivative != procrustes.gpa_modes.STEP else {}
+
+    def grad(scale):
+        x = (data.S * scale).requires_grad_()
+        r = procrustes.gpa(x, backward=backward, **tight)
+        loss = ((r.aligned / scale) * G).sum()
+        if "rotations" in procrustes.gpa_modes.MODES[backward].outputs:
+            loss = loss + r.rotations[..., 0, :].sum()
+        return torch.autograd.grad(loss, x)[0] * scale
+
+    unit, scaled = grad(1.0), grad(c)
+    assert torch.isfinite(scaled).all()
+    assert _relative_error(scaled, unit) < 1e-10
