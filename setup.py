@@ -68,7 +68,12 @@ def extension():
     # (torch's headeronly helpers live in namespace c10) never shows up as a dynamic symbol.
     common = [f"-DTORCH_TARGET_VERSION={TORCH_TARGET_VERSION}", "-DNDEBUG"]
     # -Wno-maybe-uninitialized: gcc 12 misreads std::optional<torch::stable::Tensor> moves.
-    cxx_flags = ["-O3", "-g0", "-fvisibility=hidden", "-Wno-maybe-uninitialized", *common]
+    # -ffp-contract=off: no fused multiply-adds, on any target, so the SVD's lane vectors
+    # (csrc/core/lanes.h) round exactly as its scalar code and a result never depends on the
+    # item's neighbours. -Wno-psabi: gcc notes that passing the lane vectors by value has an
+    # ABI that changed in gcc 4.6; they never cross a non-inlined call.
+    cxx_flags = ["-O3", "-g0", "-fvisibility=hidden", "-ffp-contract=off", "-Wno-maybe-uninitialized",
+                 "-Wno-psabi", *common]
     include_dirs = [os.path.join(HERE, "csrc"), eigen_include_dir()]
     cuda_sources = sources("csrc/ops/cuda/*.cu")
     if wants_cuda() and cuda_sources:

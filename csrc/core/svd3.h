@@ -10,6 +10,7 @@
 
 #include "macros.h"
 #include "exact_scale.h"
+#include "lanes.h"
 #include "mat3.h"
 
 namespace procrustes {
@@ -90,6 +91,16 @@ PROCRUSTES_HD SignedSvd3 signed_svd3_from_columns(const Mat3& B_in, const Mat3& 
   return out;
 }
 
+// Scalar helpers of the rotation, overloaded for the CPU's lane vectors in lanes.h, so that
+// one template below serves both.
+PROCRUSTES_HD double one_where_zero(double x) { return static_cast<double>(x == 0.0); }
+PROCRUSTES_HD bool any_lane(bool b) { return b; }
+
+// The Jacobi works on plain arrays, columns first: A[j][i] is entry (i, j). T is double (the
+// GPU, and the CPU's unconverged lanes) or Lanes<N> (lanes.h: N matrices, one per lane).
+template <typename T>
+using Columns3 = T[3][3];
+
 // One-sided (Hestenes) Jacobi: rotate the columns of A = M (and of V) pairwise until they are
 // orthogonal; then A = M V holds sigma_i u_i. The 2x2 Gram entries of each pair are recomputed
 // from the current columns instead of being updated in a formed M^T M, which is what makes
@@ -98,75 +109,122 @@ PROCRUSTES_HD SignedSvd3 signed_svd3_from_columns(const Mat3& B_in, const Mat3& 
 // diagonalise [[alpha, gamma], [gamma, beta]]: tan(theta) from one sqrt and one division,
 // cos(theta) from a second sqrt; branch-free, so several matrices can be rotated side by side;
 // gamma = 0 gives the identity.
-PROCRUSTES_HD void column_rotate(Mat3& A, Mat3& V, int p, int q) {
-  double alpha = 0.0, beta = 0.0, gamma = 0.0;
+template <typename T>
+PROCRUSTES_HD void column_rotate(Columns3<T>& A, Columns3<T>& V, int p, int q) {
+  using std::copysign;
+  using std::sqrt;
+  T alpha(0.0), beta(0.0), gamma(0.0);
   for (int k = 0; k < 3; ++k) {
-    alpha += A(k, p) * A(k, p);
-    beta += A(k, q) * A(k, q);
-    gamma += A(k, p) * A(k, q);
+    alpha += A[p][k] * A[p][k];
+    beta += A[q][k] * A[q][k];
+    gamma += A[p][k] * A[q][k];
   }
-  const double d = 0.5 * (beta - alpha);
-  const double r = std::sqrt(d * d + gamma * gamma);
-  const double den = d + std::copysign(r, d);
-  const double t = gamma / (den + static_cast<double>(den == 0.0));
-  const double c = 1.0 / std::sqrt(1.0 + t * t);
-  const double s = t * c;
+  const T d = 0.5 * (beta - alpha);
+  const T r = sqrt(d * d + gamma * gamma);
+  const T den = d + copysign(r, d);
+  const T t = gamma / (den + one_where_zero(den));
+  const T c = T(1.0) / sqrt(1.0 + t * t);
+  const T s = t * c;
   for (int k = 0; k < 3; ++k) {
-    const double ap = A(k, p), aq = A(k, q);
-    A(k, p) = c * ap - s * aq;
-    A(k, q) = s * ap + c * aq;
-    const double vp = V(k, p), vq = V(k, q);
-    V(k, p) = c * vp - s * vq;
-    V(k, q) = s * vp + c * vq;
+    const T ap = A[p][k], aq = A[q][k];
+    A[p][k] = c * ap - s * aq;
+    A[q][k] = s * ap + c * aq;
+    const T vp = V[p][k], vq = V[q][k];
+    V[p][k] = c * vp - s * vq;
+    V[q][k] = s * vp + c * vq;
   }
 }
 
-PROCRUSTES_HD void column_sweep(Mat3& A, Mat3& V) {
+template <typename T>
+PROCRUSTES_HD void column_sweep(Columns3<T>& A, Columns3<T>& V) {
   column_rotate(A, V, 0, 1);
   column_rotate(A, V, 0, 2);
   column_rotate(A, V, 1, 2);
 }
 
-// Columns orthogonal to working accuracy: |a_p . a_q| <= 1e-15 |a_p| |a_q| for every pair
-// (rounding of the dot product itself is about 2e-16 |a_p| |a_q|). True for NaN and zero columns.
-PROCRUSTES_HD bool columns_orthogonal(const Mat3& A) {
-  const Vec3 a0 = column(A, 0), a1 = column(A, 1), a2 = column(A, 2);
-  const double n0 = dot3(a0, a0), n1 = dot3(a1, a1), n2 = dot3(a2, a2);
-  const double g01 = dot3(a0, a1), g02 = dot3(a0, a2), g12 = dot3(a1, a2);
-  constexpr double kTol = 1e-30;
-  return !(g01 * g01 > kTol * n0 * n1 || g02 * g02 > kTol * n0 * n2 || g12 * g12 > kTol * n1 * n2);
+template <typename T>
+PROCRUSTES_HD T column_dot(const Columns3<T>& A, int p, int q) {
+  return A[p][0] * A[q][0] + A[p][1] * A[q][1] + A[p][2] * A[q][2];
 }
 
-// N matrices at once. N > 1 interleaves them: each rotation is a chain of dependent square
-// roots and divisions, and independent chains side by side keep the CPU's pipelines busy
-// (docs/cpu.md). The GPU uses N = 1.
-template <int N>
-PROCRUSTES_HD void one_sided_jacobi(Mat3 (&A)[N], Mat3 (&V)[N]) {
-  for (int l = 0; l < N; ++l) V[l].setIdentity();
-  for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep)
-    for (int l = 0; l < N; ++l) column_sweep(A[l], V[l]);
-  for (int l = 0; l < N; ++l)
-    for (int sweep = kFixedColumnSweeps; sweep < kMaxJacobiSweeps && !columns_orthogonal(A[l]); ++sweep)
-      column_sweep(A[l], V[l]);
+// Not yet orthogonal to working accuracy: some pair has |a_p . a_q| > 1e-15 |a_p| |a_q|
+// (rounding of the dot product itself is about 2e-16 |a_p| |a_q|). False for NaN and zero
+// columns. A bool for T = double, a per-lane mask for lane vectors.
+template <typename T>
+PROCRUSTES_HD auto columns_not_orthogonal(const Columns3<T>& A) {
+  const T n0 = column_dot(A, 0, 0), n1 = column_dot(A, 1, 1), n2 = column_dot(A, 2, 2);
+  const T g01 = column_dot(A, 0, 1), g02 = column_dot(A, 0, 2), g12 = column_dot(A, 1, 2);
+  const T tol(1e-30);
+  return g01 * g01 > tol * n0 * n1 || g02 * g02 > tol * n0 * n2 || g12 * g12 > tol * n1 * n2;
 }
 
-// Signed SVD of N matrices at once (see one_sided_jacobi for why N > 1). Each matrix is
-// first divided by the power of two nearest its largest entry (exact_scale.h), so the squares
-// the rotations form stay inside double's range for any finite M. Power-of-two scaling is
-// exact and commutes with every rounding, so the result does not depend on the units.
+template <typename T>
+PROCRUSTES_HD void set_identity(Columns3<T>& V) {
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) V[j][i] = T(i == j ? 1.0 : 0.0);
+}
+
+// The sweeps after the fixed ones, for one matrix: until its columns are orthogonal.
+PROCRUSTES_HD void finish_jacobi(Columns3<double>& A, Columns3<double>& V) {
+  for (int sweep = kFixedColumnSweeps; sweep < kMaxJacobiSweeps && columns_not_orthogonal(A); ++sweep)
+    column_sweep(A, V);
+}
+
+// Signed SVD of one matrix A (already scaled by exact_scale), its Jacobi finished.
+PROCRUSTES_HD SignedSvd3 signed_svd3_finish(Columns3<double>& A, Columns3<double>& V, double up) {
+  finish_jacobi(A, V);
+  Mat3 B, Vm;
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) {
+      B(i, j) = A[j][i];
+      Vm(i, j) = V[j][i];
+    }
+  SignedSvd3 out = signed_svd3_from_columns(B, Vm);
+  out.sigma *= up;
+  return out;
+}
+
+// Signed SVD of N matrices at once. Each matrix is first divided by the power of two nearest
+// its largest entry (exact_scale.h), so the squares the rotations form stay inside double's
+// range for any finite M. Power-of-two scaling is exact and commutes with every rounding, so
+// the result does not depend on the units.
+//
+// On the CPU the N matrices share every instruction of the first kFixedColumnSweeps sweeps
+// (lane vectors, lanes.h; the lane results are bit-identical to this scalar code's); then
+// each matrix continues alone until converged, so its result never depends on its
+// neighbours. The GPU solves one matrix per thread with T = double.
 template <int N>
 PROCRUSTES_HD void signed_svd3(const Mat3 (&M)[N], SignedSvd3 (&out)[N]) {
-  Mat3 A[N], V[N], Ms[N];
   ExactScale scale[N];
-  for (int l = 0; l < N; ++l) {
-    scale[l] = exact_scale(max_abs_entry(M[l]));
-    Ms[l] = M[l] * scale[l].down;
-    A[l] = Ms[l];
+  for (int l = 0; l < N; ++l) scale[l] = exact_scale(max_abs_entry(M[l]));
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+  if constexpr (N > 1) {
+    using L = Lanes<N>;
+    Columns3<L> A, V;
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i)
+        for (int l = 0; l < N; ++l) A[j][i].set(l, M[l](i, j) * scale[l].down);
+    set_identity(V);
+    for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep) column_sweep(A, V);
+    for (int l = 0; l < N; ++l) {
+      Columns3<double> Al, Vl;
+      for (int j = 0; j < 3; ++j)
+        for (int i = 0; i < 3; ++i) {
+          Al[j][i] = A[j][i][l];
+          Vl[j][i] = V[j][i][l];
+        }
+      out[l] = signed_svd3_finish(Al, Vl, scale[l].up);
+    }
+    return;
   }
-  one_sided_jacobi<N>(A, V);
+#endif
   for (int l = 0; l < N; ++l) {
-    out[l] = signed_svd3_from_columns(A[l], V[l]);
-    out[l].sigma *= scale[l].up;
+    Columns3<double> A, V;
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i) A[j][i] = M[l](i, j) * scale[l].down;
+    set_identity(V);
+    for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep) column_sweep(A, V);
+    out[l] = signed_svd3_finish(A, V, scale[l].up);
   }
 }
 
