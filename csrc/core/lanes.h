@@ -1,22 +1,26 @@
 // A CPU-only vector of N doubles, one per interleaved item ("lane"), for the 3x3 Jacobi SVD
-// (svd3.h): the same rotation formulas as the scalar code, applied to N matrices at once.
+// (svd3.h): the same formulas as the scalar code, applied to N matrices at once.
 //
 // Every operation is the IEEE operation of the scalar code, lane by lane: +, -, *, / and sqrt
-// are correctly rounded in both, copysign and the selects are exact bit operations, and
-// nothing is contracted into fused multiply-adds (setup.py builds with -ffp-contract=off). So a
-// lane's result is bit-identical to the scalar code on that matrix alone, whatever its
+// are correctly rounded in both, copysign, negation and the selects are exact bit operations,
+// and nothing is contracted into fused multiply-adds (setup.py builds with -ffp-contract=off).
+// So a lane's result is bit-identical to the scalar code on that matrix alone, whatever its
 // neighbours hold.
 //
-// Built on GCC/Clang vector extensions: a vector wider than the machine's registers is split
-// by the compiler into register-sized pieces (two SSE2 registers for N = 4), which are
-// independent instruction chains. Nothing here needs more than the x86-64 baseline (SSE2), so
-// a wheel built with it runs on any x86-64; other targets use the compiler's generic lowering.
+// Storage: N / W pieces of W doubles, each a GCC/Clang vector of the machine's native width
+// (W = 2: one SSE2 register, the x86-64 baseline, so a wheel built with it runs on any
+// x86-64; other targets lower 16-byte vectors to their own SIMD or to scalars). Every
+// operation loops over the pieces, which are independent instruction chains. Pieces, not
+// one wide vector: gcc lowers a comparison or select on a vector wider than the target's
+// registers to scalar code.
 #pragma once
 
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
 
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
+#include <utility>
 
 #if defined(__SSE2__)
 #include <emmintrin.h>
@@ -27,133 +31,220 @@
 namespace procrustes {
 namespace core {
 
-// The vector types, one pair per width (gcc does not accept a vector_size that depends on a
-// template parameter).
-template <int N>
-struct LaneTypes;
-#define PROCRUSTES_LANE_TYPES(n)                                                 \
-  template <>                                                                    \
-  struct LaneTypes<n> {                                                          \
-    typedef double D __attribute__((vector_size(8 * n)));                        \
-    typedef int64_t I __attribute__((vector_size(8 * n))); /* masks: 0 or -1 */ \
-  };
-PROCRUSTES_LANE_TYPES(2)
-PROCRUSTES_LANE_TYPES(4)
-PROCRUSTES_LANE_TYPES(8)
-PROCRUSTES_LANE_TYPES(16)
-#undef PROCRUSTES_LANE_TYPES
-
-template <int N>
-struct Lanes {
-  typedef typename LaneTypes<N>::D D;
-  typedef typename LaneTypes<N>::I I;
-  D v;
-
-  PROCRUSTES_HD Lanes() = default;
-  PROCRUSTES_HD explicit Lanes(double x) { v = D{} + x; }
-  PROCRUSTES_HD static Lanes from(D d) {
-    Lanes r;
-    r.v = d;
-    return r;
-  }
-  PROCRUSTES_HD double operator[](int l) const { return v[l]; }
-  PROCRUSTES_HD void set(int l, double x) { v[l] = x; }
+// The native vector types (gcc does not accept a vector_size that depends on a template
+// parameter, hence one specialisation per width).
+template <int W>
+struct LanePiece;
+template <>
+struct LanePiece<2> {
+  typedef double D __attribute__((vector_size(16)));
+  typedef int64_t I __attribute__((vector_size(16)));  // masks: 0 or -1 per lane
 };
 
-template <int N>
-PROCRUSTES_HD Lanes<N> operator+(Lanes<N> a, Lanes<N> b) {
-  return Lanes<N>::from(a.v + b.v);
-}
-template <int N>
-PROCRUSTES_HD Lanes<N> operator-(Lanes<N> a, Lanes<N> b) {
-  return Lanes<N>::from(a.v - b.v);
-}
-template <int N>
-PROCRUSTES_HD Lanes<N> operator*(Lanes<N> a, Lanes<N> b) {
-  return Lanes<N>::from(a.v * b.v);
-}
-template <int N>
-PROCRUSTES_HD Lanes<N> operator/(Lanes<N> a, Lanes<N> b) {
-  return Lanes<N>::from(a.v / b.v);
-}
-template <int N>
-PROCRUSTES_HD Lanes<N> operator*(double a, Lanes<N> b) {
-  return Lanes<N>(a) * b;
-}
-template <int N>
-PROCRUSTES_HD Lanes<N> operator+(double a, Lanes<N> b) {
-  return Lanes<N>(a) + b;
-}
-template <int N>
-PROCRUSTES_HD Lanes<N>& operator+=(Lanes<N>& a, Lanes<N> b) {
-  a.v += b.v;
+template <int N, int W = 2>
+struct Lanes {
+  static_assert(N % W == 0, "N must be a multiple of the piece width");
+  static constexpr int kPieces = N / W;
+  typedef typename LanePiece<W>::D D;
+  typedef typename LanePiece<W>::I I;
+  D p[kPieces];
+
+  PROCRUSTES_HD Lanes() = default;
+  PROCRUSTES_HD explicit Lanes(double x) {
+    for (int k = 0; k < kPieces; ++k) p[k] = D{} + x;
+  }
+  PROCRUSTES_HD double operator[](int l) const { return p[l / W][l % W]; }
+  PROCRUSTES_HD void set(int l, double x) { p[l / W][l % W] = x; }
+};
+
+template <int N, int W>
+struct LaneMask {
+  typename Lanes<N, W>::I m[Lanes<N, W>::kPieces];
+};
+
+#define PROCRUSTES_LANE_BINARY(op)                                        \
+  template <int N, int W>                                                 \
+  PROCRUSTES_HD Lanes<N, W> operator op(Lanes<N, W> a, Lanes<N, W> b) {   \
+    Lanes<N, W> r;                                                        \
+    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = a.p[k] op b.p[k]; \
+    return r;                                                             \
+  }                                                                       \
+  template <int N, int W>                                                 \
+  PROCRUSTES_HD Lanes<N, W> operator op(double a, Lanes<N, W> b) {        \
+    return Lanes<N, W>(a) op b;                                           \
+  }
+PROCRUSTES_LANE_BINARY(+)
+PROCRUSTES_LANE_BINARY(-)
+PROCRUSTES_LANE_BINARY(*)
+PROCRUSTES_LANE_BINARY(/)
+#undef PROCRUSTES_LANE_BINARY
+
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W>& operator+=(Lanes<N, W>& a, Lanes<N, W> b) {
+  a = a + b;
   return a;
 }
 
-// Per-lane masks: all bits set where the comparison holds.
-template <int N>
-struct LaneMask {
-  typename Lanes<N>::I m;
-};
-template <int N>
-PROCRUSTES_HD LaneMask<N> operator>(Lanes<N> a, Lanes<N> b) {
-  return {a.v > b.v};
+// Flips the sign bit, as scalar negation.
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> operator-(Lanes<N, W> a) {
+  Lanes<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = -a.p[k];
+  return r;
 }
-template <int N>
-PROCRUSTES_HD LaneMask<N> operator==(Lanes<N> a, Lanes<N> b) {
-  return {a.v == b.v};
+
+#define PROCRUSTES_LANE_COMPARE(op)                                          \
+  template <int N, int W>                                                    \
+  PROCRUSTES_HD LaneMask<N, W> operator op(Lanes<N, W> a, Lanes<N, W> b) {   \
+    LaneMask<N, W> r;                                                        \
+    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = a.p[k] op b.p[k]; \
+    return r;                                                                \
+  }
+PROCRUSTES_LANE_COMPARE(<)
+PROCRUSTES_LANE_COMPARE(>)
+PROCRUSTES_LANE_COMPARE(==)
+#undef PROCRUSTES_LANE_COMPARE
+
+// Lane-wise logic on masks; both operands are always evaluated (no short circuit).
+#define PROCRUSTES_MASK_BINARY(op, bitop)                                          \
+  template <int N, int W>                                                          \
+  PROCRUSTES_HD LaneMask<N, W> operator op(LaneMask<N, W> a, LaneMask<N, W> b) {   \
+    LaneMask<N, W> r;                                                              \
+    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = a.m[k] bitop b.m[k];   \
+    return r;                                                                      \
+  }
+PROCRUSTES_MASK_BINARY(||, |)
+PROCRUSTES_MASK_BINARY(&&, &)
+#undef PROCRUSTES_MASK_BINARY
+
+template <int N, int W>
+PROCRUSTES_HD LaneMask<N, W> operator!(LaneMask<N, W> a) {
+  LaneMask<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = ~a.m[k];
+  return r;
 }
-template <int N>
-PROCRUSTES_HD LaneMask<N> operator||(LaneMask<N> a, LaneMask<N> b) {
-  return {a.m | b.m};
+
+template <int N, int W>
+PROCRUSTES_HD bool lane_set(const LaneMask<N, W>& a, int l) {
+  return a.m[l / W][l % W] != 0;
 }
-template <int N>
-PROCRUSTES_HD bool lane_set(LaneMask<N> a, int l) {
-  return a.m[l] != 0;
-}
-template <int N>
-PROCRUSTES_HD bool any_lane(LaneMask<N> a) {
-  int64_t r = 0;
-  for (int l = 0; l < N; ++l) r |= a.m[l];
-  return r != 0;
+
+template <int N, int W>
+PROCRUSTES_HD bool any_lane(const LaneMask<N, W>& a) {
+  typename Lanes<N, W>::I r = a.m[0];
+  for (int k = 1; k < Lanes<N, W>::kPieces; ++k) r |= a.m[k];
+  int64_t any = 0;
+  for (int l = 0; l < W; ++l) any |= r[l];
+  return any != 0;
 }
 
 // where ? a : b, lane by lane.
-template <int N>
-PROCRUSTES_HD Lanes<N> select(LaneMask<N> where, Lanes<N> a, Lanes<N> b) {
-  typedef typename Lanes<N>::I I;
-  typedef typename Lanes<N>::D D;
-  return Lanes<N>::from((D)(((I)a.v & where.m) | ((I)b.v & ~where.m)));
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> select(const LaneMask<N, W>& where, Lanes<N, W> a, Lanes<N, W> b) {
+  typedef typename Lanes<N, W>::I I;
+  typedef typename Lanes<N, W>::D D;
+  Lanes<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k)
+    r.p[k] = (D)(((I)a.p[k] & where.m[k]) | ((I)b.p[k] & ~where.m[k]));
+  return r;
 }
 
 // Bitwise copysign, as std::copysign.
-template <int N>
-PROCRUSTES_HD Lanes<N> copysign(Lanes<N> magnitude, Lanes<N> sign) {
-  typedef typename Lanes<N>::I I;
-  typedef typename Lanes<N>::D D;
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> copysign(Lanes<N, W> magnitude, Lanes<N, W> sign) {
+  typedef typename Lanes<N, W>::I I;
+  typedef typename Lanes<N, W>::D D;
   const I sign_bit = (I){} + static_cast<int64_t>(UINT64_C(1) << 63);
-  return Lanes<N>::from((D)(((I)magnitude.v & ~sign_bit) | ((I)sign.v & sign_bit)));
+  Lanes<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k)
+    r.p[k] = (D)(((I)magnitude.p[k] & ~sign_bit) | ((I)sign.p[k] & sign_bit));
+  return r;
+}
+
+// Bitwise fabs, as std::fabs.
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> fabs(Lanes<N, W> a) {
+  typedef typename Lanes<N, W>::I I;
+  typedef typename Lanes<N, W>::D D;
+  const I magnitude_bits = (I){} + static_cast<int64_t>(~(UINT64_C(1) << 63));
+  Lanes<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = (D)((I)a.p[k] & magnitude_bits);
+  return r;
 }
 
 // 1.0 where x == 0 (either sign), else 0.0: static_cast<double>(x == 0.0).
-template <int N>
-PROCRUSTES_HD Lanes<N> one_where_zero(Lanes<N> x) {
-  return select(x == Lanes<N>(0.0), Lanes<N>(1.0), Lanes<N>(0.0));
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> one_where_zero(Lanes<N, W> x) {
+  return select(x == Lanes<N, W>(0.0), Lanes<N, W>(1.0), Lanes<N, W>(0.0));
 }
 
-// Correctly rounded square root (sqrtpd on x86-64, two lanes per instruction).
-template <int N>
-PROCRUSTES_HD Lanes<N> sqrt(Lanes<N> x) {
-  Lanes<N> r;
+// Correctly rounded square root (sqrtpd on x86-64).
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> sqrt(Lanes<N, W> x) {
+  Lanes<N, W> r;
 #if defined(__SSE2__)
-  __m128d piece[N / 2];
-  __builtin_memcpy(piece, &x.v, sizeof piece);
-  for (int k = 0; k < N / 2; ++k) piece[k] = _mm_sqrt_pd(piece[k]);
-  __builtin_memcpy(&r.v, piece, sizeof piece);
+  static_assert(W == 2, "SSE2 pieces");
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = _mm_sqrt_pd(x.p[k]);
 #else
-  for (int l = 0; l < N; ++l) r.v[l] = std::sqrt(x.v[l]);
+  for (int l = 0; l < N; ++l) r.set(l, std::sqrt(x[l]));
 #endif
   return r;
+}
+
+template <int N, int W>
+PROCRUSTES_HD double lane(const Lanes<N, W>& x, int l) {
+  return x[l];
+}
+
+// The lanes f(0), ..., f(N - 1), built in registers (inserting lanes one by one through memory
+// would stall on store forwarding).
+template <int N, int W, typename F, size_t... L>
+PROCRUSTES_HD typename Lanes<N, W>::D gather_piece(const F& f, int k, std::index_sequence<L...>) {
+  return typename Lanes<N, W>::D{f(k * W + static_cast<int>(L))...};
+}
+template <int N, int W = 2, typename F>
+PROCRUSTES_HD Lanes<N, W> gather_lanes(const F& f) {
+  Lanes<N, W> r;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = gather_piece<N, W>(f, k, std::make_index_sequence<W>{});
+  return r;
+}
+
+// max_abs_entry (exact_scale.h) of the matrix in each lane: fmax(m, |a|) keeps m when a is
+// NaN, as this select does; the order of the entries does not change a maximum.
+template <int N, int W>
+PROCRUSTES_HD Lanes<N, W> max_abs_entry(const Lanes<N, W> (&A)[3][3]) {
+  Lanes<N, W> m(0.0);
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) {
+      const Lanes<N, W> a = fabs(A[j][i]);
+      m = select(a > m, a, m);
+    }
+  return m;
+}
+
+// exact_scale (exact_scale.h) in each lane, from the exponent bits instead of frexp/ldexp
+// (library calls): with m clamped to [2^-1021, 2^1019] (e clamped to +-1020), 2^(e-1) is m
+// with its mantissa cleared; up = 2^e and down = 2^-e then follow by integer arithmetic on
+// the exponent field. Lanes with m = 0, NaN or Inf get the identity.
+template <int N, int W>
+PROCRUSTES_HD void exact_scale(Lanes<N, W> m, Lanes<N, W>& down, Lanes<N, W>& up) {
+  typedef typename Lanes<N, W>::I I;
+  typedef typename Lanes<N, W>::D D;
+  const Lanes<N, W> lo(0x1p-1021), hi(0x1p1019);
+  Lanes<N, W> c = select(m < lo, lo, m);
+  c = select(c > hi, hi, c);
+  const I exponent_bits = (I){} + static_cast<int64_t>(UINT64_C(0x7ff) << 52);
+  const I one_exponent = (I){} + (static_cast<int64_t>(1) << 52);
+  const I bias_twice = (I){} + (static_cast<int64_t>(2046) << 52);
+  Lanes<N, W> u, d;
+  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) {
+    const I up_bits = ((I)c.p[k] & exponent_bits) + one_exponent;  // 2^(e-1) -> 2^e
+    u.p[k] = (D)up_bits;
+    d.p[k] = (D)(bias_twice - up_bits);  // 2^-e
+  }
+  const LaneMask<N, W> scaled = m > Lanes<N, W>(0.0) && !(m > Lanes<N, W>(1.7976931348623157e308));
+  up = select(scaled, u, Lanes<N, W>(1.0));
+  down = select(scaled, d, Lanes<N, W>(1.0));
 }
 
 }  // namespace core

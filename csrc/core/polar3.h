@@ -29,30 +29,86 @@ struct Polar3 {
   Vec3 sigma_p;  // det-corrected singular values sigma'
 };
 
-PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
-  Mat3 U = svd.U;
-  Vec3 sp = svd.sigma;
-  if (allow_reflection && sp(2) < 0.0) {
-    set_column(U, 2, -column(U, 2));
-    sp(2) = -sp(2);
+// The polar factor in the form of svd3.h's templates (T = double or lane vectors).
+template <typename T>
+struct Polar3Of {
+  Columns3<T> R, V;
+  Vec3Of<T> sigma_p;
+};
+
+template <typename T>
+PROCRUSTES_HD void polar3_from_svd(const SignedSvd3Of<T>& svd, bool allow_reflection, Polar3Of<T>& out) {
+  Vec3Of<T> u3 = col(svd.U, 2);
+  out.sigma_p = svd.sigma;
+  if (allow_reflection) {
+    const auto reflect = svd.sigma[2] < T(0.0);
+    u3 = select(reflect, negate(u3), u3);
+    out.sigma_p[2] = select(reflect, -svd.sigma[2], svd.sigma[2]);
   }
+  const Vec3Of<T> u1 = col(svd.U, 0), u2 = col(svd.U, 1);
+  // R = U' V^T, entry (i, j) = sum_k U'(i, k) V(j, k), as mul_nt (mat3.h).
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) out.R[j][i] = u1[i] * svd.V[0][j] + u2[i] * svd.V[1][j] + u3[i] * svd.V[2][j];
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) out.V[j][i] = svd.V[j][i];
+}
+
+// Lane l of a polar factor as Eigen matrices.
+template <typename T>
+PROCRUSTES_HD Polar3 lane_polar(const Polar3Of<T>& p, int l) {
   Polar3 out;
-  out.R = mul_nt(U, svd.V);
-  out.V = svd.V;
-  out.sigma_p = sp;
+  for (int j = 0; j < 3; ++j) {
+    for (int i = 0; i < 3; ++i) {
+      out.R(i, j) = lane(p.R[j][i], l);
+      out.V(i, j) = lane(p.V[j][i], l);
+    }
+    out.sigma_p(j) = lane(p.sigma_p[j], l);
+  }
   return out;
 }
 
-// Polar factors of N matrices at once (N > 1 interleaves the SVDs; see svd3.h).
+PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
+  SignedSvd3Of<double> s;
+  for (int j = 0; j < 3; ++j) {
+    for (int i = 0; i < 3; ++i) {
+      s.U[j][i] = svd.U(i, j);
+      s.V[j][i] = svd.V(i, j);
+    }
+    s.sigma[j] = svd.sigma(j);
+  }
+  Polar3Of<double> p;
+  polar3_from_svd(s, allow_reflection, p);
+  return lane_polar(p, 0);
+}
+
+// Polar factors of N matrices at once: on the CPU in the lanes of a vector (N > 1; see
+// svd3.h), on the GPU one after the other (N = 1 there).
 template <int N>
 PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&out)[N]) {
-  SignedSvd3 svd[N];
-  signed_svd3<N>(M, svd);
-  for (int l = 0; l < N; ++l) out[l] = polar3_from_svd(svd[l], allow_reflection);
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+  if constexpr (N > 1) {
+    SignedSvd3Of<Lanes<N>> s;
+    signed_svd3_columns<N>(M, s);
+    Polar3Of<Lanes<N>> p;
+    polar3_from_svd(s, allow_reflection, p);
+    for (int l = 0; l < N; ++l) out[l] = lane_polar(p, l);
+    return;
+  }
+#endif
+  for (int l = 0; l < N; ++l) {
+    SignedSvd3Of<double> s;
+    signed_svd3_columns(M[l], s);
+    Polar3Of<double> p;
+    polar3_from_svd(s, allow_reflection, p);
+    out[l] = lane_polar(p, 0);
+  }
 }
 
 PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
-  return polar3_from_svd(signed_svd3(M), allow_reflection);
+  const Mat3 Ms[1] = {M};
+  Polar3 out[1];
+  polar3<1>(Ms, allow_reflection, out);
+  return out[0];
 }
 
 PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
@@ -67,7 +123,7 @@ PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const
   const Mat3 Up = mul(R, V);
   const Mat3 H = mul(mul_tn(Up, G), V);
   const ExactScale scale =
-      exact_scale(std::fmax(std::fabs(sigma_p(0)), std::fmax(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
+      exact_scale(fmax_nan_ignored(std::fabs(sigma_p(0)), fmax_nan_ignored(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
   const Vec3 sp = sigma_p * scale.down;
   const double eps = kPolarDamping * sp.norm();
   Mat3 Omega = Mat3::Zero();

@@ -4,6 +4,12 @@
 // the sign of det(M). Keeping both factors proper is what makes the special polar factor a
 // plain product (R = U V^T) and gives the "det-corrected" singular values sigma' of the
 // backward for free. See docs/derivations.md, section 1.
+//
+// Every routine is written once, on a scalar type T: double (the GPU, one matrix per thread;
+// and single matrices on the CPU) or Lanes<N> (csrc/core/lanes.h, CPU only: N matrices, one
+// per lane of a vector of doubles). Branches of the scalar algorithm are selects, so both
+// instantiations perform the same IEEE operations on each matrix and give bit-identical
+// results; the one data-dependent loop (sweeps until converged) runs lane by lane.
 #pragma once
 
 #include <cmath>
@@ -29,77 +35,90 @@ struct SignedSvd3 {
 constexpr int kFixedColumnSweeps = 3;
 constexpr int kMaxJacobiSweeps = 16;
 
-PROCRUSTES_HD void swap_columns(Mat3& A, Vec3& ev, int i, int j) {
-  const double e = ev(i);
-  ev(i) = ev(j);
-  ev(j) = e;
-  for (int k = 0; k < 3; ++k) {
-    const double tmp = A(k, i);
-    A(k, i) = A(k, j);
-    A(k, j) = tmp;
-  }
-}
-
-// Unit vector along the part of `b` orthogonal to the unit vector `u`. When b has
-// (numerically) no such part, the same is done with the fallback directions, which are the
-// right singular vectors: a rank-deficient M then maps its null space onto itself, and M = 0
-// gives U = V, R = I. "No part" is below 2e-15 |b_1|, about 9 eps: the orthogonalised columns
-// carry an absolute error near eps |M|, and a larger cut (it was 1e-13) mistook sigma_2 of a
-// matrix with kappa = 1e14 for zero.
-PROCRUSTES_HD Vec3 orthogonal_unit(const Vec3& u, const Vec3& b, double scale, const Vec3& fallback1,
-                                   const Vec3& fallback2) {
-  Vec3 w = b - dot3(u, b) * u;
-  double n = w.norm();
-  if (n > 2e-15 * scale && n > 0.0) return w / n;
-  w = fallback1 - dot3(u, fallback1) * u;
-  n = w.norm();
-  if (n > 1e-6) return w / n;
-  w = fallback2 - dot3(u, fallback2) * u;
-  return w / w.norm();
-}
-
-// Completes the signed SVD from the orthogonalised columns B = M V (columns sigma_i u_i) and V:
-// sort by |b_i|, make V proper, then build a proper U by Gram-Schmidt and a cross product, so
-// that sigma_3 = u_3 . b_3 carries the sign of det M.
-PROCRUSTES_HD SignedSvd3 signed_svd3_from_columns(const Mat3& B_in, const Mat3& V_in) {
-  SignedSvd3 out;
-  Mat3& V = out.V;
-  Mat3 B = B_in;
-  V = V_in;
-  Vec3 ev(dot3(column(B, 0), column(B, 0)), dot3(column(B, 1), column(B, 1)), dot3(column(B, 2), column(B, 2)));
-  const int order[3][2] = {{0, 1}, {0, 2}, {1, 2}};
-  for (const auto& pq : order) {
-    if (ev(pq[0]) < ev(pq[1])) {
-      Vec3 ev_b = ev;
-      swap_columns(V, ev, pq[0], pq[1]);
-      swap_columns(B, ev_b, pq[0], pq[1]);
-    }
-  }
-  if (det3(V) < 0.0) {
-    set_column(V, 2, -column(V, 2));
-    set_column(B, 2, -column(B, 2));
-  }
-  const Vec3 b1 = column(B, 0);
-  const double n1 = b1.norm();
-  const Vec3 u1 = n1 > 0.0 ? Vec3(b1 / n1) : column(V, 0);
-  const Vec3 u2 = orthogonal_unit(u1, column(B, 1), n1, column(V, 1), column(V, 2));
-  const Vec3 u3 = cross3(u1, u2);
-  set_column(out.U, 0, u1);
-  set_column(out.U, 1, u2);
-  set_column(out.U, 2, u3);
-  out.sigma = Vec3(dot3(u1, b1), dot3(u2, column(B, 1)), dot3(u3, column(B, 2)));
-  return out;
-}
-
-// Scalar helpers of the rotation, overloaded for the CPU's lane vectors in lanes.h, so that
-// one template below serves both.
+// ---------------------------------------------------------------------------------------------
+// Scalar forms of the lane operations in lanes.h, so that one template serves both.
+// ---------------------------------------------------------------------------------------------
 PROCRUSTES_HD double one_where_zero(double x) { return static_cast<double>(x == 0.0); }
 PROCRUSTES_HD bool any_lane(bool b) { return b; }
+PROCRUSTES_HD double select(bool where, double a, double b) { return where ? a : b; }
+PROCRUSTES_HD double lane(double x, int /*l*/) { return x; }
 
-// The Jacobi works on plain arrays, columns first: A[j][i] is entry (i, j). T is double (the
-// GPU, and the CPU's unconverged lanes) or Lanes<N> (lanes.h: N matrices, one per lane).
+// 3-vectors and 3x3 matrices of T as plain arrays; matrices are stored columns first:
+// A[j][i] is entry (i, j).
+template <typename T>
+struct Vec3Of {
+  T e[3];
+  PROCRUSTES_HD T& operator[](int i) { return e[i]; }
+  PROCRUSTES_HD const T& operator[](int i) const { return e[i]; }
+};
+
 template <typename T>
 using Columns3 = T[3][3];
+
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> col(const Columns3<T>& A, int j) {
+  return {{A[j][0], A[j][1], A[j][2]}};
+}
+
+template <typename T>
+PROCRUSTES_HD void set_col(Columns3<T>& A, int j, const Vec3Of<T>& v) {
+  for (int i = 0; i < 3; ++i) A[j][i] = v[i];
+}
+
+// The same association as dot3 (mat3.h) and Eigen's squaredNorm: (a0 b0 + a1 b1) + a2 b2.
+template <typename T>
+PROCRUSTES_HD T dot(const Vec3Of<T>& a, const Vec3Of<T>& b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+template <typename T>
+PROCRUSTES_HD T norm(const Vec3Of<T>& a) {
+  using std::sqrt;
+  return sqrt(dot(a, a));
+}
+
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> divide(const Vec3Of<T>& a, const T& d) {
+  return {{a[0] / d, a[1] / d, a[2] / d}};
+}
+
+// b - s u
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> minus_scaled(const Vec3Of<T>& b, const T& s, const Vec3Of<T>& u) {
+  return {{b[0] - s * u[0], b[1] - s * u[1], b[2] - s * u[2]}};
+}
+
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> cross(const Vec3Of<T>& a, const Vec3Of<T>& b) {
+  return {{a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]}};
+}
+
+template <typename T, typename Mask>
+PROCRUSTES_HD Vec3Of<T> select(const Mask& where, const Vec3Of<T>& a, const Vec3Of<T>& b) {
+  return {{select(where, a[0], b[0]), select(where, a[1], b[1]), select(where, a[2], b[2])}};
+}
+
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> negate(const Vec3Of<T>& a) {
+  return {{-a[0], -a[1], -a[2]}};
+}
+
+// As det3 (mat3.h), entry for entry.
+template <typename T>
+PROCRUSTES_HD T det(const Columns3<T>& A) {
+  return A[0][0] * (A[1][1] * A[2][2] - A[2][1] * A[1][2]) - A[1][0] * (A[0][1] * A[2][2] - A[2][1] * A[0][2]) +
+         A[2][0] * (A[0][1] * A[1][2] - A[1][1] * A[0][2]);
+}
+
+template <typename T>
+PROCRUSTES_HD void set_identity(Columns3<T>& V) {
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) V[j][i] = T(i == j ? 1.0 : 0.0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Jacobi sweeps
+// ---------------------------------------------------------------------------------------------
 
 // One-sided (Hestenes) Jacobi: rotate the columns of A = M (and of V) pairwise until they are
 // orthogonal; then A = M V holds sigma_i u_i. The 2x2 Gram entries of each pair are recomputed
@@ -142,26 +161,16 @@ PROCRUSTES_HD void column_sweep(Columns3<T>& A, Columns3<T>& V) {
   column_rotate(A, V, 1, 2);
 }
 
-template <typename T>
-PROCRUSTES_HD T column_dot(const Columns3<T>& A, int p, int q) {
-  return A[p][0] * A[q][0] + A[p][1] * A[q][1] + A[p][2] * A[q][2];
-}
-
 // Not yet orthogonal to working accuracy: some pair has |a_p . a_q| > 1e-15 |a_p| |a_q|
 // (rounding of the dot product itself is about 2e-16 |a_p| |a_q|). False for NaN and zero
 // columns. A bool for T = double, a per-lane mask for lane vectors.
 template <typename T>
 PROCRUSTES_HD auto columns_not_orthogonal(const Columns3<T>& A) {
-  const T n0 = column_dot(A, 0, 0), n1 = column_dot(A, 1, 1), n2 = column_dot(A, 2, 2);
-  const T g01 = column_dot(A, 0, 1), g02 = column_dot(A, 0, 2), g12 = column_dot(A, 1, 2);
+  const Vec3Of<T> a0 = col(A, 0), a1 = col(A, 1), a2 = col(A, 2);
+  const T n0 = dot(a0, a0), n1 = dot(a1, a1), n2 = dot(a2, a2);
+  const T g01 = dot(a0, a1), g02 = dot(a0, a2), g12 = dot(a1, a2);
   const T tol(1e-30);
   return g01 * g01 > tol * n0 * n1 || g02 * g02 > tol * n0 * n2 || g12 * g12 > tol * n1 * n2;
-}
-
-template <typename T>
-PROCRUSTES_HD void set_identity(Columns3<T>& V) {
-  for (int j = 0; j < 3; ++j)
-    for (int i = 0; i < 3; ++i) V[j][i] = T(i == j ? 1.0 : 0.0);
 }
 
 // The sweeps after the fixed ones, for one matrix: until its columns are orthogonal.
@@ -170,61 +179,181 @@ PROCRUSTES_HD void finish_jacobi(Columns3<double>& A, Columns3<double>& V) {
     column_sweep(A, V);
 }
 
-// Signed SVD of one matrix A (already scaled by exact_scale), its Jacobi finished.
-PROCRUSTES_HD SignedSvd3 signed_svd3_finish(Columns3<double>& A, Columns3<double>& V, double up) {
-  finish_jacobi(A, V);
-  Mat3 B, Vm;
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+// Lane vectors: the further sweeps run on all lanes while any lane is unconverged, and a lane
+// keeps the result of a sweep only while it was unconverged before it, so that each lane does
+// exactly its own matrix's sweeps. (Lanes are not taken out and finished alone: a third of
+// random matrices need a fourth sweep, and a scalar sweep costs as much as a vector one.)
+template <int N, int W>
+PROCRUSTES_HD void finish_jacobi(Columns3<Lanes<N, W>>& A, Columns3<Lanes<N, W>>& V) {
+  for (int sweep = kFixedColumnSweeps; sweep < kMaxJacobiSweeps; ++sweep) {
+    const LaneMask<N, W> open = columns_not_orthogonal(A);
+    if (!any_lane(open)) return;
+    Columns3<Lanes<N, W>> A1, V1;
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i) {
+        A1[j][i] = A[j][i];
+        V1[j][i] = V[j][i];
+      }
+    column_sweep(A1, V1);
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i) {
+        A[j][i] = select(open, A1[j][i], A[j][i]);
+        V[j][i] = select(open, V1[j][i], V[j][i]);
+      }
+  }
+}
+#endif
+
+// ---------------------------------------------------------------------------------------------
+// From the orthogonalised columns to the signed SVD
+// ---------------------------------------------------------------------------------------------
+
+// Unit vector along the part of `b` orthogonal to the unit vector `u`. When b has
+// (numerically) no such part, the same is done with the fallback directions, which are the
+// right singular vectors: a rank-deficient M then maps its null space onto itself, and M = 0
+// gives U = V, R = I. "No part" is below 2e-15 |b_1|, about 9 eps: the orthogonalised columns
+// carry an absolute error near eps |M|, and a larger cut (it was 1e-13) mistook sigma_2 of a
+// matrix with kappa = 1e14 for zero. The fallbacks are computed only when some lane needs them.
+template <typename T>
+PROCRUSTES_HD Vec3Of<T> orthogonal_unit(const Vec3Of<T>& u, const Vec3Of<T>& b, const T& scale,
+                                        const Vec3Of<T>& fallback1, const Vec3Of<T>& fallback2) {
+  const Vec3Of<T> w = minus_scaled(b, dot(u, b), u);
+  const T n = norm(w);
+  const auto has_part = n > T(2e-15) * scale && n > T(0.0);
+  Vec3Of<T> unit = divide(w, n);
+  if (any_lane(!has_part)) {
+    const Vec3Of<T> w1 = minus_scaled(fallback1, dot(u, fallback1), u);
+    const T n1 = norm(w1);
+    const Vec3Of<T> w2 = minus_scaled(fallback2, dot(u, fallback2), u);
+    const Vec3Of<T> fallback = select(n1 > T(1e-6), divide(w1, n1), divide(w2, norm(w2)));
+    unit = select(has_part, unit, fallback);
+  }
+  return unit;
+}
+
+// Swaps columns p and q of A where `where` holds.
+template <typename T, typename Mask>
+PROCRUSTES_HD void swap_columns_where(const Mask& where, Columns3<T>& A, int p, int q) {
+  for (int k = 0; k < 3; ++k) {
+    const T ap = A[p][k], aq = A[q][k];
+    A[p][k] = select(where, aq, ap);
+    A[q][k] = select(where, ap, aq);
+  }
+}
+
+template <typename T>
+struct SignedSvd3Of {
+  Columns3<T> U, V;
+  Vec3Of<T> sigma;
+};
+
+// Completes the signed SVD from the orthogonalised columns B = M V (columns sigma_i u_i) and V:
+// sort by |b_i|, make V proper, then build a proper U by Gram-Schmidt and a cross product, so
+// that sigma_3 = u_3 . b_3 carries the sign of det M. B and V are overwritten.
+template <typename T>
+PROCRUSTES_HD void signed_svd3_from_columns(Columns3<T>& B, Columns3<T>& V, SignedSvd3Of<T>& out) {
+  T ev[3] = {dot(col(B, 0), col(B, 0)), dot(col(B, 1), col(B, 1)), dot(col(B, 2), col(B, 2))};
+  const int order[3][2] = {{0, 1}, {0, 2}, {1, 2}};
+  for (const auto& pq : order) {
+    const int p = pq[0], q = pq[1];
+    const auto swap = ev[p] < ev[q];
+    swap_columns_where(swap, V, p, q);
+    swap_columns_where(swap, B, p, q);
+    const T ep = ev[p];
+    ev[p] = select(swap, ev[q], ep);
+    ev[q] = select(swap, ep, ev[q]);
+  }
+  const auto improper = det(V) < T(0.0);
+  set_col(V, 2, select(improper, negate(col(V, 2)), col(V, 2)));
+  set_col(B, 2, select(improper, negate(col(B, 2)), col(B, 2)));
+  const Vec3Of<T> b1 = col(B, 0);
+  const T n1 = norm(b1);
+  const Vec3Of<T> u1 = select(n1 > T(0.0), divide(b1, n1), col(V, 0));
+  const Vec3Of<T> u2 = orthogonal_unit(u1, col(B, 1), n1, col(V, 1), col(V, 2));
+  const Vec3Of<T> u3 = cross(u1, u2);
+  set_col(out.U, 0, u1);
+  set_col(out.U, 1, u2);
+  set_col(out.U, 2, u3);
   for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) out.V[j][i] = V[j][i];
+  out.sigma = {{dot(u1, b1), dot(u2, col(B, 1)), dot(u3, col(B, 2))}};
+}
+
+// Signed SVD of A, already divided by its exact scale (whose inverse is `up`); A is
+// overwritten. Each matrix was divided by the power of two nearest its largest entry
+// (exact_scale.h), so the squares the rotations form stay inside double's range for any
+// finite M. Power-of-two scaling is exact and commutes with every rounding, so the result
+// does not depend on the units.
+template <typename T>
+PROCRUSTES_HD void signed_svd3_scaled(Columns3<T>& A, const T& up, SignedSvd3Of<T>& out) {
+  Columns3<T> V;
+  set_identity(V);
+  for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep) column_sweep(A, V);
+  finish_jacobi(A, V);
+  signed_svd3_from_columns(A, V, out);
+  for (int i = 0; i < 3; ++i) out.sigma[i] = out.sigma[i] * up;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Entry points on Eigen matrices
+// ---------------------------------------------------------------------------------------------
+
+// One matrix, T = double.
+PROCRUSTES_HD void signed_svd3_columns(const Mat3& M, SignedSvd3Of<double>& out) {
+  const ExactScale scale = exact_scale(max_abs_entry(M));
+  Columns3<double> A;
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) A[j][i] = M(i, j) * scale.down;
+  signed_svd3_scaled(A, scale.up, out);
+}
+
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+// N matrices in the lanes of Lanes<N>: every instruction shared, each lane as signed_svd3_columns.
+template <int N>
+PROCRUSTES_HD void signed_svd3_columns(const Mat3 (&M)[N], SignedSvd3Of<Lanes<N>>& out) {
+  using L = Lanes<N>;
+  Columns3<L> A;
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) A[j][i] = gather_lanes<N>([&](int l) { return M[l](i, j); });
+  L down, up;
+  exact_scale(max_abs_entry(A), down, up);
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) A[j][i] = A[j][i] * down;
+  signed_svd3_scaled(A, up, out);
+}
+#endif
+
+// Lane l of a solved SVD as Eigen matrices.
+template <typename T>
+PROCRUSTES_HD SignedSvd3 lane_svd(const SignedSvd3Of<T>& s, int l) {
+  SignedSvd3 out;
+  for (int j = 0; j < 3; ++j) {
     for (int i = 0; i < 3; ++i) {
-      B(i, j) = A[j][i];
-      Vm(i, j) = V[j][i];
+      out.U(i, j) = lane(s.U[j][i], l);
+      out.V(i, j) = lane(s.V[j][i], l);
     }
-  SignedSvd3 out = signed_svd3_from_columns(B, Vm);
-  out.sigma *= up;
+    out.sigma(j) = lane(s.sigma[j], l);
+  }
   return out;
 }
 
-// Signed SVD of N matrices at once. Each matrix is first divided by the power of two nearest
-// its largest entry (exact_scale.h), so the squares the rotations form stay inside double's
-// range for any finite M. Power-of-two scaling is exact and commutes with every rounding, so
-// the result does not depend on the units.
-//
-// On the CPU the N matrices share every instruction of the first kFixedColumnSweeps sweeps
-// (lane vectors, lanes.h; the lane results are bit-identical to this scalar code's); then
-// each matrix continues alone until converged, so its result never depends on its
-// neighbours. The GPU solves one matrix per thread with T = double.
+// Signed SVD of N matrices at once: on the CPU in the lanes of a vector (N > 1), on the GPU one
+// after the other (N = 1 there).
 template <int N>
 PROCRUSTES_HD void signed_svd3(const Mat3 (&M)[N], SignedSvd3 (&out)[N]) {
-  ExactScale scale[N];
-  for (int l = 0; l < N; ++l) scale[l] = exact_scale(max_abs_entry(M[l]));
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
   if constexpr (N > 1) {
-    using L = Lanes<N>;
-    Columns3<L> A, V;
-    for (int j = 0; j < 3; ++j)
-      for (int i = 0; i < 3; ++i)
-        for (int l = 0; l < N; ++l) A[j][i].set(l, M[l](i, j) * scale[l].down);
-    set_identity(V);
-    for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep) column_sweep(A, V);
-    for (int l = 0; l < N; ++l) {
-      Columns3<double> Al, Vl;
-      for (int j = 0; j < 3; ++j)
-        for (int i = 0; i < 3; ++i) {
-          Al[j][i] = A[j][i][l];
-          Vl[j][i] = V[j][i][l];
-        }
-      out[l] = signed_svd3_finish(Al, Vl, scale[l].up);
-    }
+    SignedSvd3Of<Lanes<N>> s;
+    signed_svd3_columns<N>(M, s);
+    for (int l = 0; l < N; ++l) out[l] = lane_svd(s, l);
     return;
   }
 #endif
   for (int l = 0; l < N; ++l) {
-    Columns3<double> A, V;
-    for (int j = 0; j < 3; ++j)
-      for (int i = 0; i < 3; ++i) A[j][i] = M[l](i, j) * scale[l].down;
-    set_identity(V);
-    for (int sweep = 0; sweep < kFixedColumnSweeps; ++sweep) column_sweep(A, V);
-    out[l] = signed_svd3_finish(A, V, scale[l].up);
+    SignedSvd3Of<double> s;
+    signed_svd3_columns(M[l], s);
+    out[l] = lane_svd(s, 0);
   }
 }
 
