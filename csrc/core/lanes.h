@@ -5,14 +5,16 @@
 // are correctly rounded in both, copysign, negation and the selects are exact bit operations,
 // and nothing is contracted into fused multiply-adds (setup.py builds with -ffp-contract=off).
 // So a lane's result is bit-identical to the scalar code on that matrix alone, whatever its
-// neighbours hold.
+// neighbours hold, and whichever instruction set ran it.
 //
-// Storage: N / W pieces of W doubles, each a GCC/Clang vector of the machine's native width
-// (W = 2: one SSE2 register, the x86-64 baseline, so a wheel built with it runs on any
-// x86-64; other targets lower 16-byte vectors to their own SIMD or to scalars). Every
-// operation loops over the pieces, which are independent instruction chains. Pieces, not
-// one wide vector: gcc lowers a comparison or select on a vector wider than the target's
+// Storage: N / W pieces of W doubles, each a GCC/Clang vector of a native register width.
+// Every operation loops over the pieces, which are independent instruction chains. Pieces,
+// not one wide vector: gcc lowers a comparison or select on a vector wider than the target's
 // registers to scalar code.
+//   W = 2: one SSE2 register, the x86-64 baseline (the library is built for it, so it runs on
+//          any x86-64); other targets lower 16-byte vectors to their own SIMD or to scalars.
+//   W = 4: one AVX register. Used only in csrc/ops/cpu/polar3_avx2.cpp, compiled for AVX2 and
+//          called only after a run-time CPU check (polar3.h), never in baseline code.
 #pragma once
 
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
@@ -41,9 +43,56 @@ struct LanePiece<2> {
   typedef int64_t I __attribute__((vector_size(16)));  // masks: 0 or -1 per lane
 };
 
+template <>
+struct LanePiece<4> {
+  typedef double D __attribute__((vector_size(32)));
+  typedef int64_t I __attribute__((vector_size(32)));
+};
+
+// Runs the statement for k = 0, 1, ..., count - 1 with k a constant: the pieces are then
+// separate values that gcc keeps in registers (scalar replacement gives up on an array indexed
+// by a loop variable and copies the whole aggregate through memory instead).
+#define PROCRUSTES_EACH_PIECE(count, k, ...)           \
+  do {                                                  \
+    if constexpr ((count) > 0) {                        \
+      constexpr int k = 0;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 1) {                        \
+      constexpr int k = 1;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 2) {                        \
+      constexpr int k = 2;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 3) {                        \
+      constexpr int k = 3;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 4) {                        \
+      constexpr int k = 4;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 5) {                        \
+      constexpr int k = 5;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 6) {                        \
+      constexpr int k = 6;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    if constexpr ((count) > 7) {                        \
+      constexpr int k = 7;                              \
+      __VA_ARGS__;                                      \
+    }                                                   \
+    static_assert((count) <= 8, "at most 8 pieces");    \
+  } while (0)
+
 template <int N, int W = 2>
 struct Lanes {
   static_assert(N % W == 0, "N must be a multiple of the piece width");
+  static constexpr int kLanes = N;
   static constexpr int kPieces = N / W;
   typedef typename LanePiece<W>::D D;
   typedef typename LanePiece<W>::I I;
@@ -51,7 +100,7 @@ struct Lanes {
 
   PROCRUSTES_HD Lanes() = default;
   PROCRUSTES_HD explicit Lanes(double x) {
-    for (int k = 0; k < kPieces; ++k) p[k] = D{} + x;
+    PROCRUSTES_EACH_PIECE(kPieces, k, p[k] = D{} + x);
   }
   PROCRUSTES_HD double operator[](int l) const { return p[l / W][l % W]; }
   PROCRUSTES_HD void set(int l, double x) { p[l / W][l % W] = x; }
@@ -66,7 +115,7 @@ struct LaneMask {
   template <int N, int W>                                                 \
   PROCRUSTES_HD Lanes<N, W> operator op(Lanes<N, W> a, Lanes<N, W> b) {   \
     Lanes<N, W> r;                                                        \
-    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = a.p[k] op b.p[k]; \
+    PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.p[k] = a.p[k] op b.p[k]); \
     return r;                                                             \
   }                                                                       \
   template <int N, int W>                                                 \
@@ -89,7 +138,7 @@ PROCRUSTES_HD Lanes<N, W>& operator+=(Lanes<N, W>& a, Lanes<N, W> b) {
 template <int N, int W>
 PROCRUSTES_HD Lanes<N, W> operator-(Lanes<N, W> a) {
   Lanes<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = -a.p[k];
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.p[k] = -a.p[k]);
   return r;
 }
 
@@ -97,7 +146,7 @@ PROCRUSTES_HD Lanes<N, W> operator-(Lanes<N, W> a) {
   template <int N, int W>                                                    \
   PROCRUSTES_HD LaneMask<N, W> operator op(Lanes<N, W> a, Lanes<N, W> b) {   \
     LaneMask<N, W> r;                                                        \
-    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = a.p[k] op b.p[k]; \
+    PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.m[k] = a.p[k] op b.p[k]); \
     return r;                                                                \
   }
 PROCRUSTES_LANE_COMPARE(<)
@@ -110,7 +159,7 @@ PROCRUSTES_LANE_COMPARE(==)
   template <int N, int W>                                                          \
   PROCRUSTES_HD LaneMask<N, W> operator op(LaneMask<N, W> a, LaneMask<N, W> b) {   \
     LaneMask<N, W> r;                                                              \
-    for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = a.m[k] bitop b.m[k];   \
+    PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.m[k] = a.m[k] bitop b.m[k]);   \
     return r;                                                                      \
   }
 PROCRUSTES_MASK_BINARY(||, |)
@@ -120,7 +169,7 @@ PROCRUSTES_MASK_BINARY(&&, &)
 template <int N, int W>
 PROCRUSTES_HD LaneMask<N, W> operator!(LaneMask<N, W> a) {
   LaneMask<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.m[k] = ~a.m[k];
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.m[k] = ~a.m[k]);
   return r;
 }
 
@@ -132,7 +181,7 @@ PROCRUSTES_HD bool lane_set(const LaneMask<N, W>& a, int l) {
 template <int N, int W>
 PROCRUSTES_HD bool any_lane(const LaneMask<N, W>& a) {
   typename Lanes<N, W>::I r = a.m[0];
-  for (int k = 1; k < Lanes<N, W>::kPieces; ++k) r |= a.m[k];
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, if constexpr (k > 0) r |= a.m[k]);
   int64_t any = 0;
   for (int l = 0; l < W; ++l) any |= r[l];
   return any != 0;
@@ -144,8 +193,8 @@ PROCRUSTES_HD Lanes<N, W> select(const LaneMask<N, W>& where, Lanes<N, W> a, Lan
   typedef typename Lanes<N, W>::I I;
   typedef typename Lanes<N, W>::D D;
   Lanes<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k)
-    r.p[k] = (D)(((I)a.p[k] & where.m[k]) | ((I)b.p[k] & ~where.m[k]));
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k,
+                        r.p[k] = (D)(((I)a.p[k] & where.m[k]) | ((I)b.p[k] & ~where.m[k])));
   return r;
 }
 
@@ -156,8 +205,8 @@ PROCRUSTES_HD Lanes<N, W> copysign(Lanes<N, W> magnitude, Lanes<N, W> sign) {
   typedef typename Lanes<N, W>::D D;
   const I sign_bit = (I){} + static_cast<int64_t>(UINT64_C(1) << 63);
   Lanes<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k)
-    r.p[k] = (D)(((I)magnitude.p[k] & ~sign_bit) | ((I)sign.p[k] & sign_bit));
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k,
+                        r.p[k] = (D)(((I)magnitude.p[k] & ~sign_bit) | ((I)sign.p[k] & sign_bit)));
   return r;
 }
 
@@ -168,7 +217,7 @@ PROCRUSTES_HD Lanes<N, W> fabs(Lanes<N, W> a) {
   typedef typename Lanes<N, W>::D D;
   const I magnitude_bits = (I){} + static_cast<int64_t>(~(UINT64_C(1) << 63));
   Lanes<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = (D)((I)a.p[k] & magnitude_bits);
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.p[k] = (D)((I)a.p[k] & magnitude_bits));
   return r;
 }
 
@@ -178,13 +227,31 @@ PROCRUSTES_HD Lanes<N, W> one_where_zero(Lanes<N, W> x) {
   return select(x == Lanes<N, W>(0.0), Lanes<N, W>(1.0), Lanes<N, W>(0.0));
 }
 
-// Correctly rounded square root (sqrtpd on x86-64).
+// Correctly rounded square root: sqrtpd (SSE2) on each 16-byte piece; vsqrtpd on each 32-byte
+// piece where this is compiled for AVX (polar3_avx2.cpp includes immintrin.h and defines
+// PROCRUSTES_LANES_AVX: gcc's target pragma does not define __AVX__ in C++).
+template <int W>
+PROCRUSTES_HD typename LanePiece<W>::D sqrt_piece(typename LanePiece<W>::D x) {
+  if constexpr (W == 2) {
+    return _mm_sqrt_pd(x);
+  } else {
+    static_assert(W == 4, "pieces of 2 or 4 doubles");
+#if defined(__AVX__) || defined(PROCRUSTES_LANES_AVX)
+    return _mm256_sqrt_pd(x);
+#else
+    typedef typename LanePiece<2>::D Half;
+    const Half lo = _mm_sqrt_pd(Half{x[0], x[1]});
+    const Half hi = _mm_sqrt_pd(Half{x[2], x[3]});
+    return typename LanePiece<4>::D{lo[0], lo[1], hi[0], hi[1]};
+#endif
+  }
+}
+
 template <int N, int W>
 PROCRUSTES_HD Lanes<N, W> sqrt(Lanes<N, W> x) {
   Lanes<N, W> r;
 #if defined(__SSE2__)
-  static_assert(W == 2, "SSE2 pieces");
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = _mm_sqrt_pd(x.p[k]);
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.p[k] = sqrt_piece<W>(x.p[k]));
 #else
   for (int l = 0; l < N; ++l) r.set(l, std::sqrt(x[l]));
 #endif
@@ -205,7 +272,7 @@ PROCRUSTES_HD typename Lanes<N, W>::D gather_piece(const F& f, int k, std::index
 template <int N, int W = 2, typename F>
 PROCRUSTES_HD Lanes<N, W> gather_lanes(const F& f) {
   Lanes<N, W> r;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) r.p[k] = gather_piece<N, W>(f, k, std::make_index_sequence<W>{});
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, r.p[k] = gather_piece<N, W>(f, k, std::make_index_sequence<W>{}));
   return r;
 }
 
@@ -237,15 +304,14 @@ PROCRUSTES_HD void exact_scale(Lanes<N, W> m, Lanes<N, W>& down, Lanes<N, W>& up
   const I one_exponent = (I){} + (static_cast<int64_t>(1) << 52);
   const I bias_twice = (I){} + (static_cast<int64_t>(2046) << 52);
   Lanes<N, W> u, d;
-  for (int k = 0; k < Lanes<N, W>::kPieces; ++k) {
-    const I up_bits = ((I)c.p[k] & exponent_bits) + one_exponent;  // 2^(e-1) -> 2^e
-    u.p[k] = (D)up_bits;
-    d.p[k] = (D)(bias_twice - up_bits);  // 2^-e
-  }
+  // 2^(e-1) -> 2^e (up), and 2^-e (down)
+  PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, const I up_bits = ((I)c.p[k] & exponent_bits) + one_exponent;
+                        u.p[k] = (D)up_bits; d.p[k] = (D)(bias_twice - up_bits));
   const LaneMask<N, W> scaled = m > Lanes<N, W>(0.0) && !(m > Lanes<N, W>(1.7976931348623157e308));
   up = select(scaled, u, Lanes<N, W>(1.0));
   down = select(scaled, d, Lanes<N, W>(1.0));
 }
+
 
 }  // namespace core
 }  // namespace procrustes

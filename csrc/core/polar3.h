@@ -33,22 +33,22 @@ struct Polar3 {
 template <typename T>
 struct Polar3Of {
   Columns3<T> R, V;
-  Vec3Of<T> sigma_p;
+  T sigma_p[3];
 };
 
 template <typename T>
 PROCRUSTES_HD void polar3_from_svd(const SignedSvd3Of<T>& svd, bool allow_reflection, Polar3Of<T>& out) {
-  Vec3Of<T> u3 = col(svd.U, 2);
-  out.sigma_p = svd.sigma;
+  const T(&U)[3][3] = svd.U;
+  T u3[3] = {U[2][0], U[2][1], U[2][2]};
+  for (int i = 0; i < 3; ++i) out.sigma_p[i] = svd.sigma[i];
   if (allow_reflection) {
     const auto reflect = svd.sigma[2] < T(0.0);
-    u3 = select(reflect, negate(u3), u3);
+    negate_where(reflect, u3);
     out.sigma_p[2] = select(reflect, -svd.sigma[2], svd.sigma[2]);
   }
-  const Vec3Of<T> u1 = col(svd.U, 0), u2 = col(svd.U, 1);
   // R = U' V^T, entry (i, j) = sum_k U'(i, k) V(j, k), as mul_nt (mat3.h).
   for (int j = 0; j < 3; ++j)
-    for (int i = 0; i < 3; ++i) out.R[j][i] = u1[i] * svd.V[0][j] + u2[i] * svd.V[1][j] + u3[i] * svd.V[2][j];
+    for (int i = 0; i < 3; ++i) out.R[j][i] = U[0][i] * svd.V[0][j] + U[1][i] * svd.V[1][j] + u3[i] * svd.V[2][j];
   for (int j = 0; j < 3; ++j)
     for (int i = 0; i < 3; ++i) out.V[j][i] = svd.V[j][i];
 }
@@ -81,17 +81,44 @@ PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflectio
   return lane_polar(p, 0);
 }
 
-// Polar factors of N matrices at once: on the CPU in the lanes of a vector (N > 1; see
-// svd3.h), on the GPU one after the other (N = 1 there).
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+// N matrices M[0..N) in the lanes of Lanes<N, W> (svd3.h, lanes.h).
+template <int N, int W>
+PROCRUSTES_HD void polar3_lanes(const Mat3* M, bool allow_reflection, Polar3* out) {
+  SignedSvd3Of<Lanes<N, W>> s;
+  signed_svd3_columns<N, W>(M, s);
+  Polar3Of<Lanes<N, W>> p;
+  polar3_from_svd(s, allow_reflection, p);
+  for (int l = 0; l < N; ++l) out[l] = lane_polar(p, l);
+}
+
+// Kernels of other instruction sets, for groups of 16 matrices. csrc/ops/cpu/polar3_avx2.cpp
+// sets `lanes16` when it is linked in and the CPU has AVX2 (and PROCRUSTES_CPU_SIMD is not
+// "sse2"); else it stays null and polar3 uses the baseline pieces. A pointer, so that these
+// headers stay self-contained and no baseline code is ever compiled for AVX2.
+struct Polar3Kernels {
+  void (*lanes16)(const Mat3* M, bool allow_reflection, Polar3* out) = nullptr;
+};
+inline Polar3Kernels polar3_kernels;
+#endif
+
+// Polar factors of N matrices at once: on the CPU in the lanes of vectors, on the GPU one after
+// the other (N = 1 there). The CPU takes groups of 16 matrices in AVX2 pieces of 4 where the
+// CPU has AVX2 (polar3_kernels), else groups of 8 in SSE2 pieces of 2: about as many
+// independent chains as hide the latency of the rotations' square roots and divisions without
+// spilling much (measured, docs/cpu.md). Either way each lane's result is bit-identical to N = 1.
 template <int N>
 PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&out)[N]) {
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
-  if constexpr (N > 1) {
-    SignedSvd3Of<Lanes<N>> s;
-    signed_svd3_columns<N>(M, s);
-    Polar3Of<Lanes<N>> p;
-    polar3_from_svd(s, allow_reflection, p);
-    for (int l = 0; l < N; ++l) out[l] = lane_polar(p, l);
+  if constexpr (N % 2 == 0) {
+    if constexpr (N % 16 == 0) {
+      if (polar3_kernels.lanes16 != nullptr) {
+        for (int g = 0; g < N; g += 16) polar3_kernels.lanes16(M + g, allow_reflection, out + g);
+        return;
+      }
+    }
+    constexpr int G = N % 8 == 0 ? 8 : N;
+    for (int g = 0; g < N; g += G) polar3_lanes<G, 2>(M + g, allow_reflection, out + g);
     return;
   }
 #endif

@@ -44,63 +44,52 @@ PROCRUSTES_HD double select(bool where, double a, double b) { return where ? a :
 PROCRUSTES_HD double lane(double x, int /*l*/) { return x; }
 
 // 3-vectors and 3x3 matrices of T as plain arrays; matrices are stored columns first:
-// A[j][i] is entry (i, j).
-template <typename T>
-struct Vec3Of {
-  T e[3];
-  PROCRUSTES_HD T& operator[](int i) { return e[i]; }
-  PROCRUSTES_HD const T& operator[](int i) const { return e[i]; }
-};
-
+// A[j][i] is entry (i, j), so A[j] is column j. Results are written to output arrays (which
+// may alias an input: every entry is read before it is written): for lane vectors a returned
+// 3-vector is an aggregate that gcc copies through memory.
 template <typename T>
 using Columns3 = T[3][3];
 
-template <typename T>
-PROCRUSTES_HD Vec3Of<T> col(const Columns3<T>& A, int j) {
-  return {{A[j][0], A[j][1], A[j][2]}};
-}
-
-template <typename T>
-PROCRUSTES_HD void set_col(Columns3<T>& A, int j, const Vec3Of<T>& v) {
-  for (int i = 0; i < 3; ++i) A[j][i] = v[i];
-}
-
 // The same association as dot3 (mat3.h) and Eigen's squaredNorm: (a0 b0 + a1 b1) + a2 b2.
 template <typename T>
-PROCRUSTES_HD T dot(const Vec3Of<T>& a, const Vec3Of<T>& b) {
+PROCRUSTES_HD T dot(const T (&a)[3], const T (&b)[3]) {
   return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 }
 
 template <typename T>
-PROCRUSTES_HD T norm(const Vec3Of<T>& a) {
+PROCRUSTES_HD T norm(const T (&a)[3]) {
   using std::sqrt;
   return sqrt(dot(a, a));
 }
 
 template <typename T>
-PROCRUSTES_HD Vec3Of<T> divide(const Vec3Of<T>& a, const T& d) {
-  return {{a[0] / d, a[1] / d, a[2] / d}};
+PROCRUSTES_HD void divide(const T (&a)[3], const T& d, T (&out)[3]) {
+  for (int i = 0; i < 3; ++i) out[i] = a[i] / d;
 }
 
-// b - s u
+// out = b - s u
 template <typename T>
-PROCRUSTES_HD Vec3Of<T> minus_scaled(const Vec3Of<T>& b, const T& s, const Vec3Of<T>& u) {
-  return {{b[0] - s * u[0], b[1] - s * u[1], b[2] - s * u[2]}};
+PROCRUSTES_HD void minus_scaled(const T (&b)[3], const T& s, const T (&u)[3], T (&out)[3]) {
+  for (int i = 0; i < 3; ++i) out[i] = b[i] - s * u[i];
 }
 
 template <typename T>
-PROCRUSTES_HD Vec3Of<T> cross(const Vec3Of<T>& a, const Vec3Of<T>& b) {
-  return {{a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]}};
+PROCRUSTES_HD void cross(const T (&a)[3], const T (&b)[3], T (&out)[3]) {
+  const T c0 = a[1] * b[2] - a[2] * b[1], c1 = a[2] * b[0] - a[0] * b[2], c2 = a[0] * b[1] - a[1] * b[0];
+  out[0] = c0;
+  out[1] = c1;
+  out[2] = c2;
+}
+
+// out = where ? a : b
+template <typename T, typename Mask>
+PROCRUSTES_HD void select(const Mask& where, const T (&a)[3], const T (&b)[3], T (&out)[3]) {
+  for (int i = 0; i < 3; ++i) out[i] = select(where, a[i], b[i]);
 }
 
 template <typename T, typename Mask>
-PROCRUSTES_HD Vec3Of<T> select(const Mask& where, const Vec3Of<T>& a, const Vec3Of<T>& b) {
-  return {{select(where, a[0], b[0]), select(where, a[1], b[1]), select(where, a[2], b[2])}};
-}
-
-template <typename T>
-PROCRUSTES_HD Vec3Of<T> negate(const Vec3Of<T>& a) {
-  return {{-a[0], -a[1], -a[2]}};
+PROCRUSTES_HD void negate_where(const Mask& where, T (&a)[3]) {
+  for (int i = 0; i < 3; ++i) a[i] = select(where, -a[i], a[i]);
 }
 
 // As det3 (mat3.h), entry for entry.
@@ -128,8 +117,20 @@ PROCRUSTES_HD void set_identity(Columns3<T>& V) {
 // diagonalise [[alpha, gamma], [gamma, beta]]: tan(theta) from one sqrt and one division,
 // cos(theta) from a second sqrt; branch-free, so several matrices can be rotated side by side;
 // gamma = 0 gives the identity.
+// Which lanes a rotation updates: all of them (AllLanes), or those of a mask (the further
+// sweeps, below).
+struct AllLanes {};
 template <typename T>
-PROCRUSTES_HD void column_rotate(Columns3<T>& A, Columns3<T>& V, int p, int q) {
+PROCRUSTES_HD T updated(AllLanes, const T& rotated, const T& /*old*/) {
+  return rotated;
+}
+template <typename T, typename Mask>
+PROCRUSTES_HD T updated(const Mask& where, const T& rotated, const T& old) {
+  return select(where, rotated, old);
+}
+
+template <typename T, typename Which = AllLanes>
+PROCRUSTES_HD void column_rotate(Columns3<T>& A, Columns3<T>& V, int p, int q, const Which& which = {}) {
   using std::copysign;
   using std::sqrt;
   T alpha(0.0), beta(0.0), gamma(0.0);
@@ -146,19 +147,19 @@ PROCRUSTES_HD void column_rotate(Columns3<T>& A, Columns3<T>& V, int p, int q) {
   const T s = t * c;
   for (int k = 0; k < 3; ++k) {
     const T ap = A[p][k], aq = A[q][k];
-    A[p][k] = c * ap - s * aq;
-    A[q][k] = s * ap + c * aq;
+    A[p][k] = updated(which, c * ap - s * aq, ap);
+    A[q][k] = updated(which, s * ap + c * aq, aq);
     const T vp = V[p][k], vq = V[q][k];
-    V[p][k] = c * vp - s * vq;
-    V[q][k] = s * vp + c * vq;
+    V[p][k] = updated(which, c * vp - s * vq, vp);
+    V[q][k] = updated(which, s * vp + c * vq, vq);
   }
 }
 
-template <typename T>
-PROCRUSTES_HD void column_sweep(Columns3<T>& A, Columns3<T>& V) {
-  column_rotate(A, V, 0, 1);
-  column_rotate(A, V, 0, 2);
-  column_rotate(A, V, 1, 2);
+template <typename T, typename Which = AllLanes>
+PROCRUSTES_HD void column_sweep(Columns3<T>& A, Columns3<T>& V, const Which& which = {}) {
+  column_rotate(A, V, 0, 1, which);
+  column_rotate(A, V, 0, 2, which);
+  column_rotate(A, V, 1, 2, which);
 }
 
 // Not yet orthogonal to working accuracy: some pair has |a_p . a_q| > 1e-15 |a_p| |a_q|
@@ -166,9 +167,8 @@ PROCRUSTES_HD void column_sweep(Columns3<T>& A, Columns3<T>& V) {
 // columns. A bool for T = double, a per-lane mask for lane vectors.
 template <typename T>
 PROCRUSTES_HD auto columns_not_orthogonal(const Columns3<T>& A) {
-  const Vec3Of<T> a0 = col(A, 0), a1 = col(A, 1), a2 = col(A, 2);
-  const T n0 = dot(a0, a0), n1 = dot(a1, a1), n2 = dot(a2, a2);
-  const T g01 = dot(a0, a1), g02 = dot(a0, a2), g12 = dot(a1, a2);
+  const T n0 = dot(A[0], A[0]), n1 = dot(A[1], A[1]), n2 = dot(A[2], A[2]);
+  const T g01 = dot(A[0], A[1]), g02 = dot(A[0], A[2]), g12 = dot(A[1], A[2]);
   const T tol(1e-30);
   return g01 * g01 > tol * n0 * n1 || g02 * g02 > tol * n0 * n2 || g12 * g12 > tol * n1 * n2;
 }
@@ -189,18 +189,7 @@ PROCRUSTES_HD void finish_jacobi(Columns3<Lanes<N, W>>& A, Columns3<Lanes<N, W>>
   for (int sweep = kFixedColumnSweeps; sweep < kMaxJacobiSweeps; ++sweep) {
     const LaneMask<N, W> open = columns_not_orthogonal(A);
     if (!any_lane(open)) return;
-    Columns3<Lanes<N, W>> A1, V1;
-    for (int j = 0; j < 3; ++j)
-      for (int i = 0; i < 3; ++i) {
-        A1[j][i] = A[j][i];
-        V1[j][i] = V[j][i];
-      }
-    column_sweep(A1, V1);
-    for (int j = 0; j < 3; ++j)
-      for (int i = 0; i < 3; ++i) {
-        A[j][i] = select(open, A1[j][i], A[j][i]);
-        V[j][i] = select(open, V1[j][i], V[j][i]);
-      }
+    column_sweep(A, V, open);
   }
 }
 #endif
@@ -216,20 +205,23 @@ PROCRUSTES_HD void finish_jacobi(Columns3<Lanes<N, W>>& A, Columns3<Lanes<N, W>>
 // carry an absolute error near eps |M|, and a larger cut (it was 1e-13) mistook sigma_2 of a
 // matrix with kappa = 1e14 for zero. The fallbacks are computed only when some lane needs them.
 template <typename T>
-PROCRUSTES_HD Vec3Of<T> orthogonal_unit(const Vec3Of<T>& u, const Vec3Of<T>& b, const T& scale,
-                                        const Vec3Of<T>& fallback1, const Vec3Of<T>& fallback2) {
-  const Vec3Of<T> w = minus_scaled(b, dot(u, b), u);
+PROCRUSTES_HD void orthogonal_unit(const T (&u)[3], const T (&b)[3], const T& scale, const T (&fallback1)[3],
+                                   const T (&fallback2)[3], T (&unit)[3]) {
+  T w[3];
+  minus_scaled(b, dot(u, b), u, w);
   const T n = norm(w);
   const auto has_part = n > T(2e-15) * scale && n > T(0.0);
-  Vec3Of<T> unit = divide(w, n);
+  divide(w, n, unit);
   if (any_lane(!has_part)) {
-    const Vec3Of<T> w1 = minus_scaled(fallback1, dot(u, fallback1), u);
+    T w1[3], w2[3];
+    minus_scaled(fallback1, dot(u, fallback1), u, w1);
     const T n1 = norm(w1);
-    const Vec3Of<T> w2 = minus_scaled(fallback2, dot(u, fallback2), u);
-    const Vec3Of<T> fallback = select(n1 > T(1e-6), divide(w1, n1), divide(w2, norm(w2)));
-    unit = select(has_part, unit, fallback);
+    minus_scaled(fallback2, dot(u, fallback2), u, w2);
+    divide(w1, n1, w1);
+    divide(w2, norm(w2), w2);
+    select(n1 > T(1e-6), w1, w2, w1);
+    select(has_part, unit, w1, unit);
   }
-  return unit;
 }
 
 // Swaps columns p and q of A where `where` holds.
@@ -245,7 +237,7 @@ PROCRUSTES_HD void swap_columns_where(const Mask& where, Columns3<T>& A, int p, 
 template <typename T>
 struct SignedSvd3Of {
   Columns3<T> U, V;
-  Vec3Of<T> sigma;
+  T sigma[3];
 };
 
 // Completes the signed SVD from the orthogonalised columns B = M V (columns sigma_i u_i) and V:
@@ -253,7 +245,7 @@ struct SignedSvd3Of {
 // that sigma_3 = u_3 . b_3 carries the sign of det M. B and V are overwritten.
 template <typename T>
 PROCRUSTES_HD void signed_svd3_from_columns(Columns3<T>& B, Columns3<T>& V, SignedSvd3Of<T>& out) {
-  T ev[3] = {dot(col(B, 0), col(B, 0)), dot(col(B, 1), col(B, 1)), dot(col(B, 2), col(B, 2))};
+  T ev[3] = {dot(B[0], B[0]), dot(B[1], B[1]), dot(B[2], B[2])};
   const int order[3][2] = {{0, 1}, {0, 2}, {1, 2}};
   for (const auto& pq : order) {
     const int p = pq[0], q = pq[1];
@@ -265,19 +257,17 @@ PROCRUSTES_HD void signed_svd3_from_columns(Columns3<T>& B, Columns3<T>& V, Sign
     ev[q] = select(swap, ep, ev[q]);
   }
   const auto improper = det(V) < T(0.0);
-  set_col(V, 2, select(improper, negate(col(V, 2)), col(V, 2)));
-  set_col(B, 2, select(improper, negate(col(B, 2)), col(B, 2)));
-  const Vec3Of<T> b1 = col(B, 0);
-  const T n1 = norm(b1);
-  const Vec3Of<T> u1 = select(n1 > T(0.0), divide(b1, n1), col(V, 0));
-  const Vec3Of<T> u2 = orthogonal_unit(u1, col(B, 1), n1, col(V, 1), col(V, 2));
-  const Vec3Of<T> u3 = cross(u1, u2);
-  set_col(out.U, 0, u1);
-  set_col(out.U, 1, u2);
-  set_col(out.U, 2, u3);
+  negate_where(improper, V[2]);
+  negate_where(improper, B[2]);
+  T(&U)[3][3] = out.U;
+  const T n1 = norm(B[0]);
+  divide(B[0], n1, U[0]);
+  select(n1 > T(0.0), U[0], V[0], U[0]);
+  orthogonal_unit(U[0], B[1], n1, V[1], V[2], U[1]);
+  cross(U[0], U[1], U[2]);
   for (int j = 0; j < 3; ++j)
     for (int i = 0; i < 3; ++i) out.V[j][i] = V[j][i];
-  out.sigma = {{dot(u1, b1), dot(u2, col(B, 1)), dot(u3, col(B, 2))}};
+  for (int j = 0; j < 3; ++j) out.sigma[j] = dot(U[j], B[j]);
 }
 
 // Signed SVD of A, already divided by its exact scale (whose inverse is `up`); A is
@@ -309,13 +299,14 @@ PROCRUSTES_HD void signed_svd3_columns(const Mat3& M, SignedSvd3Of<double>& out)
 }
 
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
-// N matrices in the lanes of Lanes<N>: every instruction shared, each lane as signed_svd3_columns.
-template <int N>
-PROCRUSTES_HD void signed_svd3_columns(const Mat3 (&M)[N], SignedSvd3Of<Lanes<N>>& out) {
-  using L = Lanes<N>;
+// N matrices M[0..N) in the lanes of Lanes<N, W>: every instruction shared, each lane as
+// signed_svd3_columns above.
+template <int N, int W>
+PROCRUSTES_HD void signed_svd3_columns(const Mat3* M, SignedSvd3Of<Lanes<N, W>>& out) {
+  using L = Lanes<N, W>;
   Columns3<L> A;
   for (int j = 0; j < 3; ++j)
-    for (int i = 0; i < 3; ++i) A[j][i] = gather_lanes<N>([&](int l) { return M[l](i, j); });
+    for (int i = 0; i < 3; ++i) A[j][i] = gather_lanes<N, W>([&](int l) { return M[l](i, j); });
   L down, up;
   exact_scale(max_abs_entry(A), down, up);
   for (int j = 0; j < 3; ++j)
@@ -338,14 +329,15 @@ PROCRUSTES_HD SignedSvd3 lane_svd(const SignedSvd3Of<T>& s, int l) {
   return out;
 }
 
-// Signed SVD of N matrices at once: on the CPU in the lanes of a vector (N > 1), on the GPU one
-// after the other (N = 1 there).
+// Signed SVD of N matrices at once: on the CPU in the lanes of a vector (even N), on the GPU one
+// after the other (N = 1 there). The hot paths use polar3<N> (polar3.h), which also picks the
+// lane width at run time.
 template <int N>
 PROCRUSTES_HD void signed_svd3(const Mat3 (&M)[N], SignedSvd3 (&out)[N]) {
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
-  if constexpr (N > 1) {
+  if constexpr (N % 2 == 0) {
     SignedSvd3Of<Lanes<N>> s;
-    signed_svd3_columns<N>(M, s);
+    signed_svd3_columns<N, 2>(M, s);
     for (int l = 0; l < N; ++l) out[l] = lane_svd(s, l);
     return;
   }

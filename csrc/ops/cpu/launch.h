@@ -17,7 +17,7 @@ namespace cpu {
 constexpr int64_t kItemsPerTask = 256;
 
 // Items whose SVDs are interleaved on one core.
-constexpr int kLanes = 8;
+constexpr int kLanes = 16;
 
 // Calls block(first, count) for consecutive blocks of at most kLanes items covering [0, n).
 template <typename F>
