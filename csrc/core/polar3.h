@@ -12,6 +12,8 @@
 // whose best proper fit needs a reflection).
 #pragma once
 
+#include <utility>
+
 #include "exact_scale.h"
 #include "macros.h"
 #include "mat3.h"
@@ -53,10 +55,10 @@ PROCRUSTES_HD void polar3_from_svd(const SignedSvd3Of<T>& svd, bool allow_reflec
     for (int i = 0; i < 3; ++i) out.V[j][i] = svd.V[j][i];
 }
 
-// Lane l of a polar factor as Eigen matrices.
+// Lane l of a polar factor as Eigen matrices, written in place (a returned Polar3 was copied
+// with `rep movsq`, whose start-up cost made this a third of the CPU kernel's time).
 template <typename T>
-PROCRUSTES_HD Polar3 lane_polar(const Polar3Of<T>& p, int l) {
-  Polar3 out;
+PROCRUSTES_HD void lane_polar(const Polar3Of<T>& p, int l, Polar3& out) {
   for (int j = 0; j < 3; ++j) {
     for (int i = 0; i < 3; ++i) {
       out.R(i, j) = lane(p.R[j][i], l);
@@ -64,7 +66,6 @@ PROCRUSTES_HD Polar3 lane_polar(const Polar3Of<T>& p, int l) {
     }
     out.sigma_p(j) = lane(p.sigma_p[j], l);
   }
-  return out;
 }
 
 PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
@@ -78,7 +79,9 @@ PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflectio
   }
   Polar3Of<double> p;
   polar3_from_svd(s, allow_reflection, p);
-  return lane_polar(p, 0);
+  Polar3 out;
+  lane_polar(p, 0, out);
+  return out;
 }
 
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
@@ -89,15 +92,21 @@ PROCRUSTES_HD void polar3_lanes(const Mat3* M, bool allow_reflection, Polar3* ou
   signed_svd3_columns<N, W>(M, s);
   Polar3Of<Lanes<N, W>> p;
   polar3_from_svd(s, allow_reflection, p);
-  for (int l = 0; l < N; ++l) out[l] = lane_polar(p, l);
+  // Constant lane indices: with a loop variable gcc copied every lane vector to an indexable
+  // temporary for each lane.
+  [&]<int... l>(std::integer_sequence<int, l...>) {
+    (lane_polar(p, l, out[l]), ...);
+  }(std::make_integer_sequence<int, N>{});
 }
 
-// Kernels of other instruction sets, for groups of 16 matrices. csrc/ops/cpu/polar3_avx2.cpp
-// sets `lanes16` when it is linked in and the CPU has AVX2 (and PROCRUSTES_CPU_SIMD is not
-// "sse2"); else it stays null and polar3 uses the baseline pieces. A pointer, so that these
-// headers stay self-contained and no baseline code is ever compiled for AVX2.
+// Kernels of other instruction sets, for groups of 16 and of 4 matrices (GPA's frames come in
+// fours). csrc/ops/cpu/polar3_avx2.cpp sets them when it is linked in and the CPU has AVX2 (and
+// PROCRUSTES_CPU_SIMD is not "sse2"); else they stay null and polar3 uses the baseline pieces.
+// Pointers, so that these headers stay self-contained and no baseline code is ever compiled
+// for AVX2.
 struct Polar3Kernels {
   void (*lanes16)(const Mat3* M, bool allow_reflection, Polar3* out) = nullptr;
+  void (*lanes4)(const Mat3* M, bool allow_reflection, Polar3* out) = nullptr;
 };
 inline Polar3Kernels polar3_kernels;
 #endif
@@ -106,7 +115,8 @@ inline Polar3Kernels polar3_kernels;
 // the other (N = 1 there). The CPU takes groups of 16 matrices in AVX2 pieces of 4 where the
 // CPU has AVX2 (polar3_kernels), else groups of 8 in SSE2 pieces of 2: about as many
 // independent chains as hide the latency of the rotations' square roots and divisions without
-// spilling much (measured, docs/cpu.md). Either way each lane's result is bit-identical to N = 1.
+// spilling much (measured, docs/cpu.md); N = 4 (GPA) is one AVX2 piece or two SSE2 pieces.
+// Either way each lane's result is bit-identical to N = 1.
 template <int N>
 PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&out)[N]) {
 #if !defined(__CUDACC__) && !defined(__HIPCC__)
@@ -114,6 +124,11 @@ PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&ou
     if constexpr (N % 16 == 0) {
       if (polar3_kernels.lanes16 != nullptr) {
         for (int g = 0; g < N; g += 16) polar3_kernels.lanes16(M + g, allow_reflection, out + g);
+        return;
+      }
+    } else if constexpr (N % 4 == 0) {
+      if (polar3_kernels.lanes4 != nullptr) {
+        for (int g = 0; g < N; g += 4) polar3_kernels.lanes4(M + g, allow_reflection, out + g);
         return;
       }
     }
@@ -127,7 +142,7 @@ PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&ou
     signed_svd3_columns(M[l], s);
     Polar3Of<double> p;
     polar3_from_svd(s, allow_reflection, p);
-    out[l] = lane_polar(p, 0);
+    lane_polar(p, 0, out[l]);
   }
 }
 

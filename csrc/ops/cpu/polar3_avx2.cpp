@@ -1,5 +1,5 @@
 // The CPU's 3x3 polar factor (csrc/core/polar3.h) compiled for AVX2: groups of 16 matrices in
-// lane vectors of four 4-double pieces. It registers itself in core::polar3_kernels at load
+// lane vectors of four 4-double pieces (the launchers' blocks), and of 4 in one piece (GPA). It registers itself in core::polar3_kernels at load
 // time where the CPU has AVX2; the baseline build (SSE2, any x86-64) is used everywhere else.
 //
 // Why a file of its own, with a pragma, and not a target attribute on one function: gcc
@@ -33,6 +33,10 @@ void polar3_lanes16_avx2(const Mat3* M, bool allow_reflection, Polar3* out) {
   polar3_lanes<16, 4>(M, allow_reflection, out);
 }
 
+void polar3_lanes4_avx2(const Mat3* M, bool allow_reflection, Polar3* out) {
+  polar3_lanes<4, 4>(M, allow_reflection, out);
+}
+
 }  // namespace
 }  // namespace core
 }  // namespace procrustes
@@ -48,6 +52,7 @@ bool register_avx2_kernels() {
   __builtin_cpu_init();
   if (!__builtin_cpu_supports("avx2")) return false;
   polar3_kernels.lanes16 = &polar3_lanes16_avx2;
+  polar3_kernels.lanes4 = &polar3_lanes4_avx2;
   return true;
 }
 
