@@ -37,16 +37,17 @@ namespace core {
 // parameter, hence one specialisation per width).
 template <int W>
 struct LanePiece;
+// I, the type of a comparison of two D (0 or -1 per lane), is a vector of 64-bit integers.
 template <>
 struct LanePiece<2> {
   typedef double D __attribute__((vector_size(16)));
-  typedef int64_t I __attribute__((vector_size(16)));  // masks: 0 or -1 per lane
+  typedef decltype(D{} < D{}) I;
 };
 
 template <>
 struct LanePiece<4> {
   typedef double D __attribute__((vector_size(32)));
-  typedef int64_t I __attribute__((vector_size(32)));
+  typedef decltype(D{} < D{}) I;
 };
 
 // Runs the statement for k = 0, 1, ..., count - 1 with k a constant: the pieces are then
