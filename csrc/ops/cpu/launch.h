@@ -1,6 +1,6 @@
 // The CPU launchers' shared loop: items handed out in tasks over torch's thread pool (through
 // the stable shim), and within a task in blocks of kLanes items whose 3x3 solves the core
-// interleaves (csrc/core/svd3.h).
+// runs in the lanes of vectors (csrc/core/svd3.h, lanes.h).
 #pragma once
 
 #include <algorithm>
@@ -16,7 +16,8 @@ namespace cpu {
 // Items per task: one item costs a few hundred ns, so this amortises the scheduling.
 constexpr int64_t kItemsPerTask = 256;
 
-// Items whose SVDs are interleaved on one core.
+// Items per block, whose 3x3 SVDs share the instructions of one core (csrc/core/lanes.h): one
+// AVX2 group of 16 lanes, or two SSE2 groups of 8 on a CPU without AVX2 (polar3.h).
 constexpr int kLanes = 16;
 
 // Calls block(first, count) for consecutive blocks of at most kLanes items covering [0, n).
