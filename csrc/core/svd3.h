@@ -9,7 +9,8 @@
 // and single matrices on the CPU) or Lanes<N> (csrc/core/lanes.h, CPU only: N matrices, one
 // per lane of a vector of doubles). Branches of the scalar algorithm are selects, so both
 // instantiations perform the same IEEE operations on each matrix and give bit-identical
-// results; the one data-dependent loop (sweeps until converged) runs lane by lane.
+// results; in the one data-dependent loop (sweeps until converged) each lane keeps only the
+// sweeps its own matrix needs.
 #pragma once
 
 #include <cmath>
@@ -109,14 +110,6 @@ PROCRUSTES_HD void set_identity(Columns3<T>& V) {
 // Jacobi sweeps
 // ---------------------------------------------------------------------------------------------
 
-// One-sided (Hestenes) Jacobi: rotate the columns of A = M (and of V) pairwise until they are
-// orthogonal; then A = M V holds sigma_i u_i. The 2x2 Gram entries of each pair are recomputed
-// from the current columns instead of being updated in a formed M^T M, which is what makes
-// the method accurate relative to the conditioning of M: on M^T M the error of V grew with
-// kappa^2 (docs/derivations.md, section 1). The rotation is the smaller of the two that
-// diagonalise [[alpha, gamma], [gamma, beta]]: tan(theta) from one sqrt and one division,
-// cos(theta) from a second sqrt; branch-free, so several matrices can be rotated side by side;
-// gamma = 0 gives the identity.
 // Which lanes a rotation updates: all of them (AllLanes), or those of a mask (the further
 // sweeps, below).
 struct AllLanes {};
@@ -129,6 +122,14 @@ PROCRUSTES_HD T updated(const Mask& where, const T& rotated, const T& old) {
   return select(where, rotated, old);
 }
 
+// One-sided (Hestenes) Jacobi: rotate the columns of A = M (and of V) pairwise until they are
+// orthogonal; then A = M V holds sigma_i u_i. The 2x2 Gram entries of each pair are recomputed
+// from the current columns instead of being updated in a formed M^T M, which is what makes
+// the method accurate relative to the conditioning of M: on M^T M the error of V grew with
+// kappa^2 (docs/derivations.md, section 1). The rotation is the smaller of the two that
+// diagonalise [[alpha, gamma], [gamma, beta]]: tan(theta) from one sqrt and one division,
+// cos(theta) from a second sqrt; branch-free, so several matrices can be rotated side by side;
+// gamma = 0 gives the identity.
 template <typename T, typename Which = AllLanes>
 PROCRUSTES_HD void column_rotate(Columns3<T>& A, Columns3<T>& V, int p, int q, const Which& which = {}) {
   using std::copysign;
