@@ -12,6 +12,8 @@
 // whose best proper fit needs a reflection).
 #pragma once
 
+#include <utility>
+
 #include "exact_scale.h"
 #include "macros.h"
 #include "mat3.h"
@@ -29,30 +31,126 @@ struct Polar3 {
   Vec3 sigma_p;  // det-corrected singular values sigma'
 };
 
-PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
-  Mat3 U = svd.U;
-  Vec3 sp = svd.sigma;
-  if (allow_reflection && sp(2) < 0.0) {
-    set_column(U, 2, -column(U, 2));
-    sp(2) = -sp(2);
+// The polar factor in the form of svd3.h's templates (T = double or lane vectors).
+template <typename T>
+struct Polar3Of {
+  Columns3<T> R, V;
+  T sigma_p[3];
+};
+
+template <typename T>
+PROCRUSTES_HD void polar3_from_svd(const SignedSvd3Of<T>& svd, bool allow_reflection, Polar3Of<T>& out) {
+  const T(&U)[3][3] = svd.U;
+  T u3[3] = {U[2][0], U[2][1], U[2][2]};
+  for (int i = 0; i < 3; ++i) out.sigma_p[i] = svd.sigma[i];
+  if (allow_reflection) {
+    const auto reflect = svd.sigma[2] < T(0.0);
+    negate_where(reflect, u3);
+    out.sigma_p[2] = select(reflect, -svd.sigma[2], svd.sigma[2]);
   }
+  // R = U' V^T, entry (i, j) = sum_k U'(i, k) V(j, k), as mul_nt (mat3.h).
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) out.R[j][i] = U[0][i] * svd.V[0][j] + U[1][i] * svd.V[1][j] + u3[i] * svd.V[2][j];
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) out.V[j][i] = svd.V[j][i];
+}
+
+// Lane l of a polar factor as Eigen matrices, written in place (a returned Polar3 was copied
+// with `rep movsq`, whose start-up cost made this a third of the CPU kernel's time).
+template <typename T>
+PROCRUSTES_HD void lane_polar(const Polar3Of<T>& p, int l, Polar3& out) {
+  for (int j = 0; j < 3; ++j) {
+    for (int i = 0; i < 3; ++i) {
+      out.R(i, j) = lane(p.R[j][i], l);
+      out.V(i, j) = lane(p.V[j][i], l);
+    }
+    out.sigma_p(j) = lane(p.sigma_p[j], l);
+  }
+}
+
+PROCRUSTES_HD Polar3 polar3_from_svd(const SignedSvd3& svd, bool allow_reflection) {
+  SignedSvd3Of<double> s;
+  for (int j = 0; j < 3; ++j) {
+    for (int i = 0; i < 3; ++i) {
+      s.U[j][i] = svd.U(i, j);
+      s.V[j][i] = svd.V(i, j);
+    }
+    s.sigma[j] = svd.sigma(j);
+  }
+  Polar3Of<double> p;
+  polar3_from_svd(s, allow_reflection, p);
   Polar3 out;
-  out.R = mul_nt(U, svd.V);
-  out.V = svd.V;
-  out.sigma_p = sp;
+  lane_polar(p, 0, out);
   return out;
 }
 
-// Polar factors of N matrices at once (N > 1 interleaves the SVDs; see svd3.h).
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+// N matrices M[0..N) in the lanes of Lanes<N, W> (svd3.h, lanes.h).
+template <int N, int W>
+PROCRUSTES_HD void polar3_lanes(const Mat3* M, bool allow_reflection, Polar3* out) {
+  SignedSvd3Of<Lanes<N, W>> s;
+  signed_svd3_columns<N, W>(M, s);
+  Polar3Of<Lanes<N, W>> p;
+  polar3_from_svd(s, allow_reflection, p);
+  // Constant lane indices: with a loop variable gcc copied every lane vector to an indexable
+  // temporary for each lane.
+  [&]<int... l>(std::integer_sequence<int, l...>) {
+    (lane_polar(p, l, out[l]), ...);
+  }(std::make_integer_sequence<int, N>{});
+}
+
+// Kernels of other instruction sets, for groups of 16 and of 4 matrices (GPA's frames come in
+// fours). csrc/ops/cpu/polar3_avx2.cpp sets them when it is linked in and the CPU has AVX2 (and
+// PROCRUSTES_CPU_SIMD is not "sse2"); else they stay null and polar3 uses the baseline pieces.
+// Pointers, so that these headers stay self-contained and no baseline code is ever compiled
+// for AVX2.
+struct Polar3Kernels {
+  void (*lanes16)(const Mat3* M, bool allow_reflection, Polar3* out) = nullptr;
+  void (*lanes4)(const Mat3* M, bool allow_reflection, Polar3* out) = nullptr;
+};
+inline Polar3Kernels polar3_kernels;
+#endif
+
+// Polar factors of N matrices at once: on the CPU in the lanes of vectors, on the GPU one after
+// the other (N = 1 there). The CPU takes groups of 16 matrices in AVX2 pieces of 4 where the
+// CPU has AVX2 (polar3_kernels), else groups of 8 in SSE2 pieces of 2: about as many
+// independent chains as hide the latency of the rotations' square roots and divisions without
+// spilling much (measured, docs/cpu.md); N = 4 (GPA) is one AVX2 piece or two SSE2 pieces.
+// Either way each lane's result is bit-identical to N = 1.
 template <int N>
 PROCRUSTES_HD void polar3(const Mat3 (&M)[N], bool allow_reflection, Polar3 (&out)[N]) {
-  SignedSvd3 svd[N];
-  signed_svd3<N>(M, svd);
-  for (int l = 0; l < N; ++l) out[l] = polar3_from_svd(svd[l], allow_reflection);
+#if !defined(__CUDACC__) && !defined(__HIPCC__)
+  if constexpr (N % 2 == 0) {
+    if constexpr (N % 16 == 0) {
+      if (polar3_kernels.lanes16 != nullptr) {
+        for (int g = 0; g < N; g += 16) polar3_kernels.lanes16(M + g, allow_reflection, out + g);
+        return;
+      }
+    } else if constexpr (N % 4 == 0) {
+      if (polar3_kernels.lanes4 != nullptr) {
+        for (int g = 0; g < N; g += 4) polar3_kernels.lanes4(M + g, allow_reflection, out + g);
+        return;
+      }
+    }
+    constexpr int G = N % 8 == 0 ? 8 : N;
+    for (int g = 0; g < N; g += G) polar3_lanes<G, 2>(M + g, allow_reflection, out + g);
+    return;
+  }
+#endif
+  for (int l = 0; l < N; ++l) {
+    SignedSvd3Of<double> s;
+    signed_svd3_columns(M[l], s);
+    Polar3Of<double> p;
+    polar3_from_svd(s, allow_reflection, p);
+    lane_polar(p, 0, out[l]);
+  }
 }
 
 PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
-  return polar3_from_svd(signed_svd3(M), allow_reflection);
+  const Mat3 Ms[1] = {M};
+  Polar3 out[1];
+  polar3<1>(Ms, allow_reflection, out);
+  return out[0];
 }
 
 PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
@@ -67,7 +165,7 @@ PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const
   const Mat3 Up = mul(R, V);
   const Mat3 H = mul(mul_tn(Up, G), V);
   const ExactScale scale =
-      exact_scale(std::fmax(std::fabs(sigma_p(0)), std::fmax(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
+      exact_scale(fmax_nan_ignored(std::fabs(sigma_p(0)), fmax_nan_ignored(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
   const Vec3 sp = sigma_p * scale.down;
   const double eps = kPolarDamping * sp.norm();
   Mat3 Omega = Mat3::Zero();
