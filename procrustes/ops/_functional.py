@@ -19,8 +19,6 @@ factors' dtype), as the compiled backward kernels do, and returned in the input'
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
-
 import torch
 
 from .. import _layout
@@ -59,10 +57,6 @@ def refuse_forward_over_forward(name: str) -> None:
             f"procrustes.{name}: forward-mode over forward-mode AD (jacfwd(jacfwd(f)), jvp of jvp) is not "
             f"supported; use torch.func.hessian (forward over reverse) or jacrev(jacrev(f))"
         )
-
-
-def _differentiable_output_shapes(ctx):
-    return ctx.output_shapes
 
 
 def _zeros_where_none(tangents, like):
@@ -201,9 +195,8 @@ def differentiable_op(spec: _OpSpec, name: str):
         def backward(ctx, *grad_outputs):
             saved = ctx.saved_tensors
             tensors = saved[:n_t]
-            like = _differentiable_output_shapes(ctx)
             grads = tuple(torch.zeros(shape, dtype=dtype, device=device) if g is None else g
-                          for g, (shape, dtype, device) in zip(grad_outputs[:n_d], like))
+                          for g, (shape, dtype, device) in zip(grad_outputs[:n_d], ctx.output_shapes))
             result = Backward.apply(*grads, *saved, *ctx.statics)
             result = result if isinstance(result, tuple) else (result,)
             per_input = [None] * n_t

@@ -159,8 +159,9 @@ def _polar_backward_jvp(tangents, inputs, statics):
     # The tangent of polar_derivative(g, M, R) with R's own tangent (given, or from M), in plain
     # torch ops: see _functional._OpSpec on why no Function may be called here.
     grad_R, M, R, _ = inputs
-    d_grad, d_M, d_R, _ = (torch.zeros_like(x) if d is None and x is not None and i < 2 else d
-                           for i, (d, x) in enumerate(zip(tangents, inputs)))
+    d_grad, d_M, d_R = tangents[:3]
+    d_grad = torch.zeros_like(grad_R) if d_grad is None else d_grad
+    d_M = torch.zeros_like(M) if d_M is None else d_M
     if d_R is None:
         d_R = polar_derivative(d_M, M, R)
     return linearized(polar_derivative, (grad_R, M, R), (d_grad, d_M, d_R))[0]
