@@ -18,6 +18,8 @@
 #include <tuple>
 #include <vector>
 
+#include "huge_pages.h"
+
 namespace procrustes {
 namespace ops {
 
@@ -85,7 +87,9 @@ inline Tensor contiguous_as(const Tensor& t, ScalarType dtype) {
 inline Tensor empty_like_device(const Tensor& like, std::initializer_list<int64_t> sizes,
                                 std::optional<ScalarType> dtype = std::nullopt) {
   const std::vector<int64_t> shape(sizes);
-  return torch::stable::new_empty(like, shape, dtype.has_value() ? dtype : like.scalar_type());
+  Tensor out = torch::stable::new_empty(like, shape, dtype.has_value() ? dtype : like.scalar_type());
+  advise_huge_pages(out);  // every output is written in full right after this
+  return out;
 }
 
 template <typename T>
