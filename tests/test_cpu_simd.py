@@ -48,6 +48,36 @@ def outputs():
                 out[f"kabsch {dtype} {scale} {i}"] = t
         S = torch.randn(3, 37, 17, 3, generator=torch.Generator().manual_seed(5), dtype=dtype)
         out[f"gpa {dtype}"] = procrustes.gpa(S).rotations
+        out.update(kabsch_point_loop_outputs(dtype))
+    return out
+
+
+def kabsch_point_loop_outputs(dtype):
+    """kabsch forward and backward with and without weights, where the AVX2 build runs the point
+    loops across items (csrc/core/kabsch_lanes.h): P below, at and off a multiple of the loops'
+    four-point steps, items holding zero weights (NaN at the masked points) beside plain ones,
+    and batch sizes that leave partial groups."""
+    out = {}
+    g = torch.Generator().manual_seed(11)
+    for P in (1, 3, 4, 17, 18):
+        B = 23
+        X, Y = point_pairs(B, P, noise=0.5, seed=P, dtype=dtype)
+        w = torch.rand(B, P, generator=g, dtype=torch.float64).to(dtype)
+        w[::3, 0] = 0  # a masked point in every third item...
+        X[::3, 0] = float("nan")  # ...that holds NaN
+        grads = [torch.randn(B, 3, 3, generator=g, dtype=torch.float64).to(dtype),
+                 torch.randn(B, 3, generator=g, dtype=torch.float64).to(dtype),
+                 torch.randn(B, generator=g, dtype=torch.float64).to(dtype)]
+        for weights in (None, w):
+            Xw = X if weights is not None else X.nan_to_num()
+            for scale in (False, True):
+                R, t, s, f = torch.ops.procrustes.kabsch(Xw, Y, weights, scale, False)
+                key = f"kabsch {dtype} P={P} weighted={weights is not None} scale={scale}"
+                for name, value in zip("R t s factors".split(), (R, t, s, f)):
+                    out[f"{key} {name}"] = value
+                back = torch.ops.procrustes.kabsch_backward(*grads, Xw, Y, weights, R, s, f, scale, False)
+                for name, value in zip(("grad_X", "grad_Y", "grad_w"), back):
+                    out[f"{key} {name}"] = value
     return out
 
 
@@ -78,3 +108,34 @@ def test_results_do_not_depend_on_the_group():
     for i in (0, 1, 15, 16, 17, 500, 996):
         Ri, fi = torch.ops.procrustes.special_procrustes(M[i : i + 1], False)
         assert torch.equal(bits(Ri[0]), bits(R[i])) and torch.equal(bits(fi[0]), bits(factors[i])), i
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("P", [3, 17])
+def test_kabsch_items_do_not_depend_on_their_group(dtype, P):
+    """Each item alone gives the bits it gives in a batch, forward and backward, weighted or
+    not, where its group's neighbours hold masks, NaN or other sizes of data."""
+    g = torch.Generator().manual_seed(2)
+    X, Y = point_pairs(13, P, noise=0.5, seed=4, dtype=dtype)
+    X[1::4] *= 1e6
+    w = torch.rand(13, P, generator=g, dtype=torch.float64).to(dtype)
+    w[2::4, -1] = 0
+    X[2::4, -1] = float("nan")
+    grads = [torch.randn(13, 3, 3, generator=g, dtype=torch.float64).to(dtype),
+             torch.randn(13, 3, generator=g, dtype=torch.float64).to(dtype),
+             torch.randn(13, generator=g, dtype=torch.float64).to(dtype)]
+    op = torch.ops.procrustes
+    for weights in (None, w):
+        Xw = X if weights is not None else X.nan_to_num()
+        fwd = op.kabsch(Xw, Y, weights, True, False)
+        bwd = op.kabsch_backward(*grads, Xw, Y, weights, fwd[0], fwd[2], fwd[3], True, False)
+        for i in (0, 2, 3, 4, 12):
+            one = slice(i, i + 1)
+            wi = None if weights is None else weights[one]
+            fwd_i = op.kabsch(Xw[one], Y[one], wi, True, False)
+            bwd_i = op.kabsch_backward(*(gr[one] for gr in grads), Xw[one], Y[one], wi, fwd_i[0], fwd_i[2],
+                                       fwd_i[3], True, False)
+            for a, b in zip(fwd_i + bwd_i, fwd + bwd):
+                if b.numel() == 0:
+                    continue
+                assert torch.equal(bits(a[0]), bits(b[i])), (i, weights is None)

@@ -63,11 +63,34 @@ PROCRUSTES_HD KabschSums kabsch_sums(const scalar_t* X, const scalar_t* Y, const
   return r;
 }
 
+// The second pass's results: the means and the sums over the centred points.
+struct KabschCentredSums {
+  double mx0, mx1, mx2, my0, my1, my2;
+  double c00, c01, c02, c10, c11, c12, c20, c21, c22;  // M
+  double var;
+};
+
+// The moments from both passes (shared with the lanes in kabsch_lanes.h).
+PROCRUSTES_HD KabschMoments kabsch_moments_of(const KabschSums& sums, const KabschCentredSums& c) {
+  KabschMoments m;
+  m.weight_sum = sums.W;
+  m.x_mean = Vec3(c.mx0, c.mx1, c.mx2);
+  m.y_mean = Vec3(c.my0, c.my1, c.my2);
+  m.cov << c.c00, c.c01, c.c02, c.c10, c.c11, c.c12, c.c20, c.c21, c.c22;
+  const double total = sums.W + c.var + c.mx0 + c.mx1 + c.mx2 + c.my0 + c.my1 + c.my2 + c.c00 + c.c01 + c.c02 +
+                       c.c10 + c.c11 + c.c12 + c.c20 + c.c21 + c.c22;
+  m.x_var = c.var;
+  // Any NaN/Inf in the item's (unmasked) points or weights reaches this sum.
+  m.finite = std::isfinite(total);
+  m.negative_weight = sums.negative;
+  m.masked = sums.zero;
+  return m;
+}
+
 // The second pass, over the points centred on the means of `sums`.
 template <bool kMask, typename scalar_t>
 PROCRUSTES_HD KabschMoments kabsch_centred(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
                                            const KabschSums& sums) {
-  KabschMoments m;
   const double W = sums.W;
   const double inv_W = W > 0.0 ? 1.0 / W : 0.0;
   const double mx0 = sums.sx0 * inv_W, mx1 = sums.sx1 * inv_W, mx2 = sums.sx2 * inv_W;
@@ -90,17 +113,7 @@ PROCRUSTES_HD KabschMoments kabsch_centred(const scalar_t* X, const scalar_t* Y,
     c20 += y2 * x0, c21 += y2 * x1, c22 += y2 * x2;
     var += wp * (x0 * x0 + x1 * x1 + x2 * x2);
   }
-  m.weight_sum = W;
-  m.x_mean = Vec3(mx0, mx1, mx2);
-  m.y_mean = Vec3(my0, my1, my2);
-  m.cov << c00, c01, c02, c10, c11, c12, c20, c21, c22;
-  const double total = W + var + mx0 + mx1 + mx2 + my0 + my1 + my2 + c00 + c01 + c02 + c10 + c11 + c12 + c20 + c21 + c22;
-  m.x_var = var;
-  // Any NaN/Inf in the item's (unmasked) points or weights reaches this sum.
-  m.finite = std::isfinite(total);
-  m.negative_weight = sums.negative;
-  m.masked = sums.zero;
-  return m;
+  return kabsch_moments_of(sums, {mx0, mx1, mx2, my0, my1, my2, c00, c01, c02, c10, c11, c12, c20, c21, c22, var});
 }
 
 // Two passes (means, then centred moments): a single raw-moment pass would cancel
@@ -142,40 +155,153 @@ PROCRUSTES_HD KabschSolution kabsch_solve(const KabschMoments& m, bool with_scal
   return kabsch_finish(m, polar3(m.cov, allow_reflection), with_scale);
 }
 
-// Gradients of one item, in one pass over its points. `R`, `s` are the forward's outputs;
-// `V`, `sigma_p` and `m` are what it saved. kMask: the item holds a zero weight (m.masked,
-// points.h); kWeighted: weights were given (without, w and grad_w are null and every w_p is 1,
-// so the compiler drops the weight loads and products: with several instantiations of this
-// loop gcc no longer unswitched it on w == nullptr by itself, which cost the unweighted
-// backward 20 % more instructions, measured with callgrind).
+// What the backward's point loop needs of one item, from the forward's outputs R, s and what it
+// saved: G = dL/dM (with the scale's term), the means, and the cotangents of the means and of
+// var(X) that every point shares. Plain values (double, or lane vectors in kabsch_lanes.h), so
+// the point loops touch no Eigen object.
+template <typename T>
+struct KabschPointGradientsOf {
+  T g00, g01, g02, g10, g11, g12, g20, g21, g22;  // G
+  T grad_var, two_gv;
+  T ax0, ax1, ax2, ay0, ay1, ay2;  // dL/dxbar / W, dL/dybar / W
+  T mx0, mx1, mx2, my0, my1, my2;
+};
+using KabschPointGradients = KabschPointGradientsOf<double>;
+
+// The backward's per-item inputs, matrices as rows (M[i][j] is entry (i, j)).
+template <typename T>
+struct KabschBackwardInputsOf {
+  T grad_R[3][3], grad_t[3], grad_s;
+  T R[3][3], s;
+  T V[3][3], sigma_p[3];  // the saved polar factors
+  T W, x_mean[3], y_mean[3], x_var;
+};
+
+// std::fmax ignoring NaN (exact_scale.h), for double or lane vectors.
+PROCRUSTES_HD double fmax_ignoring_nan(double a, double b) { return fmax_nan_ignored(a, b); }
+template <typename L>
+PROCRUSTES_HD L fmax_ignoring_nan(const L& a, const L& b) {
+  return select(a == a, select(b > a, b, a), b);
+}
+
+PROCRUSTES_HD void exact_scale(double m, double& down, double& up) {
+  const ExactScale e = exact_scale(m);
+  down = e.down, up = e.up;
+}
+
+// dL/dM of the polar factor (polar3_vjp, docs/derivations.md section 2) and the rest of the
+// chain rule of kabsch_finish, written once for double and for lane vectors: the same
+// operations in the same order, so the lanes are bit-identical to the scalar code.
+template <typename T>
+PROCRUSTES_HD void kabsch_point_gradients_of(const KabschBackwardInputsOf<T>& in, bool with_scale,
+                                             KabschPointGradientsOf<T>& c) {
+  using std::fabs;
+  using std::sqrt;
+  const T zero(0.0), one(1.0);
+  const T(&R)[3][3] = in.R;
+  const T(&V)[3][3] = in.V;
+  // t = ybar - s R xbar
+  T GR[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) GR[i][j] = in.grad_R[i][j] - in.s * in.grad_t[i] * in.x_mean[j];
+  const T minus_s = -in.s;
+  T grad_x_mean[3];
+  for (int j = 0; j < 3; ++j)
+    grad_x_mean[j] = minus_s * (R[0][j] * in.grad_t[0] + R[1][j] * in.grad_t[1] + R[2][j] * in.grad_t[2]);
+  // The polar factor's VJP: H = U'^T GR V with U' = R V, Omega_ij = (H_ij - H_ji) d(s'_i + s'_j).
+  T Up[3][3], A[3][3], H[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) Up[i][j] = R[i][0] * V[0][j] + R[i][1] * V[1][j] + R[i][2] * V[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) A[i][j] = Up[0][i] * GR[0][j] + Up[1][i] * GR[1][j] + Up[2][i] * GR[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) H[i][j] = A[i][0] * V[0][j] + A[i][1] * V[1][j] + A[i][2] * V[2][j];
+  // The damped reciprocal squares the singular values: it runs on sigma' / 2^e (exact_scale.h),
+  // then divides by 2^e, so the gradient of 1e-200 * M is 1e200 times that of M, not 0.
+  T down, up;
+  exact_scale(fmax_ignoring_nan(fabs(in.sigma_p[0]), fmax_ignoring_nan(fabs(in.sigma_p[1]), fabs(in.sigma_p[2]))),
+              down, up);
+  const T sp[3] = {in.sigma_p[0] * down, in.sigma_p[1] * down, in.sigma_p[2] * down};
+  const T eps = T(kPolarDamping) * sqrt(sp[0] * sp[0] + sp[1] * sp[1] + sp[2] * sp[2]);
+  const T eps2 = eps * eps;
+  T Omega[3][3];
+  for (int i = 0; i < 3; ++i) Omega[i][i] = zero;
+  const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
+  for (int k = 0; k < 3; ++k) {
+    const int i = pairs[k][0], j = pairs[k][1];
+    const T t = sp[i] + sp[j];
+    const T den = t * t + eps2;
+    const T d = select(den > zero, t / den, zero);  // damped_reciprocal (polar3.h)
+    const T w = (H[i][j] - H[j][i]) * d * down;
+    Omega[i][j] = w;
+    Omega[j][i] = -w;
+  }
+  T B[3][3], G[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) B[i][j] = Up[i][0] * Omega[0][j] + Up[i][1] * Omega[1][j] + Up[i][2] * Omega[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) G[i][j] = B[i][0] * V[j][0] + B[i][1] * V[j][1] + B[i][2] * V[j][2];
+  T grad_var = zero;
+  if (with_scale) {
+    // s = sum(sigma') / var and d sum(sigma') / dM = R (R is stationary); a collapsed X
+    // (var = 0) left s at 1, with no gradient.
+    const auto scaled = in.x_var > zero;
+    const T Rx[3] = {R[0][0] * in.x_mean[0] + R[0][1] * in.x_mean[1] + R[0][2] * in.x_mean[2],
+                     R[1][0] * in.x_mean[0] + R[1][1] * in.x_mean[1] + R[1][2] * in.x_mean[2],
+                     R[2][0] * in.x_mean[0] + R[2][1] * in.x_mean[1] + R[2][2] * in.x_mean[2]};
+    const T grad_s_total = in.grad_s - (in.grad_t[0] * Rx[0] + in.grad_t[1] * Rx[1] + in.grad_t[2] * Rx[2]);
+    const T f = grad_s_total / in.x_var;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) G[i][j] = select(scaled, G[i][j] + f * R[i][j], G[i][j]);
+    grad_var = select(scaled, -grad_s_total * in.s / in.x_var, zero);
+  }
+  const T inv_w = select(in.W > zero, one / in.W, zero);
+  c.g00 = G[0][0], c.g01 = G[0][1], c.g02 = G[0][2], c.g10 = G[1][0], c.g11 = G[1][1], c.g12 = G[1][2];
+  c.g20 = G[2][0], c.g21 = G[2][1], c.g22 = G[2][2];
+  c.grad_var = grad_var, c.two_gv = T(2.0) * grad_var;
+  c.ax0 = inv_w * grad_x_mean[0], c.ax1 = inv_w * grad_x_mean[1], c.ax2 = inv_w * grad_x_mean[2];
+  c.ay0 = inv_w * in.grad_t[0], c.ay1 = inv_w * in.grad_t[1], c.ay2 = inv_w * in.grad_t[2];
+  c.mx0 = in.x_mean[0], c.mx1 = in.x_mean[1], c.mx2 = in.x_mean[2];
+  c.my0 = in.y_mean[0], c.my1 = in.y_mean[1], c.my2 = in.y_mean[2];
+}
+
+PROCRUSTES_HD KabschPointGradients kabsch_point_gradients(const Mat3& grad_R, const Vec3& grad_t, double grad_s,
+                                                          const Mat3& R, double s, const Mat3& V,
+                                                          const Vec3& sigma_p, const KabschStats& m,
+                                                          bool with_scale) {
+  KabschBackwardInputsOf<double> in;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) {
+      in.grad_R[i][j] = grad_R(i, j);
+      in.R[i][j] = R(i, j);
+      in.V[i][j] = V(i, j);
+    }
+    in.grad_t[i] = grad_t(i);
+    in.sigma_p[i] = sigma_p(i);
+    in.x_mean[i] = m.x_mean(i);
+    in.y_mean[i] = m.y_mean(i);
+  }
+  in.grad_s = grad_s, in.s = s, in.W = m.weight_sum, in.x_var = m.x_var;
+  KabschPointGradients c;
+  kabsch_point_gradients_of(in, with_scale, c);
+  return c;
+}
+
+// Gradients of one item, in one pass over its points, given kabsch_point_gradients. kMask: the
+// item holds a zero weight (m.masked, points.h); kWeighted: weights were given (without, w and
+// grad_w are null and every w_p is 1, so the compiler drops the weight loads and products:
+// with several instantiations of this loop gcc no longer unswitched it on w == nullptr by
+// itself, which cost the unweighted backward 20 % more instructions, measured with callgrind).
+// kabsch_lanes.h runs the same loop over several items at once: keep the two in step.
 template <bool kMask, bool kWeighted, typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
-                                          const Mat3& grad_R, const Vec3& grad_t, double grad_s, const Mat3& R,
-                                          double s, const Mat3& V, const Vec3& sigma_p, const KabschStats& m,
-                                          bool with_scale, scalar_t* grad_X, scalar_t* grad_Y, scalar_t* grad_w) {
-  // t = ybar - s R xbar
-  Mat3 grad_R_total = grad_R;
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) grad_R_total(i, j) -= s * grad_t(i) * m.x_mean(j);
-  const Vec3 grad_x_mean = -s * mul_t(R, grad_t);
-  const Vec3& grad_y_mean = grad_t;
-  Mat3 G = polar3_vjp(grad_R_total, R, V, sigma_p);  // dL/dM
-  double grad_var = 0.0;
-  if (with_scale && m.x_var > 0.0) {
-    const double grad_s_total = grad_s - dot3(grad_t, mul(R, m.x_mean));
-    // s = sum(sigma') / var and d sum(sigma') / dM = R (R is stationary).
-    G += (grad_s_total / m.x_var) * R;
-    grad_var = -grad_s_total * s / m.x_var;
-  }
-  const double inv_w = m.weight_sum > 0.0 ? 1.0 / m.weight_sum : 0.0;
-  const double ax0 = inv_w * grad_x_mean(0), ax1 = inv_w * grad_x_mean(1), ax2 = inv_w * grad_x_mean(2);
-  const double ay0 = inv_w * grad_y_mean(0), ay1 = inv_w * grad_y_mean(1), ay2 = inv_w * grad_y_mean(2);
-  const double two_gv = 2.0 * grad_var;
-  // Plain locals, so the per-point loop below touches no Eigen object.
-  const double mx0 = m.x_mean(0), mx1 = m.x_mean(1), mx2 = m.x_mean(2);
-  const double my0 = m.y_mean(0), my1 = m.y_mean(1), my2 = m.y_mean(2);
-  const double g00 = G(0, 0), g01 = G(0, 1), g02 = G(0, 2), g10 = G(1, 0), g11 = G(1, 1), g12 = G(1, 2),
-               g20 = G(2, 0), g21 = G(2, 1), g22 = G(2, 2);
+                                          const KabschPointGradients& c, scalar_t* grad_X, scalar_t* grad_Y,
+                                          scalar_t* grad_w) {
+  const double g00 = c.g00, g01 = c.g01, g02 = c.g02, g10 = c.g10, g11 = c.g11, g12 = c.g12, g20 = c.g20,
+               g21 = c.g21, g22 = c.g22;
+  const double grad_var = c.grad_var, two_gv = c.two_gv;
+  const double ax0 = c.ax0, ax1 = c.ax1, ax2 = c.ax2, ay0 = c.ay0, ay1 = c.ay1, ay2 = c.ay2;
+  const double mx0 = c.mx0, mx1 = c.mx1, mx2 = c.mx2, my0 = c.my0, my1 = c.my1, my2 = c.my2;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = kWeighted ? load_weight(w, p) : 1.0;
     // Masked points: centred coordinates 0, so every gradient below is wp * (finite) = 0.
@@ -207,22 +333,28 @@ PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, 
   }
 }
 
-// grad_w is given exactly when w is (as both launchers do).
+// The point loop of one item, the instantiation for its weights and masks. grad_w is given
+// exactly when w is (as both launchers do).
+template <typename scalar_t>
+PROCRUSTES_HD void kabsch_backward_item_points(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
+                                               const KabschPointGradients& c, bool masked, scalar_t* grad_X,
+                                               scalar_t* grad_Y, scalar_t* grad_w) {
+  if (w == nullptr)
+    kabsch_backward_points<false, false>(X, Y, w, P, c, grad_X, grad_Y, grad_w);
+  else if (!masked)
+    kabsch_backward_points<false, true>(X, Y, w, P, c, grad_X, grad_Y, grad_w);
+  else
+    kabsch_backward_points<true, true>(X, Y, w, P, c, grad_X, grad_Y, grad_w);
+}
+
 template <typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
                                         const Mat3& grad_R, const Vec3& grad_t, double grad_s,
                                         const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
                                         const KabschStats& m, bool with_scale, scalar_t* grad_X,
                                         scalar_t* grad_Y, scalar_t* grad_w) {
-  if (w == nullptr)
-    kabsch_backward_points<false, false>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale,
-                                         grad_X, grad_Y, grad_w);
-  else if (!m.masked)
-    kabsch_backward_points<false, true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X,
-                                        grad_Y, grad_w);
-  else
-    kabsch_backward_points<true, true>(X, Y, w, P, grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale, grad_X,
-                                       grad_Y, grad_w);
+  kabsch_backward_item_points(X, Y, w, P, kabsch_point_gradients(grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale),
+                              m.masked, grad_X, grad_Y, grad_w);
 }
 
 }  // namespace core

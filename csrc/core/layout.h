@@ -65,6 +65,31 @@ struct KabschFactors {
     f.stats.masked = static_cast<double>(p[3 * kStats + 2]) != 0.0;
     return f;
   }
+  PROCRUSTES_HD static bool masked(const double* p) { return p[3 * kStats + 2] != 0.0; }
+
+  // The backward's inputs of one item (kabsch.h), as doubles or lane vectors: `at(buffer, k)`
+  // reads element k of the item's grad_R (9), grad_t (3), grad_s (1), R (9), s (1) or factors
+  // (these rows), in the order of the enum.
+  enum Buffer { kGradR, kGradT, kGradS, kR, kS, kFactors };
+  template <typename T, typename Load>
+  PROCRUSTES_HD static void load_backward_inputs(const Load& at, KabschBackwardInputsOf<T>& in) {
+    const int V = 3 * PolarFactors::kV, sigma = 3 * PolarFactors::kSigma;
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) {
+        in.grad_R[i][j] = at(kGradR, 3 * i + j);
+        in.R[i][j] = at(kR, 3 * i + j);
+        in.V[i][j] = at(kFactors, V + 3 * i + j);
+      }
+      in.grad_t[i] = at(kGradT, i);
+      in.sigma_p[i] = at(kFactors, sigma + i);
+      in.x_mean[i] = at(kFactors, 3 * kXMean + i);
+      in.y_mean[i] = at(kFactors, 3 * kYMean + i);
+    }
+    in.grad_s = at(kGradS, 0);
+    in.s = at(kS, 0);
+    in.W = at(kFactors, 3 * kStats + 0);
+    in.x_var = at(kFactors, 3 * kStats + 1);
+  }
 };
 
 // gpa_step, per frame: the polar rows, the frame's weighted centroid c, and (W, masked, 0),

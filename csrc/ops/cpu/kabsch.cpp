@@ -1,8 +1,12 @@
 // CPU kernels of kabsch and its backward (math: csrc/core/kabsch.h).
 #include "../../core/kabsch.h"
+#include "../../core/kabsch_lanes.h"
 #include "../../core/layout.h"
 #include "../buffers.h"
 #include "launch.h"
+
+#include <algorithm>
+#include <type_traits>
 
 namespace procrustes {
 namespace ops {
@@ -11,6 +15,106 @@ namespace {
 
 using core::KabschFactors;
 using core::Mat3;
+
+// The lane kernels' group (kabsch_lanes.h): four float items.
+constexpr int kGroup = 4;
+
+// Row pointers of the items first, ..., first + count - 1, the last one repeated into the
+// padding lanes (whose results are dropped or rewritten with the same values).
+template <typename T>
+void group_rows(T* base, int64_t row, int64_t first, int count, T* (&rows)[kGroup]) {
+  for (int l = 0; l < kGroup; ++l) rows[l] = base == nullptr ? nullptr : base + row * (first + std::min(l, count - 1));
+}
+
+// kabsch_moments of the block's items b0, ..., b0 + n - 1: in the lane kernels where they
+// exist for T, else item by item.
+template <typename T>
+void kabsch_moments_block(const T* x, const T* y, const T* w, int64_t P, int64_t b0, int n,
+                          core::KabschMoments (&moments)[kLanes]) {
+  if constexpr (std::is_same_v<T, float>) {
+    const auto kernel = core::kabsch_lane_kernels.moments4f[w != nullptr];
+    if (kernel != nullptr) {
+      for (int g = 0; g < n; g += kGroup) {
+        const int count = std::min(kGroup, n - g);
+        const T *xs[kGroup], *ys[kGroup], *ws[kGroup];
+        group_rows(x, 3 * P, b0 + g, count, xs);
+        group_rows(y, 3 * P, b0 + g, count, ys);
+        group_rows(w, P, b0 + g, count, ws);
+        core::KabschMoments group[kGroup];
+        kernel(xs, ys, ws, P, group);
+        for (int l = 0; l < count; ++l) moments[g + l] = group[l];
+      }
+      return;
+    }
+  }
+  for (int l = 0; l < n; ++l) {
+    const int64_t b = b0 + l;
+    moments[l] = core::kabsch_moments(x + 3 * P * b, y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P);
+  }
+}
+
+// The backward's buffers: points, weights (null without), cotangents, outputs R and s, saved
+// factors and the gradients (grad_w null without weights).
+template <typename T>
+struct Buffers {
+  const T *x, *y, *w, *grad_R, *grad_t, *grad_s, *R, *s;
+  const double* factors;
+  T *grad_X, *grad_Y, *grad_w;
+};
+
+// The backward of one item alone, in the scalar code.
+template <typename T>
+void kabsch_backward_one(const Buffers<T>& io, int64_t P, bool scale, int64_t b) {
+  constexpr int64_t kF = 3 * KabschFactors::kRows;
+  const T* item[] = {io.grad_R + 9 * b, io.grad_t + 3 * b, io.grad_s + b, io.R + 9 * b, io.s + b};
+  const double* factors = io.factors + kF * b;
+  core::KabschBackwardInputsOf<double> in;
+  KabschFactors::load_backward_inputs<double>(
+      [&](int buffer, int k) {
+        return buffer == KabschFactors::kFactors ? factors[k] : static_cast<double>(item[buffer][k]);
+      },
+      in);
+  core::KabschPointGradients c;
+  core::kabsch_point_gradients_of(in, scale, c);
+  const bool weighted = io.w != nullptr;
+  core::kabsch_backward_item_points(io.x + 3 * P * b, io.y + 3 * P * b, weighted ? io.w + P * b : nullptr, P, c,
+                                    KabschFactors::masked(factors), io.grad_X + 3 * P * b, io.grad_Y + 3 * P * b,
+                                    weighted ? io.grad_w + P * b : nullptr);
+}
+
+// The backward of the block's items b0, ..., b0 + n - 1: in the lane kernels where they exist
+// for T (then the items holding a zero weight run alone after them, over what the lanes wrote
+// there), else item by item.
+template <typename T>
+void kabsch_backward_block(const Buffers<T>& io, int64_t P, bool scale, int64_t b0, int n) {
+  if constexpr (std::is_same_v<T, float>) {
+    const auto kernel = core::kabsch_lane_kernels.backward4f[io.w != nullptr];
+    if (kernel != nullptr) {
+      constexpr int64_t kF = 3 * KabschFactors::kRows;
+      for (int g = 0; g < n; g += kGroup) {
+        const int count = std::min(kGroup, n - g);
+        core::KabschBackwardRows<kGroup, T> rows;
+        group_rows(io.x, 3 * P, b0 + g, count, rows.X);
+        group_rows(io.y, 3 * P, b0 + g, count, rows.Y);
+        group_rows(io.w, P, b0 + g, count, rows.w);
+        group_rows(io.grad_R, 9, b0 + g, count, rows.grad_R);
+        group_rows(io.grad_t, 3, b0 + g, count, rows.grad_t);
+        group_rows(io.grad_s, 1, b0 + g, count, rows.grad_s);
+        group_rows(io.R, 9, b0 + g, count, rows.R);
+        group_rows(io.s, 1, b0 + g, count, rows.s);
+        group_rows(io.factors, kF, b0 + g, count, rows.factors);
+        group_rows(io.grad_X, 3 * P, b0 + g, count, rows.grad_X);
+        group_rows(io.grad_Y, 3 * P, b0 + g, count, rows.grad_Y);
+        group_rows(io.grad_w, P, b0 + g, count, rows.grad_w);
+        kernel(rows, P, scale);
+      }
+      for (int l = 0; l < n; ++l)
+        if (KabschFactors::masked(io.factors + kF * (b0 + l))) kabsch_backward_one(io, P, scale, b0 + l);
+      return;
+    }
+  }
+  for (int l = 0; l < n; ++l) kabsch_backward_one(io, P, scale, b0 + l);
+}
 
 std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tensor& Y_in, const OptionalTensor& w_in,
                                                   bool scale, bool allow_reflection) {
@@ -30,13 +134,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tens
     constexpr int64_t kF = 3 * KabschFactors::kRows;
     for_each_lane_block(B, [&](int64_t b0, int n) {
       core::KabschMoments moments[kLanes];
+      kabsch_moments_block(x, y, wp, P, b0, n, moments);
       Mat3 cov[kLanes];
       for (int l = 0; l < kLanes; ++l) {
-        const int64_t b = b0 + l;
-        if (l < n) {
-          moments[l] = core::kabsch_moments(x + 3 * P * b, y + 3 * P * b, wp == nullptr ? nullptr : wp + P * b, P);
-          if (moments[l].negative_weight) negative_weight.raise();
-        }
+        if (l < n && moments[l].negative_weight) negative_weight.raise();
         // Padding lanes and non-finite items solve the zero matrix (immediate convergence).
         cov[l] = (l < n && moments[l].finite) ? moments[l].cov : Mat3::Zero();
       }
@@ -86,13 +187,8 @@ std::tuple<Tensor, Tensor, Tensor> kabsch_backward(const Tensor& grad_R_in, cons
     T* gx = mutable_data<T>(io.grad_X);
     T* gy = mutable_data<T>(io.grad_Y);
     T* gw = has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr;
-    for_each_item(B, kItemsPerTask, [&](int64_t b) {
-      const KabschFactors kf = KabschFactors::load(f + 3 * KabschFactors::kRows * b);
-      core::kabsch_backward_item(x + 3 * P * b, y + 3 * P * b, wp == nullptr ? nullptr : wp + P * b, P,
-                                 core::load_mat3(gr + 9 * b), core::load_vec3(gt + 3 * b), static_cast<double>(gs[b]),
-                                 core::load_mat3(r + 9 * b), static_cast<double>(sv[b]), kf.polar.V, kf.polar.sigma_p,
-                                 kf.stats, scale, gx + 3 * P * b, gy + 3 * P * b, gw == nullptr ? nullptr : gw + P * b);
-    });
+    const Buffers<T> buffers{x, y, wp, gr, gt, gs, r, sv, f, gx, gy, gw};
+    for_each_lane_block(B, [&](int64_t b0, int n) { kabsch_backward_block(buffers, P, scale, b0, n); });
   });
   return io.outputs();
 }

@@ -16,6 +16,7 @@
 #include <utility>
 
 #include "../../core/macros.h"
+#include "cpu_features.h"
 
 #if defined(__x86_64__) && defined(__SSE2__) && defined(__GNUC__) && !defined(__clang__)
 #include <immintrin.h>
@@ -47,10 +48,7 @@ namespace core {
 namespace {
 
 bool register_avx2_kernels() {
-  const char* env = std::getenv("PROCRUSTES_CPU_SIMD");
-  if (env != nullptr && std::strcmp(env, "sse2") == 0) return false;
-  __builtin_cpu_init();
-  if (!__builtin_cpu_supports("avx2")) return false;
+  if (!ops::cpu::avx2_allowed()) return false;
   polar3_kernels.lanes16 = &polar3_lanes16_avx2;
   polar3_kernels.lanes4 = &polar3_lanes4_avx2;
   return true;
