@@ -2,7 +2,7 @@
 // Lanes<N, W> (lanes.h), for the launcher's blocks of items with the same P.
 //
 // Why: one item's loops are chains of scalar double operations on interleaved coordinates,
-// which no compiler vectorises; across items every operation is the same, so a lane vector
+// which gcc vectorises poorly; across items every operation is the same, so a lane vector
 // does N items' work per instruction (docs/cpu.md has the measurements). Each lane runs the
 // scalar code's operations in the scalar code's order, and the lanes never contract into
 // fused multiply-adds (setup.py), so a lane's results are bit-identical to kabsch_moments and
@@ -75,7 +75,7 @@ PROCRUSTES_HD void store_quad(scalar_t* const (&rows)[N], int64_t e, const Lanes
   for (int j = 0; j < 4; ++j) store_lanes<N, W>(rows, e + j, v[j]);
 }
 
-// Calls point(x0, x1, x2, y0, y1, y2, w) for p = 0, ..., P - 1 in order, with the lanes' points
+// Calls point(p, x0, x1, x2, y0, y1, y2, w) for p = 0, ..., P - 1 in order, with the lanes' points
 // p of X and Y (and their weights with kWeighted, else w is unused): four points at a time by
 // load_quad, the rest one by one.
 template <int N, int W, bool kWeighted, typename scalar_t, typename F>
@@ -90,7 +90,8 @@ PROCRUSTES_HD void for_each_point_lanes(const scalar_t* const (&X)[N], const sca
       load_quad<N, W>(Y, 3 * p + 4 * q, y + 4 * q);
     }
     if constexpr (kWeighted) load_quad<N, W>(w, p, wq);
-    for (int j = 0; j < 4; ++j) point(p + j, x[3 * j], x[3 * j + 1], x[3 * j + 2], y[3 * j], y[3 * j + 1], y[3 * j + 2], wq[j]);
+    for (int j = 0; j < 4; ++j)
+      point(p + j, x[3 * j], x[3 * j + 1], x[3 * j + 2], y[3 * j], y[3 * j + 1], y[3 * j + 2], wq[j]);
   }
   for (; p < P; ++p) {
     L wp;
