@@ -46,12 +46,14 @@ PROCRUSTES_HD void store_lanes(scalar_t* const (&rows)[N], int64_t i, const Lane
 template <int N, int W, typename scalar_t>
 PROCRUSTES_HD void load_quad(const scalar_t* const (&rows)[N], int64_t e, Lanes<N, W>* v) {
 #if defined(PROCRUSTES_LANES_AVX)
-  if constexpr (N == 4 && W == 4 && std::is_same_v<scalar_t, float>) {
-    __m128 r0 = _mm_loadu_ps(rows[0] + e), r1 = _mm_loadu_ps(rows[1] + e), r2 = _mm_loadu_ps(rows[2] + e),
-           r3 = _mm_loadu_ps(rows[3] + e);
-    _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
-    v[0].p[0] = _mm256_cvtps_pd(r0), v[1].p[0] = _mm256_cvtps_pd(r1);
-    v[2].p[0] = _mm256_cvtps_pd(r2), v[3].p[0] = _mm256_cvtps_pd(r3);
+  if constexpr (W == 4 && std::is_same_v<scalar_t, float>) {
+    PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, {
+      __m128 r0 = _mm_loadu_ps(rows[4 * k] + e), r1 = _mm_loadu_ps(rows[4 * k + 1] + e),
+             r2 = _mm_loadu_ps(rows[4 * k + 2] + e), r3 = _mm_loadu_ps(rows[4 * k + 3] + e);
+      _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+      v[0].p[k] = _mm256_cvtps_pd(r0), v[1].p[k] = _mm256_cvtps_pd(r1);
+      v[2].p[k] = _mm256_cvtps_pd(r2), v[3].p[k] = _mm256_cvtps_pd(r3);
+    });
     return;
   }
 #endif
@@ -63,12 +65,14 @@ PROCRUSTES_HD void load_quad(const scalar_t* const (&rows)[N], int64_t e, Lanes<
 template <int N, int W, typename scalar_t>
 PROCRUSTES_HD void store_quad(scalar_t* const (&rows)[N], int64_t e, const Lanes<N, W>* v) {
 #if defined(PROCRUSTES_LANES_AVX)
-  if constexpr (N == 4 && W == 4 && std::is_same_v<scalar_t, float>) {
-    __m128 r0 = _mm256_cvtpd_ps(v[0].p[0]), r1 = _mm256_cvtpd_ps(v[1].p[0]), r2 = _mm256_cvtpd_ps(v[2].p[0]),
-           r3 = _mm256_cvtpd_ps(v[3].p[0]);
-    _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
-    _mm_storeu_ps(rows[0] + e, r0), _mm_storeu_ps(rows[1] + e, r1);
-    _mm_storeu_ps(rows[2] + e, r2), _mm_storeu_ps(rows[3] + e, r3);
+  if constexpr (W == 4 && std::is_same_v<scalar_t, float>) {
+    PROCRUSTES_EACH_PIECE((Lanes<N, W>::kPieces), k, {
+      __m128 r0 = _mm256_cvtpd_ps(v[0].p[k]), r1 = _mm256_cvtpd_ps(v[1].p[k]), r2 = _mm256_cvtpd_ps(v[2].p[k]),
+             r3 = _mm256_cvtpd_ps(v[3].p[k]);
+      _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+      _mm_storeu_ps(rows[4 * k] + e, r0), _mm_storeu_ps(rows[4 * k + 1] + e, r1);
+      _mm_storeu_ps(rows[4 * k + 2] + e, r2), _mm_storeu_ps(rows[4 * k + 3] + e, r3);
+    });
     return;
   }
 #endif
@@ -263,10 +267,12 @@ PROCRUSTES_HD void kabsch_backward_lanes(const KabschBackwardRows<N, scalar_t>& 
 // PROCRUSTES_CPU_SIMD is not "sse2"); else they stay null and the launcher runs the scalar
 // loops, which gcc vectorises within an item well enough for SSE2 (docs/cpu.md). Pointers, so
 // that no baseline code is ever compiled for AVX2 (polar3.h has the same arrangement).
+constexpr int kKabschGroup = 4;  // items per group of the lane kernels
 struct KabschLaneKernels {
-  void (*moments4f[2])(const float* const (&X)[4], const float* const (&Y)[4], const float* const (&w)[4], int64_t P,
-                       KabschMoments (&out)[4]) = {nullptr, nullptr};
-  void (*backward4f[2])(const KabschBackwardRows<4, float>& rows, int64_t P, bool with_scale) = {nullptr, nullptr};
+  static constexpr int G = kKabschGroup;
+  void (*moments4f[2])(const float* const (&X)[G], const float* const (&Y)[G], const float* const (&w)[G], int64_t P,
+                       KabschMoments (&out)[G]) = {nullptr, nullptr};
+  void (*backward4f[2])(const KabschBackwardRows<G, float>& rows, int64_t P, bool with_scale) = {nullptr, nullptr};
 };
 inline KabschLaneKernels kabsch_lane_kernels;
 

@@ -16,8 +16,8 @@ namespace {
 using core::KabschFactors;
 using core::Mat3;
 
-// The lane kernels' group (kabsch_lanes.h): four float items.
-constexpr int kGroup = 4;
+// The lane kernels' group (kabsch_lanes.h).
+constexpr int kGroup = core::kKabschGroup;
 
 // Row pointers of the items first, ..., first + count - 1, the last one repeated into the
 // padding lanes (whose results are dropped or rewritten with the same values).

@@ -24,22 +24,22 @@ namespace core {
 namespace {
 
 // Plain functions, not templates, so that each is certainly defined under the pragma.
-void kabsch_moments4f_avx2(const float* const (&X)[4], const float* const (&Y)[4], const float* const (&w)[4],
-                           int64_t P, KabschMoments (&out)[4]) {
-  kabsch_moments_lanes<4, 4, false>(X, Y, w, P, out);
+void kabsch_moments4f_avx2(const float* const (&X)[kKabschGroup], const float* const (&Y)[kKabschGroup], const float* const (&w)[kKabschGroup],
+                           int64_t P, KabschMoments (&out)[kKabschGroup]) {
+  kabsch_moments_lanes<kKabschGroup, 4, false>(X, Y, w, P, out);
 }
 
-void kabsch_moments4f_weighted_avx2(const float* const (&X)[4], const float* const (&Y)[4],
-                                    const float* const (&w)[4], int64_t P, KabschMoments (&out)[4]) {
-  kabsch_moments_lanes<4, 4, true>(X, Y, w, P, out);
+void kabsch_moments4f_weighted_avx2(const float* const (&X)[kKabschGroup], const float* const (&Y)[kKabschGroup],
+                                    const float* const (&w)[kKabschGroup], int64_t P, KabschMoments (&out)[kKabschGroup]) {
+  kabsch_moments_lanes<kKabschGroup, 4, true>(X, Y, w, P, out);
 }
 
-void kabsch_backward4f_avx2(const KabschBackwardRows<4, float>& rows, int64_t P, bool with_scale) {
-  kabsch_backward_lanes<4, 4, false>(rows, P, with_scale);
+void kabsch_backward4f_avx2(const KabschBackwardRows<kKabschGroup, float>& rows, int64_t P, bool with_scale) {
+  kabsch_backward_lanes<kKabschGroup, 4, false>(rows, P, with_scale);
 }
 
-void kabsch_backward4f_weighted_avx2(const KabschBackwardRows<4, float>& rows, int64_t P, bool with_scale) {
-  kabsch_backward_lanes<4, 4, true>(rows, P, with_scale);
+void kabsch_backward4f_weighted_avx2(const KabschBackwardRows<kKabschGroup, float>& rows, int64_t P, bool with_scale) {
+  kabsch_backward_lanes<kKabschGroup, 4, true>(rows, P, with_scale);
 }
 
 }  // namespace
