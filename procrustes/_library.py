@@ -142,6 +142,12 @@ def backend(device: str = "cpu") -> str:
     return "cpp" if sources == {"cpp"} else "reference"
 
 
+def serves_compiled(name: str, device: torch.device) -> bool:
+    """Whether the compiled extension's kernel serves op ``name`` on ``device`` (not the
+    reference kernel, and not a device type without any kernel, such as MPS)."""
+    return _KERNEL_SOURCES.get((name, device.type.upper())) == "cpp"
+
+
 def kernel_sources() -> Dict[Tuple[str, str], str]:
     """``{(op, "CPU" | "CUDA"): "cpp" | "reference"}`` for every op."""
     return dict(_KERNEL_SOURCES)

@@ -9,6 +9,11 @@ F; ``_dense_solve`` (Cholesky of the assembled system, O(F^2 P + F^3)) is the te
 the fallback for items the structured solve cannot vouch for, and the cheaper choice for few
 frames (``structured_is_cheaper``). Derivation: docs/gpa.md, section "implicit".
 
+This torch code is the reference. Where the compiled extension serves the device, the backward
+runs the op ``gpa_implicit_backward`` instead (procrustes/ops/gpa_implicit.py, over
+csrc/core/gpa_implicit.h: the same solves and rules, in double, one call for the whole VJP),
+and this code redoes only the sequences the op leaves unsolved.
+
 Zero weights are masks: a masked point's aligned output enters the system through its weight
 only (so not at all), and its own cotangent as usual, except that a zero one adds nothing (not
 0 * NaN) where the aligned point is NaN.
@@ -19,6 +24,7 @@ import math
 
 import torch
 
+from . import _library
 from ._double_backward import refuse_double_backward
 from .reference import _safe_reciprocal, hat, masked, vee, zero_weight_masks
 from .reference_gpa import exact_unit
@@ -27,7 +33,11 @@ from .reference_gpa import exact_unit
 # one refinement step), while it keeps gradients finite where a frame's rotation is
 # undetermined (collinear frames), bounded by about 2 / (SOLVE_DAMPING |A|).
 SOLVE_DAMPING = 1e-7
-SOLVE_METHOD = "auto"  # solve_gauge_reduced's method: the tests and benchmarks switch it
+# What the backward runs (the tests and benchmarks switch it): "auto", the compiled op where it
+# serves the device and else this torch code with structured_is_cheaper's choice; "torch", this
+# code with that choice; "dense" or "structured", this code with that solve.
+SOLVE_METHOD = "auto"
+SOLVE_METHODS = ("auto", "torch", "dense", "structured")
 _SOLVE_DTYPE = torch.float64
 
 
@@ -268,10 +278,11 @@ def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
     return lam
 
 
-def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
+def implicit_vjp(w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool, method: str = "auto"):
     """dL/dS for L depending on (aligned a, rotations R, translations t, mean m) at the fixed point.
 
-    O(F P) work in the inputs' dtype around the float64 solve (solve_gauge_reduced). Per-frame
+    O(F P) work in the inputs' dtype around the float64 solve (solve_gauge_reduced with
+    ``method``). Per-frame
     3x3 products are matrix products, not cross products of broadcast tensors, and the
     translations' R_i c_i is -t_i (scale=False), so the centroids are not recomputed."""
     B, F, P, _ = a.shape
@@ -303,7 +314,7 @@ def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
     if F > 1:
         f64 = dict(dtype=_SOLVE_DTYPE if a.device.type != "mps" else a.dtype)  # MPS has no float64
         lam[:, 1:] = solve_gauge_reduced(a, m.to(**f64), None if w is None else w.to(**f64),
-                                         W_point.to(**f64), u[:, 1:].to(**f64), SOLVE_METHOD).to(a.dtype)
+                                         W_point.to(**f64), u[:, 1:].to(**f64), method).to(a.dtype)
     # g_X_kp = R_k^T (v_kp - (B^T lambda)_kp), (B^T lambda)_kp = w_kp (m_p x lambda_k - z_p),
     # z_p = sum_i w_ip a_ip x lambda_i / W_p. As rows: (m_p x lambda_k)^T R_k = m_p^T [lambda_k]x R_k
     # and (a x lambda)^T = a^T [lambda]x, so every term is a matrix product.
@@ -329,6 +340,40 @@ def implicit_vjp(S, w, a, R, t, m, g_aligned, g_R, g_t, g_mean, center: bool):
     return Y if v is None else Y + v @ R
 
 
+def torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: bool, method: str = "auto"):
+    """dL/dS by this module's torch code (the reference of the op gpa_implicit_backward).
+
+    The system is quadratic in the points: it is solved on the points times an exact power of
+    two per sequence, so that it neither over- nor underflows at any magnitude. The VJP is
+    unchanged when aligned, t and mean are scaled by d and g_R by d too (R is scale-free, so its
+    derivative in the points scales by 1/d)."""
+    down, _ = exact_unit(aligned, None if w is None else w != 0)
+    d = down[:, None, None, None]
+    return implicit_vjp(w, aligned * d, R, t * d[:, 0], mean * d[:, 0], g_aligned,
+                        None if g_R is None else g_R * d, g_t, g_mean, center, method)
+
+
+COMPILED_OP = "gpa_implicit_backward"
+
+
+def backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: bool):
+    """dL/dS as SOLVE_METHOD says: the compiled op where it serves the device (and this torch
+    code, with the dense solve, for the sequences it leaves unsolved), else the torch code."""
+    if SOLVE_METHOD not in SOLVE_METHODS:
+        raise ValueError(f"SOLVE_METHOD must be one of {SOLVE_METHODS}; got {SOLVE_METHOD!r}")
+    if SOLVE_METHOD != "auto" or not _library.serves_compiled(COMPILED_OP, aligned.device):
+        method = "auto" if SOLVE_METHOD in ("auto", "torch") else SOLVE_METHOD
+        return torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center, method)
+    g_S, solved = torch.ops.procrustes.gpa_implicit_backward(aligned, w, R, t, mean, g_aligned, g_R, g_t, g_mean,
+                                                            center, 0)
+    if not bool(solved.all()):  # neither compiled solve could vouch for them (or their input is not finite)
+        bad = (solved == 0).nonzero()[:, 0]
+        pick = lambda x: None if x is None else x[bad]  # noqa: E731
+        g_S[bad] = torch_backward(*(pick(x) for x in (w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean)),
+                                  center, "dense")
+    return g_S
+
+
 class _ImplicitGPA(torch.autograd.Function):
     """Returns the fused forward's outputs unchanged and attaches the implicit backward."""
 
@@ -343,14 +388,7 @@ class _ImplicitGPA(torch.autograd.Function):
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
         S, w, aligned, R, t, mean = ctx.saved_tensors
         with torch.no_grad():  # first order only: a second derivative is refused, not approximated
-            # The system is quadratic in the points: solve it on the points times an exact power
-            # of two per sequence, so that it neither over- nor underflows at any magnitude. The
-            # VJP is unchanged when S, aligned, t and mean are scaled by d and g_R by d too (R is
-            # scale-free, so its derivative in the points scales by 1/d).
-            down, _ = exact_unit(aligned, None if w is None else w != 0)
-            d = down[:, None, None, None]
-            g_S = implicit_vjp(S * d, w, aligned * d, R, t * d[:, 0], mean * d[:, 0], g_aligned,
-                               None if g_R is None else g_R * d, g_t, g_mean, ctx.center)
+            g_S = backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
         g_S = refuse_double_backward(g_S, "implicit", S, g_aligned, g_R, g_t, g_mean)
         return (g_S,) + (None,) * 9
 

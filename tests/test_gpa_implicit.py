@@ -228,6 +228,8 @@ class TestGradients:
         torch.testing.assert_close(grad[[0, 2]], clean, rtol=1e-12, atol=1e-12)
 
     def test_float32_inputs_are_solved_in_float64(self, monkeypatch):
+        """The torch code's solve (the compiled op computes everything in float64 anyway)."""
+        monkeypatch.setattr(gi, "SOLVE_METHOD", "torch")
         seen = []
         solve = gi.solve_gauge_reduced
 

@@ -31,7 +31,7 @@ def _with_grad(args):
 def test_opcheck(module, name, index):
     op, args = _sample(module, index)
     torch.library.opcheck(op, args)
-    if name != "gpa":  # no autograd formula by design (test_gpa_op_refuses_backward)
+    if name not in getattr(module, "NOT_DIFFERENTIABLE", ()):  # no autograd formula by design
         torch.library.opcheck(op, _with_grad(args))
 
 

@@ -156,5 +156,45 @@ inline SequenceSizes check_gpa_step_backward(const char* op, const Tensor& grad_
   return n;
 }
 
+// ---------------------------------------------------------------------------------------------
+// gpa_implicit_backward(aligned, weights, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean,
+// center, solve)
+// ---------------------------------------------------------------------------------------------
+inline void check_optional_sizes(const char* op, const char* name, const OptionalTensor& t, const Tensor& primary,
+                                 std::initializer_list<int64_t> sizes) {
+  if (!has_value(t)) return;
+  check_on_device_of(op, name, *t, primary);
+  check_sizes(op, name, *t, sizes);
+}
+
+inline SequenceSizes check_gpa_implicit_backward(const char* op, const Tensor& aligned, const OptionalTensor& w,
+                                                 const Tensor& R, const Tensor& t, const Tensor& mean,
+                                                 const OptionalTensor& grad_aligned, const OptionalTensor& grad_R,
+                                                 const OptionalTensor& grad_t, const OptionalTensor& grad_mean,
+                                                 int64_t solve) {
+  check_on_device_of(op, "aligned", aligned, aligned);
+  if (!(aligned.dim() == 4 && aligned.size(3) == 3))
+    fail(op, "aligned must have shape (B, F, P, 3); got ", shape_string(aligned));
+  const SequenceSizes n{aligned.size(0), aligned.size(1), aligned.size(2)};
+  if (n.F < 1 || n.P < 1) fail(op, "aligned needs at least one frame and one point; got ", shape_string(aligned));
+  if (has_value(w)) {
+    check_on_device_of(op, "weights", *w, aligned);
+    check_sizes(op, "weights", *w, {n.B, n.F, n.P});
+    check_dtype_of(op, "weights", *w, aligned, "aligned");
+  }
+  check_on_device_of(op, "R", R, aligned);
+  check_sizes(op, "R", R, {n.B, n.F, 3, 3});
+  check_on_device_of(op, "t", t, aligned);
+  check_sizes(op, "t", t, {n.B, n.F, 3});
+  check_on_device_of(op, "mean", mean, aligned);
+  check_sizes(op, "mean", mean, {n.B, n.P, 3});
+  check_optional_sizes(op, "grad_aligned", grad_aligned, aligned, {n.B, n.F, n.P, 3});
+  check_optional_sizes(op, "grad_R", grad_R, aligned, {n.B, n.F, 3, 3});
+  check_optional_sizes(op, "grad_t", grad_t, aligned, {n.B, n.F, 3});
+  check_optional_sizes(op, "grad_mean", grad_mean, aligned, {n.B, n.P, 3});
+  if (solve < 0 || solve > 2) fail(op, "solve must be 0 (auto), 1 (dense) or 2 (structured); got ", solve);
+  return n;
+}
+
 }  // namespace ops
 }  // namespace procrustes

@@ -43,6 +43,8 @@ def _fake(S, weights, tol, max_iter, scale, center, init_mean):
 # Outputs that are unique functions of the inputs, so compiled and reference kernels must agree
 # on them (the saved factors hold singular vectors, unique only up to sign).
 COMPARED_OUTPUTS = {FORWARD: (0, 1, 2, 3, 4, 5, 6)}
+# Ops without a derivative of their own: the generic tests skip their autograd checks.
+NOT_DIFFERENTIABLE = (FORWARD,)
 
 
 def _not_differentiable(ctx, *grads):

@@ -1,0 +1,96 @@
+"""The ``gpa_implicit_backward`` op: the whole implicit backward of GPA (docs/gpa.md,
+"implicit") in one call, dL/dS at the converged fixed point from the cotangents of (aligned,
+rotations, translations, mean).
+
+Kernels: csrc/ops/cpu/gpa_implicit.cpp and csrc/ops/cuda/gpa_implicit.cu over
+csrc/core/gpa_implicit.h, in double whatever the dtype. The reference kernel is the torch code
+of ``procrustes.gpa_implicit`` (``torch_backward``). ``solve``: 0 picks the cheaper of the
+structured (Woodbury) and the dense solve per shape, 1 and 2 force one. Returns (grad_S,
+solved): solved (B,) int8 says per sequence which solve answered (2 structured, 1 dense; F = 1
+needs none and reads 1), or 0 where neither could vouch for it (an indefinite system, a
+non-finite input; the CUDA kernel also gives 0 where the structured solve fails, without trying
+the dense one): grad_S is NaN there and ``procrustes.gpa_implicit.backward_vjp`` redoes those
+sequences with the torch code. The reference kernel never leaves one unsolved and reports the
+solve torch's rule picks.
+
+First order only: the op has no derivative (the implicit mode refuses double backward before
+it would be needed). Zero weights are masks (docs/api.md), as in the torch code.
+"""
+from __future__ import annotations
+
+import torch
+
+from .. import _library
+from ..gpa_implicit import solve_method, torch_backward
+from ._autograd import contiguous_outputs
+
+_METHODS = {0: "auto", 1: "dense", 2: "structured"}
+_SOLVED = {"dense": 1, "structured": 2}
+
+
+def reference_kernel(aligned, weights, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean, center, solve):
+    if solve not in _METHODS:
+        raise ValueError(f"gpa_implicit_backward: solve must be 0 (auto), 1 (dense) or 2 (structured); got {solve}")
+    B, F, P, _ = aligned.shape
+    method = _METHODS[solve]
+    with torch.no_grad():
+        grad_S = torch_backward(weights, aligned, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean, center, method)
+    code = _SOLVED[solve_method(F, P, method, B)]
+    return contiguous_outputs((grad_S, torch.full((B,), code, dtype=torch.int8, device=aligned.device)))
+
+
+FORWARD = _library.define(
+    "gpa_implicit_backward(Tensor aligned, Tensor? weights, Tensor R, Tensor t, Tensor mean, Tensor? grad_aligned, "
+    "Tensor? grad_R, Tensor? grad_t, Tensor? grad_mean, bool center, int solve) -> (Tensor, Tensor)",
+    reference_kernel,
+)
+
+
+@torch.library.register_fake(f"procrustes::{FORWARD}")
+def _fake(aligned, weights, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean, center, solve):
+    torch._check(aligned.dim() == 4 and aligned.shape[3] == 3)
+    return aligned.new_empty(aligned.shape), aligned.new_empty(aligned.shape[0], dtype=torch.int8)
+
+
+def _not_differentiable(ctx, *grads):
+    raise RuntimeError(
+        "procrustes::gpa_implicit_backward is first order only: it is the backward of "
+        "procrustes.gpa(..., backward='implicit'), which refuses double backward (docs/gpa.md)"
+    )
+
+
+def _setup(ctx, inputs, output):
+    pass
+
+
+torch.library.register_autograd(f"procrustes::{FORWARD}", _not_differentiable, setup_context=_setup)
+
+# Only the gradient is a unique function of the inputs (the reference reports its own rule's solve).
+COMPARED_OUTPUTS = {FORWARD: (0,)}
+# Ops without a derivative of their own: the generic tests skip their autograd checks.
+NOT_DIFFERENTIABLE = (FORWARD,)
+
+
+def _converged(g, B, F, P, dtype, device, weights=None):
+    """A GPA problem at its fixed point: frames near one shape, randomly rotated."""
+    shape = torch.randn(P, 3, generator=g, dtype=dtype)
+    Q, _ = torch.linalg.qr(torch.randn(B, F, 3, 3, generator=g, dtype=dtype))
+    S = (shape + 0.1 * torch.randn(B, F, P, 3, generator=g, dtype=dtype)) @ Q.mT
+    S = (S + torch.randn(B, F, 1, 3, generator=g, dtype=dtype)).to(device)
+    w = None if weights is None else weights.to(device)
+    return S, torch.ops.procrustes.gpa(S, w, 1e-24, 500, False, True, False)
+
+
+def samples(device="cpu", dtype=torch.float64):
+    g = torch.Generator().manual_seed(4)
+    w = torch.rand(2, 5, 6, generator=g, dtype=dtype).add(0.5)
+    w[0, 2, 1] = 0.0
+    out = []
+    for weights, center, solve in ((None, True, 0), (w, True, 1), (w, False, 2)):
+        S, (aligned, R, t, _, mean, _, _) = _converged(g, 2, 5, 6, dtype, device, weights)
+        grads = [torch.randn(x.shape, generator=g, dtype=dtype).to(device) for x in (aligned, R, t, mean)]
+        if solve == 2:
+            grads[1] = None  # an absent cotangent
+        wd = None if weights is None else weights.to(device)
+        out.append((FORWARD, (aligned, wd, R, t, mean, *grads, center, solve)))
+    return out
