@@ -1,11 +1,13 @@
 // CPU kernel of gpa_implicit_backward (csrc/core/gpa_implicit.h): sequences handed out one by
 // one (each is tens of microseconds of work), with scratch memory allocated once per task.
 // A sequence the structured solve cannot vouch for is solved densely here; one the dense
-// solve cannot factor either is reported unsolved (status 0) for the Python code to redo.
+// solve cannot factor either is reported unsolved (status 0) for the Python code to redo. The
+// core runs as compiled for AVX2 where gpa_implicit_avx2.cpp registered it (same results).
 #include <vector>
 
 #include "../../core/gpa_implicit.h"
 #include "../gpa_implicit_buffers.h"
+#include "gpa_implicit_kernels.h"
 #include "launch.h"
 
 namespace procrustes {
@@ -15,6 +17,12 @@ namespace {
 
 using core::ImplicitInputs;
 using core::ImplicitScratch;
+
+template <typename T>
+int implicit_sequence_baseline(const ImplicitInputs<T>& in, int64_t F, int64_t P, bool center, int solve,
+                               const ImplicitScratch& s, T* grad_S) {
+  return core::gpa_implicit_sequence(in, F, P, center, solve, s, grad_S);
+}
 
 std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const OptionalTensor& w_in,
                                                  const Tensor& R_in, const Tensor& t_in, const Tensor& mean_in,
@@ -40,6 +48,8 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
     const T* gt_ptr = const_data<T>(io.grad_t);
     const T* gm_ptr = const_data<T>(io.grad_mean);
     T* gs_ptr = mutable_data<T>(io.grad_S);
+    const ImplicitSequenceFn<T> avx2 = implicit_avx2_kernel<T>();
+    const ImplicitSequenceFn<T> sequence = avx2 != nullptr ? avx2 : &implicit_sequence_baseline<T>;
     const auto at = [](const T* p, int64_t stride, int64_t b) { return p == nullptr ? nullptr : p + stride * b; };
     torch::stable::parallel_for(0, io.B, 1, [&](int64_t begin, int64_t end) {
       std::vector<double> common(core::implicit_common_doubles(F, P));
@@ -51,11 +61,11 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
                                    at(t_ptr, 3 * F, b),     at(m_ptr, 3 * P, b),   at(ga_ptr, 3 * F * P, b),
                                    at(gr_ptr, 9 * F, b),    at(gt_ptr, 3 * F, b),  at(gm_ptr, 3 * P, b)};
         core::implicit_scratch_at(common.data(), matrix.data(), F, P, s);
-        int status = core::gpa_implicit_sequence(in, F, P, center, picked, s, gs_ptr + 3 * F * P * b);
+        int status = sequence(in, F, P, center, picked, s, gs_ptr + 3 * F * P * b);
         if (status == core::kImplicitUnsolved && picked == core::kImplicitStructured) {
           if (dense.empty()) dense.resize(core::implicit_matrix_doubles(F, P, core::kImplicitDense));
           s.matrix = dense.data();
-          status = core::gpa_implicit_sequence(in, F, P, center, core::kImplicitDense, s, gs_ptr + 3 * F * P * b);
+          status = sequence(in, F, P, center, core::kImplicitDense, s, gs_ptr + 3 * F * P * b);
         }
         solved[b] = static_cast<int8_t>(status);
       }
