@@ -382,6 +382,7 @@ class _ImplicitGPA(torch.autograd.Function):
         ctx.center = center
         ctx.save_for_backward(S, w, aligned, R, t, mean)
         ctx.mark_non_differentiable(s, n_iter, converged)
+        ctx.set_materialize_grads(False)  # unused outputs' cotangents stay None: no zeros to make and read
         return aligned, R, t, s, mean, n_iter, converged
 
     @staticmethod
