@@ -1,6 +1,6 @@
-"""How the ``implicit`` GPA backward scales with the number of frames: the structured (Woodbury)
-solve against the dense one, and against the implicit backward as it was before the structured
-solve, all in the same run.
+"""How the ``implicit`` GPA backward scales with the number of frames: the compiled op (the
+default), the torch code it replaced with each of its solves, and the implicit backward as it was
+before the structured solve, all in the same run.
 
 What is measured
 ----------------
@@ -11,23 +11,30 @@ float32 by default (``--dtype``; the gpa_layer target's dtype), with ``torch.set
 * ``forward``: ``procrustes.gpa(S)`` under ``torch.no_grad()`` (the fused C++ kernel);
 * per variant, forward + backward: ``out = procrustes.gpa(X, backward="implicit")`` and
   ``torch.autograd.grad(out.aligned.square().sum(), X)``; *backward* = that time minus the
-  no-grad forward time (as in gpa_layer.py), also given as a ratio to the forward.
+  no-grad forward time (as in gpa_layer.py), also given as a ratio to the forward. It includes
+  the loss's own square and its backward, which are the same for every variant.
 
 Variants (``--variants``):
 
+* ``auto``: the default path users get: the compiled op ``gpa_implicit_backward``
+  (csrc/core/gpa_implicit.h), which picks the dense or the structured solve per shape;
+* ``compiled-structured``: the compiled op with its structured solve at every F
+  (``gpa_implicit.COMPILED_SOLVE``);
+* ``torch``: the torch code of ``procrustes/gpa_implicit.py`` with its own rule
+  (``structured_is_cheaper``): the default before the compiled op;
+* ``torch-dense``, ``torch-structured``: the torch code with ``gpa_implicit.SOLVE_METHOD`` forced to
+  that solve (both in float64, around the same O(F P) part in the inputs' dtype);
 * ``before``: ``procrustes/gpa_implicit.py`` as of ``--before-ref`` (default 960bbb6, the last
   commit before the structured solve), loaded from git into its own module and registered as
   the implicit mode for the duration of its measurement: the dense (3F-3)^2 Cholesky solve in the
-  inputs' dtype and the previous O(F P) part of the vector-Jacobian product;
-* ``dense``, ``structured``: the current module with ``gpa_implicit.SOLVE_METHOD`` forced to
-  that solve (both in float64, around the same O(F P) part);
-* ``auto``: the current default (``structured_is_cheaper`` picks the solve).
+  inputs' dtype and the previous O(F P) part of the vector-Jacobian product.
 
 The slope is the least-squares slope of log(backward time) against log(F) over the frame counts
-measured (``auto``: also over F >= 32, where it is the structured solve throughout). Every row
+measured (also over F >= 32, where the structured solve runs throughout). Every row
 records the 1-minute load average before it and ``uptime`` is recorded at the start and the end:
 the machine may be shared, so compare variants within a row (they are measured back to back).
 Gradient check: max |grad - 2 (S - centroid)|, the exact gradient of the loss (scale=False).
+The ``auto`` solve per F is the one the compiled op reports (and the torch rule's in brackets).
 
 Timing: ``benchmarks/harness.py``'s policy (median over repeats; calls > 0.1 s get at most 3
 repeats, > 0.5 s at most 2), on the wall clock, or with ``--cpu-time`` on this process's CPU time
@@ -64,7 +71,10 @@ from procrustes.testing import gpa_sequences
 
 B, P = 256, 17
 FRAMES = (8, 16, 32, 64, 128)
-VARIANTS = ("before", "dense", "structured", "auto")
+VARIANTS = ("before", "torch-dense", "torch-structured", "torch", "compiled-structured", "auto")
+# variant -> (gpa_implicit.SOLVE_METHOD, gpa_implicit.COMPILED_SOLVE)
+SWITCHES = {"torch-dense": ("dense", "auto"), "torch-structured": ("structured", "auto"), "torch": ("torch", "auto"),
+            "compiled-structured": ("auto", "structured"), "auto": ("auto", "auto")}
 BEFORE_REF = "960bbb6"
 TARGET_F = 32
 TARGET_RATIO = 1.5
@@ -96,18 +106,18 @@ class Variants:
     def __init__(self, before_module):
         self.mode = gpa_modes.MODES["implicit"]
         self.before = before_module
-        self.method = gpa_implicit.SOLVE_METHOD
+        self.saved = (gpa_implicit.SOLVE_METHOD, gpa_implicit.COMPILED_SOLVE)
 
     def use(self, variant):
         if variant == "before":
             gpa_modes.MODES["implicit"] = dataclasses.replace(self.mode, backward=self.before.implicit)
         else:
             gpa_modes.MODES["implicit"] = self.mode
-            gpa_implicit.SOLVE_METHOD = variant
+            gpa_implicit.SOLVE_METHOD, gpa_implicit.COMPILED_SOLVE = SWITCHES[variant]
 
     def restore(self):
         gpa_modes.MODES["implicit"] = self.mode
-        gpa_implicit.SOLVE_METHOD = self.method
+        gpa_implicit.SOLVE_METHOD, gpa_implicit.COMPILED_SOLVE = self.saved
 
 
 def uptime():
@@ -115,6 +125,16 @@ def uptime():
         return subprocess.run(["uptime"], capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def compiled_solve(S):
+    """The solve the compiled op picks for these sequences (from the codes it returns)."""
+    with torch.no_grad():
+        out = procrustes.gpa(S)
+        _, solved = torch.ops.procrustes.gpa_implicit_backward(out.aligned, None, out.rotations, out.translations,
+                                                               out.mean, 2 * out.aligned, None, None, None, True, 0)
+    names = {0: "unsolved", 1: "dense", 2: "structured"}
+    return "/".join(names[int(c)] for c in torch.unique(solved))
 
 
 def run_row(F, dtype, variants, switch, repeats, min_repeat_s, cpu_time=False):
@@ -131,7 +151,7 @@ def run_row(F, dtype, variants, switch, repeats, min_repeat_s, cpu_time=False):
         return torch.autograd.grad(out.aligned.square().sum(), X)[0]
 
     row = {"F": F, "P": P, "B": B, "dtype": dtype, "load_1min_before": os.getloadavg()[0], "timings": {},
-           "grad_max_abs_error": {}, "solve": gpa_implicit.solve_method(F, P, "auto", B)}
+           "grad_max_abs_error": {}, "solve": compiled_solve(S), "torch_solve": gpa_implicit.solve_method(F, P, "auto", B)}
     kw = dict(repeats=repeats, min_repeat_s=min_repeat_s, long_call_repeats=harness.LONG_CALL_REPEATS,
               cpu_time=cpu_time)
     row["timings"]["forward"] = harness.time_call(forward, **kw).to_dict()
@@ -194,7 +214,8 @@ def render_markdown(payload):
               "forward; every round's ratios are listed below)",
               f"- `before` = procrustes/gpa_implicit.py at {payload['before_ref']}"
               + ("" if payload["before_loaded"] else " (NOT AVAILABLE: git show failed)"),
-              "- `auto` solve per F: " + ", ".join(f"F={r['F']}: {r['solve']}" for r in rows), ""]
+              "- `auto` (compiled) solve per F, the torch rule's in brackets: "
+              + ", ".join(f"F={r['F']}: {r['solve']} ({r.get('torch_solve', '-')})" for r in rows), ""]
     lines += ["## Targets", ""]
     for t in payload["targets"]:
         value = "-" if t["measured"] is None else f"{t['measured']:.2f}"

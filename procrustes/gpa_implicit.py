@@ -38,6 +38,10 @@ SOLVE_DAMPING = 1e-7
 # code with that choice; "dense" or "structured", this code with that solve.
 SOLVE_METHOD = "auto"
 SOLVE_METHODS = ("auto", "torch", "dense", "structured")
+# The compiled op's own choice under "auto": "auto" (the cheaper solve per shape, its rule in
+# csrc/core/gpa_implicit.h), "dense" or "structured" (a benchmark switches it).
+COMPILED_SOLVE = "auto"
+_COMPILED_SOLVES = {"auto": 0, "dense": 1, "structured": 2}
 _SOLVE_DTYPE = torch.float64
 
 
@@ -365,7 +369,7 @@ def backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: bo
         method = "auto" if SOLVE_METHOD in ("auto", "torch") else SOLVE_METHOD
         return torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center, method)
     g_S, solved = torch.ops.procrustes.gpa_implicit_backward(aligned, w, R, t, mean, g_aligned, g_R, g_t, g_mean,
-                                                            center, 0)
+                                                            center, _COMPILED_SOLVES[COMPILED_SOLVE])
     if not bool(solved.all()):  # neither compiled solve could vouch for them (or their input is not finite)
         bad = (solved == 0).nonzero()[:, 0]
         pick = lambda x: None if x is None else x[bad]  # noqa: E731
