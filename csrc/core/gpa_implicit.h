@@ -35,7 +35,8 @@ namespace core {
 // procrustes/gpa_implicit.py's SOLVE_DAMPING and WOODBURY_BACKWARD_ERROR.
 constexpr double kImplicitDamping = 1e-7;
 constexpr double kWoodburyBackwardError = 1e-12;
-constexpr int64_t kImplicitPad = 4;
+constexpr int64_t kImplicitPad = 4;  // doubles: an AVX2 vector, two SSE2 ones
+static_assert(kImplicitPad == 4, "the partial sums and panels below are written out for four lanes");
 
 // The op's `solve` argument, and (as kImplicitUnsolved/Dense/Structured) what answered.
 enum ImplicitSolve : int { kImplicitAuto = 0, kImplicitDense = 1, kImplicitStructured = 2 };
@@ -239,9 +240,9 @@ PROCRUSTES_HD void implicit_rank_update_upto4(int count, double* A, int64_t rows
 }
 
 // In place, the upper Cholesky factor U (A = U^T U) of the symmetric n x n matrix whose upper
-// triangle A holds, and 1 / U_jj in inv_diag; false at a non-positive (or NaN) pivot, as LAPACK's potrf. In panels of 4
-// rows: each panel is factored row by row, then the rows below take its rank-4 update at once.
-// Columns up to ld are processed (they must be 0 beyond n).
+// triangle A holds, and 1 / U_jj in inv_diag; false at a non-positive (or NaN) pivot, as
+// LAPACK's potrf. In panels of 4 rows: each panel is factored row by row, then the rows below
+// take its rank-4 update at once. Columns up to ld are processed (they must be 0 beyond n).
 PROCRUSTES_HD bool implicit_cholesky_upper(double* __restrict__ A, int64_t n, int64_t ld, double* __restrict__ inv_diag) {
   for (int64_t j0 = 0; j0 < n; j0 += 4) {
     const int64_t j1 = j0 + 4 < n ? j0 + 4 : n;
