@@ -287,49 +287,56 @@ PROCRUSTES_HD KabschPointGradients kabsch_point_gradients(const Mat3& grad_R, co
   return c;
 }
 
+// One point's gradients from its centred coordinates x, y and weight wp: o[0..2] = dL/dx_p,
+// o[3..5] = dL/dy_p, and with kWeighted o[6] = dL/dw_p (before masking). Written once for
+// double and lane vectors (kabsch_lanes.h), so both loops round alike.
+template <bool kWeighted, typename T>
+PROCRUSTES_HD void kabsch_point_backward(const KabschPointGradientsOf<T>& c, T x0, T x1, T x2, T y0, T y1, T y2,
+                                         T wp, T (&o)[7]) {
+  // G^T y and G x: the covariance's gradient pulled back to the centred points.
+  const T gty0 = c.g00 * y0 + c.g10 * y1 + c.g20 * y2;
+  const T gty1 = c.g01 * y0 + c.g11 * y1 + c.g21 * y2;
+  const T gty2 = c.g02 * y0 + c.g12 * y1 + c.g22 * y2;
+  const T gx0 = c.g00 * x0 + c.g01 * x1 + c.g02 * x2;
+  const T gx1 = c.g10 * x0 + c.g11 * x1 + c.g12 * x2;
+  const T gx2 = c.g20 * x0 + c.g21 * x1 + c.g22 * x2;
+  o[0] = gty0 + c.two_gv * x0 + c.ax0, o[1] = gty1 + c.two_gv * x1 + c.ax1, o[2] = gty2 + c.two_gv * x2 + c.ax2;
+  o[3] = gx0 + c.ay0, o[4] = gx1 + c.ay1, o[5] = gx2 + c.ay2;
+  if constexpr (kWeighted) {  // (without weights w_p = 1, and 1 * v is v exactly)
+    for (int k = 0; k < 6; ++k) o[k] = wp * o[k];
+    o[6] = y0 * gx0 + y1 * gx1 + y2 * gx2 + c.grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * c.ax0 + x1 * c.ax1 +
+           x2 * c.ax2 + y0 * c.ay0 + y1 * c.ay1 + y2 * c.ay2;
+  }
+}
+
 // Gradients of one item, in one pass over its points, given kabsch_point_gradients. kMask: the
 // item holds a zero weight (m.masked, points.h); kWeighted: weights were given (without, w and
 // grad_w are null and every w_p is 1, so the compiler drops the weight loads and products:
 // with several instantiations of this loop gcc no longer unswitched it on w == nullptr by
 // itself, which cost the unweighted backward 20 % more instructions, measured with callgrind).
-// kabsch_lanes.h runs the same loop over several items at once: keep the two in step.
 template <bool kMask, bool kWeighted, typename scalar_t>
 PROCRUSTES_HD void kabsch_backward_points(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
-                                          const KabschPointGradients& c, scalar_t* grad_X, scalar_t* grad_Y,
+                                          const KabschPointGradients& c_in, scalar_t* grad_X, scalar_t* grad_Y,
                                           scalar_t* grad_w) {
-  const double g00 = c.g00, g01 = c.g01, g02 = c.g02, g10 = c.g10, g11 = c.g11, g12 = c.g12, g20 = c.g20,
-               g21 = c.g21, g22 = c.g22;
-  const double grad_var = c.grad_var, two_gv = c.two_gv;
-  const double ax0 = c.ax0, ax1 = c.ax1, ax2 = c.ax2, ay0 = c.ay0, ay1 = c.ay1, ay2 = c.ay2;
-  const double mx0 = c.mx0, mx1 = c.mx1, mx2 = c.mx2, my0 = c.my0, my1 = c.my1, my2 = c.my2;
+  // A local copy: the stores to grad_X below cannot alias it, so its fields stay in registers.
+  const KabschPointGradients c = c_in;
   for (int64_t p = 0; p < P; ++p) {
     const double wp = kWeighted ? load_weight(w, p) : 1.0;
     // Masked points: centred coordinates 0, so every gradient below is wp * (finite) = 0.
-    const double x0 = masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - mx0),
-                 x1 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - mx1),
-                 x2 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]) - mx2);
-    const double y0 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p]) - my0),
-                 y1 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 1]) - my1),
-                 y2 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 2]) - my2);
-    // G^T y and G x: the covariance's gradient pulled back to the centred points.
-    const double gty0 = g00 * y0 + g10 * y1 + g20 * y2;
-    const double gty1 = g01 * y0 + g11 * y1 + g21 * y2;
-    const double gty2 = g02 * y0 + g12 * y1 + g22 * y2;
-    const double gx0 = g00 * x0 + g01 * x1 + g02 * x2;
-    const double gx1 = g10 * x0 + g11 * x1 + g12 * x2;
-    const double gx2 = g20 * x0 + g21 * x1 + g22 * x2;
-    grad_X[3 * p] = static_cast<scalar_t>(wp * (gty0 + two_gv * x0 + ax0));
-    grad_X[3 * p + 1] = static_cast<scalar_t>(wp * (gty1 + two_gv * x1 + ax1));
-    grad_X[3 * p + 2] = static_cast<scalar_t>(wp * (gty2 + two_gv * x2 + ax2));
-    grad_Y[3 * p] = static_cast<scalar_t>(wp * (gx0 + ay0));
-    grad_Y[3 * p + 1] = static_cast<scalar_t>(wp * (gx1 + ay1));
-    grad_Y[3 * p + 2] = static_cast<scalar_t>(wp * (gx2 + ay2));
-    if (kWeighted && grad_w != nullptr) {
-      const double gw = y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 +
-                        x1 * ax1 + x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2;
-      // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
-      grad_w[p] = static_cast<scalar_t>(masked_if<kMask>(wp, gw));
+    const double x0 = masked_if<kMask>(wp, static_cast<double>(X[3 * p]) - c.mx0),
+                 x1 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 1]) - c.mx1),
+                 x2 = masked_if<kMask>(wp, static_cast<double>(X[3 * p + 2]) - c.mx2);
+    const double y0 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p]) - c.my0),
+                 y1 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 1]) - c.my1),
+                 y2 = masked_if<kMask>(wp, static_cast<double>(Y[3 * p + 2]) - c.my2);
+    double o[7];
+    kabsch_point_backward<kWeighted>(c, x0, x1, x2, y0, y1, y2, wp, o);
+    for (int k = 0; k < 3; ++k) {
+      grad_X[3 * p + k] = static_cast<scalar_t>(o[k]);
+      grad_Y[3 * p + k] = static_cast<scalar_t>(o[3 + k]);
     }
+    // A zero weight is a mask, not a variable: its gradient is 0 (docs/api.md).
+    if (kWeighted && grad_w != nullptr) grad_w[p] = static_cast<scalar_t>(masked_if<kMask>(wp, o[6]));
   }
 }
 

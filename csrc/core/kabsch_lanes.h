@@ -88,7 +88,8 @@ PROCRUSTES_HD void for_each_point_lanes(const scalar_t* const (&X)[N], const sca
   typedef Lanes<N, W> L;
   int64_t p = 0;
   for (; p + 4 <= P; p += 4) {
-    L x[12], y[12], wq[4];
+    L x[12], y[12];
+    L wq[4] = {L(1.0), L(1.0), L(1.0), L(1.0)};  // unused without weights
     for (int q = 0; q < 3; ++q) {
       load_quad<N, W>(X, 3 * p + 4 * q, x + 4 * q);
       load_quad<N, W>(Y, 3 * p + 4 * q, y + 4 * q);
@@ -98,7 +99,7 @@ PROCRUSTES_HD void for_each_point_lanes(const scalar_t* const (&X)[N], const sca
       point(p + j, x[3 * j], x[3 * j + 1], x[3 * j + 2], y[3 * j], y[3 * j + 1], y[3 * j + 2], wq[j]);
   }
   for (; p < P; ++p) {
-    L wp;
+    L wp(1.0);
     if constexpr (kWeighted) wp = load_lanes<N, W>(w, p);
     point(p, load_lanes<N, W>(X, 3 * p), load_lanes<N, W>(X, 3 * p + 1), load_lanes<N, W>(X, 3 * p + 2),
           load_lanes<N, W>(Y, 3 * p), load_lanes<N, W>(Y, 3 * p + 1), load_lanes<N, W>(Y, 3 * p + 2), wp);
@@ -200,38 +201,20 @@ PROCRUSTES_HD void kabsch_backward_lanes(const KabschBackwardRows<N, scalar_t>& 
       in);
   KabschPointGradientsOf<L> c;
   kabsch_point_gradients_of(in, with_scale, c);
-  const L g00 = c.g00, g01 = c.g01, g02 = c.g02, g10 = c.g10, g11 = c.g11, g12 = c.g12, g20 = c.g20, g21 = c.g21,
-          g22 = c.g22;
-  const L grad_var = c.grad_var, two_gv = c.two_gv;
-  const L ax0 = c.ax0, ax1 = c.ax1, ax2 = c.ax2, ay0 = c.ay0, ay1 = c.ay1, ay2 = c.ay2;
-  const L mx0 = c.mx0, mx1 = c.mx1, mx2 = c.mx2, my0 = c.my0, my1 = c.my1, my2 = c.my2;
   const auto& X = rows.X;
   const auto& Y = rows.Y;
   const auto& w = rows.w;
   const auto& grad_X = rows.grad_X;
   const auto& grad_Y = rows.grad_Y;
   const auto& grad_w = rows.grad_w;
-  // One point's gradients: o = (dL/dx_p, dL/dy_p, dL/dw_p).
-  const auto point = [&](L x0, L x1, L x2, L y0, L y1, L y2, L wp, L* o) {
-    x0 = x0 - mx0, x1 = x1 - mx1, x2 = x2 - mx2;
-    y0 = y0 - my0, y1 = y1 - my1, y2 = y2 - my2;
-    const L gty0 = g00 * y0 + g10 * y1 + g20 * y2;
-    const L gty1 = g01 * y0 + g11 * y1 + g21 * y2;
-    const L gty2 = g02 * y0 + g12 * y1 + g22 * y2;
-    const L gx0 = g00 * x0 + g01 * x1 + g02 * x2;
-    const L gx1 = g10 * x0 + g11 * x1 + g12 * x2;
-    const L gx2 = g20 * x0 + g21 * x1 + g22 * x2;
-    o[0] = gty0 + two_gv * x0 + ax0, o[1] = gty1 + two_gv * x1 + ax1, o[2] = gty2 + two_gv * x2 + ax2;
-    o[3] = gx0 + ay0, o[4] = gx1 + ay1, o[5] = gx2 + ay2;
-    if constexpr (kWeighted) {
-      for (int k = 0; k < 6; ++k) o[k] = wp * o[k];
-      o[6] = y0 * gx0 + y1 * gx1 + y2 * gx2 + grad_var * (x0 * x0 + x1 * x1 + x2 * x2) + x0 * ax0 + x1 * ax1 +
-             x2 * ax2 + y0 * ay0 + y1 * ay1 + y2 * ay2;
-    }
+  // One point's gradients (kabsch_point_backward) from its coordinates.
+  const auto point = [&](L x0, L x1, L x2, L y0, L y1, L y2, L wp, L(&o)[7]) {
+    kabsch_point_backward<kWeighted>(c, x0 - c.mx0, x1 - c.mx1, x2 - c.mx2, y0 - c.my0, y1 - c.my1, y2 - c.my2, wp, o);
   };
   int64_t p = 0;
   for (; p + 4 <= P; p += 4) {  // four points at a time: quad loads and stores
-    L x[12], y[12], wq[4], dx[12], dy[12], dw[4];
+    L x[12], y[12], dx[12], dy[12], dw[4];
+    L wq[4] = {L(1.0), L(1.0), L(1.0), L(1.0)};  // unused without weights
     for (int q = 0; q < 3; ++q) {
       load_quad<N, W>(X, 3 * p + 4 * q, x + 4 * q);
       load_quad<N, W>(Y, 3 * p + 4 * q, y + 4 * q);
@@ -250,7 +233,7 @@ PROCRUSTES_HD void kabsch_backward_lanes(const KabschBackwardRows<N, scalar_t>& 
     if constexpr (kWeighted) store_quad<N, W>(grad_w, p, dw);
   }
   for (; p < P; ++p) {
-    L wp, o[7];
+    L wp(1.0), o[7];
     if constexpr (kWeighted) wp = load_lanes<N, W>(w, p);
     point(load_lanes<N, W>(X, 3 * p), load_lanes<N, W>(X, 3 * p + 1), load_lanes<N, W>(X, 3 * p + 2),
           load_lanes<N, W>(Y, 3 * p), load_lanes<N, W>(Y, 3 * p + 1), load_lanes<N, W>(Y, 3 * p + 2), wp, o);
