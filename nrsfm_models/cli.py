@@ -13,6 +13,7 @@
            bundled real sequence, a metrics table and the plots
   ablate   the paper's ablation rows (Table 3) on bundled sequences
   accuracy the full model and the C3DPO baseline on the five Akhter sequences against BMM
+  unseen   the paper's "all" and "unseen" rows (Table 2): Akhter leave-one-out, CMU 131_01 -> 131_02
   results  accuracy + ablate, written to docs/results.md (the one command behind that file)
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
@@ -287,6 +288,7 @@ def parser() -> argparse.ArgumentParser:
     _add_common(d)
     for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
                                   ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
+                                  ("unseen", "the paper's all / unseen rows (Table 2)", experiments.ACCURACY_STEPS),
                                   ("results", "accuracy + ablate into docs/results.md", None)):
         a = sub.add_parser(name, help=helptext)
         if steps is not None:
@@ -295,7 +297,7 @@ def parser() -> argparse.ArgumentParser:
         a.add_argument("--workers", type=int, default=2, help="runs at a time, one CPU thread each")
         if name == "results":
             a.add_argument("--results", default=str(ROOT / "docs" / "results.md"), help="the file to update")
-        if name == "accuracy":
+        if name in ("accuracy", "unseen"):
             for key, value in experiments.ACCURACY_WINDOWS.items():
                 a.add_argument(f"--{key}", type=int, default=value, help=f"training {key} (default {value})")
     for p in sub.choices.values():
@@ -337,6 +339,9 @@ def _run(args) -> None:
     elif args.command == "accuracy":
         windows = {k: getattr(args, k) for k in experiments.ACCURACY_WINDOWS}
         print(experiments.accuracy(args.steps, args.out_dir, args.workers, windows))
+    elif args.command == "unseen":
+        windows = {k: getattr(args, k) for k in experiments.ACCURACY_WINDOWS}
+        print(experiments.unseen(args.steps, args.out_dir, args.workers, windows))
     else:
         experiments.write_results(args.out_dir, Path(args.results), args.workers)
 

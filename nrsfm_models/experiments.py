@@ -54,6 +54,11 @@ BMM = {"drink": 0.0266, "pickup": 0.1731, "yoga": 0.1150, "stretch": 0.1034, "da
 BMM_K = {"drink": 12, "pickup": 12, "yoga": 10, "stretch": 11, "dance": 10}
 BMM_ROTATION = {"drink": 0.0071, "pickup": 0.1210, "yoga": 0.0883, "stretch": 0.0676}  # their rotation errors, same K
 BMM_CAMERA_FRAME = ("dance",)
+# The paper's "unseen" setting (its Table 2): the model is amortised, so a model trained on some
+# sequences of a skeleton reconstructs another one without retraining. The Akhter sequences with
+# the same 41-marker set (dance has 75 markers), and CMU subject 131's two BVH takes.
+UNSEEN_AKHTER = ("drink", "pickup", "yoga", "stretch")
+UNSEEN_CMU = ("cmu_mocap_bvh/scaled_131_01.bvh", "cmu_mocap_bvh/scaled_131_02.bvh")
 
 
 def measured_bmm(name: str, K: int = None, **options) -> dict:
@@ -181,6 +186,53 @@ def ablation_table(results: list, steps: int, workers: int) -> str:
                   f"{r['train_seconds']:.0f} |" for name, r in rows.items()]
         sections += lines + [""]
     return "\n".join(sections)
+
+
+def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:
+    """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings:
+    Akhter leave-one-out over UNSEEN_AKHTER ("all": one model trained on the four, scored on
+    each; "unseen": trained on the other three, scored on the one left out), and CMU 131
+    ("all": trained on both takes; "unseen": trained on 131_01), both scored on 131_02."""
+    windows = windows or ACCURACY_WINDOWS
+    akhter = [f"akhter_{n}" for n in UNSEEN_AKHTER]
+    root = Path(out_dir)
+    jobs = [(windows, akhter, steps, root / "akhter_all")]
+    jobs += [(windows, [s for s in akhter if s != held], steps, root / f"akhter_without_{held.split('_')[1]}")
+             for held in akhter]
+    jobs += [(windows, list(UNSEEN_CMU), steps, root / "cmu_all"), (windows, UNSEEN_CMU[0], steps, root / "cmu_131_01")]
+    print(f"unseen: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    run_all(jobs, workers)
+    rows = [(held, score_run(root / "akhter_all", held), score_run(root / f"akhter_without_{held.split('_')[1]}", held))
+            for held in akhter]
+    rows.append((UNSEEN_CMU[1], score_run(root / "cmu_all", UNSEEN_CMU[1]), score_run(root / "cmu_131_01", UNSEEN_CMU[1])))
+    return unseen_table(rows, steps, workers, windows)
+
+
+def score_run(run_dir: Path, sequence: str) -> dict:
+    """The metrics of a trained run's model on one sequence (trained on or not)."""
+    from .evaluation import evaluate
+    from .training import load_run, load_sequence
+
+    cfg, model = load_run(run_dir)
+    seq = load_sequence(sequence)
+    return evaluate(model, [seq], min(cfg.window, seq.n_frames))[seq.name]
+
+
+def unseen_table(rows: list, steps: int, workers: int, windows: dict) -> str:
+    keys = (("mpjpe_best_flip", "MPJPE (best flip)"), ("akhter_error", "Akhter/Dai"), ("e3d_flip", "e3D (flip)"))
+    header = " | ".join(f"{label} all | {label} unseen | ratio" for _, label in keys)
+    lines = [f"Budget per model: {_budget(steps, workers, windows)}. \"all\": one model trained on every sequence of "
+             "its group, scored on this one; \"unseen\": trained on the group without this sequence (Akhter: "
+             f"{', '.join(UNSEEN_AKHTER)}, 41 markers; CMU: trained on 131_01 only). ratio = unseen / all.", "",
+             f"| sequence | {header} |", "|---|" + "---:|---:|---:|" * len(keys)]
+    for name, seen, held in rows:
+        cells = []
+        for k, _ in keys:
+            a, u = seen.get(k), held.get(k)
+            cells += [f"{a:.4f}" if a is not None else "n/a", f"{u:.4f}" if u is not None else "n/a",
+                      f"{u / a:.2f}" if a and u is not None else "n/a"]
+        lines.append(f"| {Path(name).stem} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:

@@ -251,3 +251,16 @@ def test_result_tables_are_well_formed_markdown():
         widths = {line.count("|") for line in rows}  # a stray "|" in a row name would split a cell
         assert len(widths) == 1, widths
     assert tables[1].count("| yes |") == 2  # 0.15 beats BMM on pickup (0.1731) and dance (0.1864) only
+
+
+def test_unseen_table_has_one_row_per_held_out_sequence_and_the_ratios():
+    from nrsfm_models import experiments as e
+
+    seen = {"mpjpe_best_flip": 0.1, "akhter_error": 0.2, "e3d_flip": 0.1}
+    held = {"mpjpe_best_flip": 0.15, "akhter_error": 0.3}  # no e3D: reported as n/a, not as a ratio
+    rows = [(f"akhter_{n}", seen, held) for n in e.UNSEEN_AKHTER] + [(e.UNSEEN_CMU[1], seen, held)]
+    text = e.unseen_table(rows, 10, 2, e.ACCURACY_WINDOWS)
+    table = [line for line in text.splitlines() if line.startswith("|")]
+    assert len({line.count("|") for line in table}) == 1
+    assert len(table) == 2 + len(e.UNSEEN_AKHTER) + 1
+    assert table[2].startswith("| akhter_drink | 0.1000 | 0.1500 | 1.50 | 0.2000 | 0.3000 | 1.50 | 0.1000 | n/a | n/a |")
