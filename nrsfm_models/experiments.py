@@ -55,10 +55,15 @@ BMM_K = {"drink": 12, "pickup": 12, "yoga": 10, "stretch": 11, "dance": 10}
 BMM_ROTATION = {"drink": 0.0071, "pickup": 0.1210, "yoga": 0.0883, "stretch": 0.0676}  # their rotation errors, same K
 BMM_CAMERA_FRAME = ("dance",)
 # The paper's "unseen" setting (its Table 2): the model is amortised, so a model trained on some
-# sequences of a skeleton reconstructs another one without retraining. The Akhter sequences with
-# the same 41-marker set (dance has 75 markers), and CMU subject 131's two BVH takes.
-UNSEEN_AKHTER = ("drink", "pickup", "yoga", "stretch")
-UNSEEN_CMU = ("cmu_mocap_bvh/scaled_131_01.bvh", "cmu_mocap_bvh/scaled_131_02.bvh")
+# sequences of a skeleton reconstructs another one without retraining. That needs the same
+# points in the same order. Of the Akhter sequences with 41 points only pickup and yoga have
+# that: the correlation of their mean inter-point distance matrices is 0.95, while drink and
+# stretch correlate with them and each other at 0.09-0.30 (same count, another marker order;
+# marker_layout_correlation, tests/test_nrsfm_training.py). CMU subject 131's two BVH takes
+# share one skeleton by construction.
+UNSEEN_GROUPS = (("akhter_pickup", "akhter_yoga"),
+                 ("cmu_mocap_bvh/scaled_131_01.bvh", "cmu_mocap_bvh/scaled_131_02.bvh"))
+SAME_LAYOUT_CORRELATION = 0.9  # below it two sequences are not treated as one skeleton
 
 
 def measured_bmm(name: str, K: int = None, **options) -> dict:
@@ -188,23 +193,42 @@ def ablation_table(results: list, steps: int, workers: int) -> str:
     return "\n".join(sections)
 
 
+def marker_layout_correlation(a, b) -> float:
+    """How alike the point layouts of two 3-D sequences (F, P, 3) are: the correlation of their
+    mean inter-point distance matrices, each scaled to mean 1. Near 1 for the same points in the
+    same order (the poses may differ); low for another order of points."""
+    import numpy as np
+
+    def profile(S):
+        S = np.asarray(S, dtype=np.float64)
+        d = np.linalg.norm(S[:, :, None] - S[:, None, :], axis=-1).mean(0)
+        return (d / d.mean()).ravel()
+
+    if np.shape(a)[1] != np.shape(b)[1]:
+        return 0.0
+    return float(np.corrcoef(profile(a), profile(b))[0, 1])
+
+
 def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:
-    """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings:
-    Akhter leave-one-out over UNSEEN_AKHTER ("all": one model trained on the four, scored on
-    each; "unseen": trained on the other three, scored on the one left out), and CMU 131
-    ("all": trained on both takes; "unseen": trained on 131_01), both scored on 131_02."""
+    """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings, for
+    each group of UNSEEN_GROUPS: "all" is one model trained on the whole group and scored on each
+    member; "unseen" is a model trained on the group without that member, scored on it."""
     windows = windows or ACCURACY_WINDOWS
-    akhter = [f"akhter_{n}" for n in UNSEEN_AKHTER]
     root = Path(out_dir)
-    jobs = [(windows, akhter, steps, root / "akhter_all")]
-    jobs += [(windows, [s for s in akhter if s != held], steps, root / f"akhter_without_{held.split('_')[1]}")
-             for held in akhter]
-    jobs += [(windows, list(UNSEEN_CMU), steps, root / "cmu_all"), (windows, UNSEEN_CMU[0], steps, root / "cmu_131_01")]
+    jobs, rows = [], []
+    for group in UNSEEN_GROUPS:
+        tag = _slug(Path(group[0]).stem)
+        jobs.append((windows, list(group), steps, root / tag / "all"))
+        for held in group:
+            rest = [s for s in group if s != held]
+            jobs.append((windows, rest if len(rest) > 1 else rest[0], steps, root / tag / f"without_{_slug(Path(held).stem)}"))
     print(f"unseen: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     run_all(jobs, workers)
-    rows = [(held, score_run(root / "akhter_all", held), score_run(root / f"akhter_without_{held.split('_')[1]}", held))
-            for held in akhter]
-    rows.append((UNSEEN_CMU[1], score_run(root / "cmu_all", UNSEEN_CMU[1]), score_run(root / "cmu_131_01", UNSEEN_CMU[1])))
+    for group in UNSEEN_GROUPS:
+        tag = _slug(Path(group[0]).stem)
+        for held in group:
+            rows.append((held, score_run(root / tag / "all", held),
+                         score_run(root / tag / f"without_{_slug(Path(held).stem)}", held)))
     return unseen_table(rows, steps, workers, windows)
 
 
@@ -221,9 +245,10 @@ def score_run(run_dir: Path, sequence: str) -> dict:
 def unseen_table(rows: list, steps: int, workers: int, windows: dict) -> str:
     keys = (("mpjpe_best_flip", "MPJPE (best flip)"), ("akhter_error", "Akhter/Dai"), ("e3d_flip", "e3D (flip)"))
     header = " | ".join(f"{label} all | {label} unseen | ratio" for _, label in keys)
+    groups = "; ".join(" + ".join(Path(s).stem for s in g) for g in UNSEEN_GROUPS)
     lines = [f"Budget per model: {_budget(steps, workers, windows)}. \"all\": one model trained on every sequence of "
-             "its group, scored on this one; \"unseen\": trained on the group without this sequence (Akhter: "
-             f"{', '.join(UNSEEN_AKHTER)}, 41 markers; CMU: trained on 131_01 only). ratio = unseen / all.", "",
+             f"its group, scored on this one; \"unseen\": trained on the group without this sequence. Groups: {groups}. "
+             "ratio = unseen / all.", "",
              f"| sequence | {header} |", "|---|" + "---:|---:|---:|" * len(keys)]
     for name, seen, held in rows:
         cells = []

@@ -258,9 +258,30 @@ def test_unseen_table_has_one_row_per_held_out_sequence_and_the_ratios():
 
     seen = {"mpjpe_best_flip": 0.1, "akhter_error": 0.2, "e3d_flip": 0.1}
     held = {"mpjpe_best_flip": 0.15, "akhter_error": 0.3}  # no e3D: reported as n/a, not as a ratio
-    rows = [(f"akhter_{n}", seen, held) for n in e.UNSEEN_AKHTER] + [(e.UNSEEN_CMU[1], seen, held)]
+    rows = [(name, seen, held) for group in e.UNSEEN_GROUPS for name in group]
     text = e.unseen_table(rows, 10, 2, e.ACCURACY_WINDOWS)
     table = [line for line in text.splitlines() if line.startswith("|")]
     assert len({line.count("|") for line in table}) == 1
-    assert len(table) == 2 + len(e.UNSEEN_AKHTER) + 1
-    assert table[2].startswith("| akhter_drink | 0.1000 | 0.1500 | 1.50 | 0.2000 | 0.3000 | 1.50 | 0.1000 | n/a | n/a |")
+    assert len(table) == 2 + sum(len(g) for g in e.UNSEEN_GROUPS)
+    assert table[2].startswith("| akhter_pickup | 0.1000 | 0.1500 | 1.50 | 0.2000 | 0.3000 | 1.50 | 0.1000 | n/a | n/a |")
+
+
+def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting():
+    """Same number of points is not the same skeleton: drink and stretch have 41 points like
+    pickup and yoga, in another order. Each unseen group must share one layout."""
+    import numpy as np
+
+    from nrsfm_models import experiments as e
+
+    def S(name):
+        return np.load(sequence_path(name))["S"]
+
+    for group in e.UNSEEN_GROUPS:
+        names = [Path(g).stem.replace("scaled_", "cmu_") for g in group]
+        for a in names[1:]:
+            assert e.marker_layout_correlation(S(names[0]), S(a)) > e.SAME_LAYOUT_CORRELATION, (names[0], a)
+    assert e.marker_layout_correlation(S("akhter_drink"), S("akhter_pickup")) < 0.5
+    assert e.marker_layout_correlation(S("akhter_stretch"), S("akhter_yoga")) < 0.5
+    rng = np.random.default_rng(0)
+    shuffled = S("akhter_pickup")[:, rng.permutation(41)]
+    assert e.marker_layout_correlation(S("akhter_pickup"), shuffled) < 0.5
