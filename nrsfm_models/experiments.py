@@ -268,26 +268,34 @@ def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -
         jobs += [(windows, seq, steps, Path(out_dir) / name / "full"),
                  ({**C3DPO_BASELINE, **windows}, seq, steps, Path(out_dir) / name / "c3dpo")]
     print(f"accuracy: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
-    return accuracy_table(run_all(jobs, workers), steps, workers, windows)
+    results = run_all(jobs, workers)
+    bmm = {name: measured_bmm(name) for name in AKHTER}  # seconds each; the same data, in the same run
+    return accuracy_table(results, steps, workers, windows, bmm)
 
 
-def accuracy_table(results: list, steps: int, workers: int, windows: dict) -> str:
-    """The markdown table of ``accuracy``'s runs: (full, C3DPO) result pairs in AKHTER order."""
+def accuracy_table(results: list, steps: int, workers: int, windows: dict, bmm: dict) -> str:
+    """The markdown table of ``accuracy``'s runs: (full, C3DPO) result pairs in AKHTER order, and
+    ``bmm`` = {name: measured_bmm(name)}, our BMM on the same data."""
     lines = [f"Budget per model and sequence: {_budget(steps, workers, windows)}. Akhter/Dai metric (GT std normalisation, "
              "one global orthonormal alignment per sequence), our reconstructions in the camera frame against the "
-             "camera-frame ground truth. e3D (orthogonal): per-frame normalised Frobenius error after the best "
+             "camera-frame ground truth. BMM published: Dai et al.'s numbers; BMM measured: "
+             "`nrsfm_models.baselines.bmm` on the same tracks in the same run, K chosen without ground truth, "
+             "scored like ours. e3D (orthogonal): per-frame normalised Frobenius error after the best "
              "per-frame orthogonal matrix (reflection allowed); Akhter et al.'s `Shat` is scored against the "
              "world-frame ground truth it lives in.", "",
-             "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM, Akhter/Dai | Akhter `Shat`, Akhter/Dai "
-             "| ours, e3D (orthogonal) | C3DPO, e3D (orthogonal) | `Shat`, e3D (orthogonal) | ours beat BMM | train s (ours) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
+             "| sequence | ours, Akhter/Dai | C3DPO, Akhter/Dai | BMM published, Akhter/Dai | BMM measured, Akhter/Dai "
+             "| Akhter `Shat`, Akhter/Dai | ours, e3D (orthogonal) | C3DPO, e3D (orthogonal) | `Shat`, e3D (orthogonal) "
+             "| ours beat BMM (published / measured) | train s (ours) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|:---:|---:|"]
     results = iter(results)
     for name in AKHTER:
         ours, base = next(results), next(results)
         ref = next(iter(ours["reference"].values()))
+        measured = bmm[name]["akhter_error"]
+        beat = "/".join("yes" if ours["akhter_error"] < b else "no" for b in (BMM[name], measured))
         lines.append(f"| {name} | {ours['akhter_error']:.4f} | {base['akhter_error']:.4f} | {BMM[name]:.4f} | "
-                     f"{ref['akhter_recon_akhter_error']:.4f} | {ours['e3d_orthogonal']:.4f} | {base['e3d_orthogonal']:.4f} | "
-                     f"{ref['akhter_recon_e3d_orthogonal']:.4f} | {'yes' if ours['akhter_error'] < BMM[name] else 'no'} | "
+                     f"{measured:.4f} | {ref['akhter_recon_akhter_error']:.4f} | {ours['e3d_orthogonal']:.4f} | "
+                     f"{base['e3d_orthogonal']:.4f} | {ref['akhter_recon_e3d_orthogonal']:.4f} | {beat} | "
                      f"{ours['train_seconds']:.0f} |")
     return "\n".join(lines)
 

@@ -245,12 +245,14 @@ def test_result_tables_are_well_formed_markdown():
     fake = {"mpjpe_best_flip": 0.1, "stress": 0.05, "akhter_error": 0.15, "e3d_orthogonal": 0.1, "train_seconds": 3.0,
             "reference": {"x": {"akhter_recon_akhter_error": 0.3, "akhter_recon_e3d_orthogonal": 0.2}}}
     tables = [e.ablation_table([fake] * (len(e.ABLATION_SEQUENCES) * len(e.ABLATIONS)), 10, 2),
-              e.accuracy_table([fake] * (2 * len(e.AKHTER)), 10, 2, e.ACCURACY_WINDOWS)]
+              e.accuracy_table([fake] * (2 * len(e.AKHTER)), 10, 2, e.ACCURACY_WINDOWS,
+                               {name: {"akhter_error": 0.05} for name in e.AKHTER})]
     for text in tables:
         rows = [line for line in text.splitlines() if line.startswith("|")]
         widths = {line.count("|") for line in rows}  # a stray "|" in a row name would split a cell
         assert len(widths) == 1, widths
-    assert tables[1].count("| yes |") == 2  # 0.15 beats BMM on pickup (0.1731) and dance (0.1864) only
+    # 0.15 beats the published BMM on pickup (0.1731) and dance (0.1864) only, the measured 0.05 nowhere
+    assert tables[1].count("| yes/no |") == 2 and tables[1].count("| no/no |") == 3
 
 
 def test_unseen_table_has_one_row_per_held_out_sequence_and_the_ratios():
