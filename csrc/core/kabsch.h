@@ -177,29 +177,14 @@ struct KabschBackwardInputsOf {
   T W, x_mean[3], y_mean[3], x_var;
 };
 
-// std::fmax ignoring NaN (exact_scale.h), for double or lane vectors.
-PROCRUSTES_HD double fmax_ignoring_nan(double a, double b) { return fmax_nan_ignored(a, b); }
-template <typename L>
-PROCRUSTES_HD L fmax_ignoring_nan(const L& a, const L& b) {
-  return select(a == a, select(b > a, b, a), b);
-}
-
-PROCRUSTES_HD void exact_scale(double m, double& down, double& up) {
-  const ExactScale e = exact_scale(m);
-  down = e.down, up = e.up;
-}
-
-// dL/dM of the polar factor (polar3_vjp, docs/derivations.md section 2) and the rest of the
-// chain rule of kabsch_finish, written once for double and for lane vectors: the same
-// operations in the same order, so the lanes are bit-identical to the scalar code.
+// dL/dM of the polar factor (polar3_vjp_of) and the rest of the chain rule of kabsch_finish,
+// written once for double and for lane vectors: the same operations in the same order, so the
+// lanes are bit-identical to the scalar code.
 template <typename T>
 PROCRUSTES_HD void kabsch_point_gradients_of(const KabschBackwardInputsOf<T>& in, bool with_scale,
                                              KabschPointGradientsOf<T>& c) {
-  using std::fabs;
-  using std::sqrt;
   const T zero(0.0), one(1.0);
   const T(&R)[3][3] = in.R;
-  const T(&V)[3][3] = in.V;
   // t = ybar - s R xbar
   T GR[3][3];
   for (int i = 0; i < 3; ++i)
@@ -208,39 +193,8 @@ PROCRUSTES_HD void kabsch_point_gradients_of(const KabschBackwardInputsOf<T>& in
   T grad_x_mean[3];
   for (int j = 0; j < 3; ++j)
     grad_x_mean[j] = minus_s * (R[0][j] * in.grad_t[0] + R[1][j] * in.grad_t[1] + R[2][j] * in.grad_t[2]);
-  // The polar factor's VJP: H = U'^T GR V with U' = R V, Omega_ij = (H_ij - H_ji) d(s'_i + s'_j).
-  T Up[3][3], A[3][3], H[3][3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) Up[i][j] = R[i][0] * V[0][j] + R[i][1] * V[1][j] + R[i][2] * V[2][j];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) A[i][j] = Up[0][i] * GR[0][j] + Up[1][i] * GR[1][j] + Up[2][i] * GR[2][j];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) H[i][j] = A[i][0] * V[0][j] + A[i][1] * V[1][j] + A[i][2] * V[2][j];
-  // The damped reciprocal squares the singular values: it runs on sigma' / 2^e (exact_scale.h),
-  // then divides by 2^e, so the gradient of 1e-200 * M is 1e200 times that of M, not 0.
-  T down, up;
-  exact_scale(fmax_ignoring_nan(fabs(in.sigma_p[0]), fmax_ignoring_nan(fabs(in.sigma_p[1]), fabs(in.sigma_p[2]))),
-              down, up);
-  const T sp[3] = {in.sigma_p[0] * down, in.sigma_p[1] * down, in.sigma_p[2] * down};
-  const T eps = T(kPolarDamping) * sqrt(sp[0] * sp[0] + sp[1] * sp[1] + sp[2] * sp[2]);
-  const T eps2 = eps * eps;
-  T Omega[3][3];
-  for (int i = 0; i < 3; ++i) Omega[i][i] = zero;
-  const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
-  for (int k = 0; k < 3; ++k) {
-    const int i = pairs[k][0], j = pairs[k][1];
-    const T t = sp[i] + sp[j];
-    const T den = t * t + eps2;
-    const T d = select(den > zero, t / den, zero);  // damped_reciprocal (polar3.h)
-    const T w = (H[i][j] - H[j][i]) * d * down;
-    Omega[i][j] = w;
-    Omega[j][i] = -w;
-  }
-  T B[3][3], G[3][3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) B[i][j] = Up[i][0] * Omega[0][j] + Up[i][1] * Omega[1][j] + Up[i][2] * Omega[2][j];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) G[i][j] = B[i][0] * V[j][0] + B[i][1] * V[j][1] + B[i][2] * V[j][2];
+  T G[3][3];
+  polar3_vjp_of(GR, R, in.V, in.sigma_p, G);  // dL/dM
   T grad_var = zero;
   if (with_scale) {
     // s = sum(sigma') / var and d sum(sigma') / dM = R (R is stationary); a collapsed X
@@ -265,28 +219,6 @@ PROCRUSTES_HD void kabsch_point_gradients_of(const KabschBackwardInputsOf<T>& in
   c.my0 = in.y_mean[0], c.my1 = in.y_mean[1], c.my2 = in.y_mean[2];
 }
 
-PROCRUSTES_HD KabschPointGradients kabsch_point_gradients(const Mat3& grad_R, const Vec3& grad_t, double grad_s,
-                                                          const Mat3& R, double s, const Mat3& V,
-                                                          const Vec3& sigma_p, const KabschStats& m,
-                                                          bool with_scale) {
-  KabschBackwardInputsOf<double> in;
-  for (int i = 0; i < 3; ++i) {
-    for (int j = 0; j < 3; ++j) {
-      in.grad_R[i][j] = grad_R(i, j);
-      in.R[i][j] = R(i, j);
-      in.V[i][j] = V(i, j);
-    }
-    in.grad_t[i] = grad_t(i);
-    in.sigma_p[i] = sigma_p(i);
-    in.x_mean[i] = m.x_mean(i);
-    in.y_mean[i] = m.y_mean(i);
-  }
-  in.grad_s = grad_s, in.s = s, in.W = m.weight_sum, in.x_var = m.x_var;
-  KabschPointGradients c;
-  kabsch_point_gradients_of(in, with_scale, c);
-  return c;
-}
-
 // One point's gradients from its centred coordinates x, y and weight wp: o[0..2] = dL/dx_p,
 // o[3..5] = dL/dy_p, and with kWeighted o[6] = dL/dw_p (before masking). Written once for
 // double and lane vectors (kabsch_lanes.h), so both loops round alike.
@@ -309,7 +241,7 @@ PROCRUSTES_HD void kabsch_point_backward(const KabschPointGradientsOf<T>& c, T x
   }
 }
 
-// Gradients of one item, in one pass over its points, given kabsch_point_gradients. kMask: the
+// Gradients of one item, in one pass over its points, given kabsch_point_gradients_of. kMask: the
 // item holds a zero weight (m.masked, points.h); kWeighted: weights were given (without, w and
 // grad_w are null and every w_p is 1, so the compiler drops the weight loads and products:
 // with several instantiations of this loop gcc no longer unswitched it on w == nullptr by
@@ -352,16 +284,6 @@ PROCRUSTES_HD void kabsch_backward_item_points(const scalar_t* X, const scalar_t
     kabsch_backward_points<false, true>(X, Y, w, P, c, grad_X, grad_Y, grad_w);
   else
     kabsch_backward_points<true, true>(X, Y, w, P, c, grad_X, grad_Y, grad_w);
-}
-
-template <typename scalar_t>
-PROCRUSTES_HD void kabsch_backward_item(const scalar_t* X, const scalar_t* Y, const scalar_t* w, int64_t P,
-                                        const Mat3& grad_R, const Vec3& grad_t, double grad_s,
-                                        const Mat3& R, double s, const Mat3& V, const Vec3& sigma_p,
-                                        const KabschStats& m, bool with_scale, scalar_t* grad_X,
-                                        scalar_t* grad_Y, scalar_t* grad_w) {
-  kabsch_backward_item_points(X, Y, w, P, kabsch_point_gradients(grad_R, grad_t, grad_s, R, s, V, sigma_p, m, with_scale),
-                              m.masked, grad_X, grad_Y, grad_w);
 }
 
 }  // namespace core

@@ -153,30 +153,71 @@ PROCRUSTES_HD Polar3 polar3(const Mat3& M, bool allow_reflection) {
   return out[0];
 }
 
-PROCRUSTES_HD double damped_reciprocal(double t, double eps) {
-  const double den = t * t + eps * eps;
-  return den > 0.0 ? t / den : 0.0;
+// std::fmax ignoring NaN (exact_scale.h), and exact_scale, for double or lane vectors.
+PROCRUSTES_HD double fmax_ignoring_nan(double a, double b) { return fmax_nan_ignored(a, b); }
+template <typename L>
+PROCRUSTES_HD L fmax_ignoring_nan(const L& a, const L& b) {
+  return select(a == a, select(b > a, b, a), b);
 }
 
-// dL/dM given G = dL/dR and the factors saved by the forward (U' is recovered as R V).
-// The damped reciprocal squares the singular values: it runs on sigma' / 2^e (exact_scale.h),
-// then divides by 2^e, so the gradient of 1e-200 * M is 1e200 times that of M, not 0.
-PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const Vec3& sigma_p) {
-  const Mat3 Up = mul(R, V);
-  const Mat3 H = mul(mul_tn(Up, G), V);
-  const ExactScale scale =
-      exact_scale(fmax_nan_ignored(std::fabs(sigma_p(0)), fmax_nan_ignored(std::fabs(sigma_p(1)), std::fabs(sigma_p(2)))));
-  const Vec3 sp = sigma_p * scale.down;
-  const double eps = kPolarDamping * sp.norm();
-  Mat3 Omega = Mat3::Zero();
+PROCRUSTES_HD void exact_scale(double m, double& down, double& up) {
+  const ExactScale e = exact_scale(m);
+  down = e.down, up = e.up;
+}
+
+// dL/dM (out) given G = dL/dR and the factors saved by the forward (U' is recovered as R V),
+// matrices as rows (A[i][j] is entry (i, j)), for double or lane vectors (kabsch_lanes.h):
+// H = U'^T G V, Omega_ij = (H_ij - H_ji) d(sigma'_i + sigma'_j), dL/dM = U' Omega V^T, with
+// d(t) = t / (t^2 + eps^2). The damped reciprocal squares the singular values: it runs on
+// sigma' / 2^e (exact_scale.h), then divides by 2^e, so the gradient of 1e-200 * M is 1e200
+// times that of M, not 0. out may not alias an input.
+template <typename T>
+PROCRUSTES_HD void polar3_vjp_of(const T (&G)[3][3], const T (&R)[3][3], const T (&V)[3][3], const T (&sigma_p)[3],
+                                 T (&out)[3][3]) {
+  using std::fabs;
+  using std::sqrt;
+  const T zero(0.0);
+  T Up[3][3], A[3][3], H[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) Up[i][j] = R[i][0] * V[0][j] + R[i][1] * V[1][j] + R[i][2] * V[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) A[i][j] = Up[0][i] * G[0][j] + Up[1][i] * G[1][j] + Up[2][i] * G[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) H[i][j] = A[i][0] * V[0][j] + A[i][1] * V[1][j] + A[i][2] * V[2][j];
+  T down, up;
+  exact_scale(fmax_ignoring_nan(fabs(sigma_p[0]), fmax_ignoring_nan(fabs(sigma_p[1]), fabs(sigma_p[2]))), down, up);
+  const T sp[3] = {sigma_p[0] * down, sigma_p[1] * down, sigma_p[2] * down};
+  const T eps = T(kPolarDamping) * sqrt(sp[0] * sp[0] + sp[1] * sp[1] + sp[2] * sp[2]);
+  const T eps2 = eps * eps;
+  T Omega[3][3];
+  for (int i = 0; i < 3; ++i) Omega[i][i] = zero;
   const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
   for (int k = 0; k < 3; ++k) {
     const int i = pairs[k][0], j = pairs[k][1];
-    const double w = (H(i, j) - H(j, i)) * damped_reciprocal(sp(i) + sp(j), eps) * scale.down;
-    Omega(i, j) = w;
-    Omega(j, i) = -w;
+    const T t = sp[i] + sp[j];
+    const T den = t * t + eps2;
+    const T w = (H[i][j] - H[j][i]) * select(den > zero, t / den, zero) * down;
+    Omega[i][j] = w;
+    Omega[j][i] = -w;
   }
-  return mul_nt(mul(Up, Omega), V);
+  T B[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) B[i][j] = Up[i][0] * Omega[0][j] + Up[i][1] * Omega[1][j] + Up[i][2] * Omega[2][j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) out[i][j] = B[i][0] * V[j][0] + B[i][1] * V[j][1] + B[i][2] * V[j][2];
+}
+
+PROCRUSTES_HD Mat3 polar3_vjp(const Mat3& G, const Mat3& R, const Mat3& V, const Vec3& sigma_p) {
+  double g[3][3], r[3][3], v[3][3], sp[3], out[3][3];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) g[i][j] = G(i, j), r[i][j] = R(i, j), v[i][j] = V(i, j);
+    sp[i] = sigma_p(i);
+  }
+  polar3_vjp_of(g, r, v, sp, out);
+  Mat3 M;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) M(i, j) = out[i][j];
+  return M;
 }
 
 }  // namespace core

@@ -1,5 +1,6 @@
 // CPU kernels of kabsch and its backward (math: csrc/core/kabsch.h).
 #include "../../core/kabsch.h"
+#include "../../core/kabsch_backward.h"
 #include "../../core/kabsch_lanes.h"
 #include "../../core/layout.h"
 #include "../buffers.h"
@@ -65,21 +66,8 @@ struct Buffers {
 // The backward of one item alone, in the scalar code.
 template <typename T>
 void kabsch_backward_one(const Buffers<T>& io, int64_t P, bool scale, int64_t b) {
-  constexpr int64_t kF = 3 * KabschFactors::kRows;
-  const T* item[] = {io.grad_R + 9 * b, io.grad_t + 3 * b, io.grad_s + b, io.R + 9 * b, io.s + b};
-  const double* factors = io.factors + kF * b;
-  core::KabschBackwardInputsOf<double> in;
-  KabschFactors::load_backward_inputs<double>(
-      [&](int buffer, int k) {
-        return buffer == KabschFactors::kFactors ? factors[k] : static_cast<double>(item[buffer][k]);
-      },
-      in);
-  core::KabschPointGradients c;
-  core::kabsch_point_gradients_of(in, scale, c);
-  const bool weighted = io.w != nullptr;
-  core::kabsch_backward_item_points(io.x + 3 * P * b, io.y + 3 * P * b, weighted ? io.w + P * b : nullptr, P, c,
-                                    KabschFactors::masked(factors), io.grad_X + 3 * P * b, io.grad_Y + 3 * P * b,
-                                    weighted ? io.grad_w + P * b : nullptr);
+  core::kabsch_backward_item(io.grad_R, io.grad_t, io.grad_s, io.x, io.y, io.w, io.R, io.s, io.factors, b, P, scale,
+                             io.grad_X, io.grad_Y, io.grad_w);
 }
 
 // The backward of the block's items b0, ..., b0 + n - 1: in the lane kernels where they exist

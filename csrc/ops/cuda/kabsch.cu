@@ -1,6 +1,7 @@
 // CUDA kernels of kabsch and its backward: one thread per point-set pair, the math of
 // csrc/core/kabsch.h (the same code the CPU tests exercise).
 #include "../../core/kabsch.h"
+#include "../../core/kabsch_backward.h"
 #include "../../core/layout.h"
 #include "launch.cuh"
 
@@ -41,11 +42,7 @@ __global__ void kabsch_backward_kernel(const T* gR, const T* gt, const T* gs, co
                                        T* gX, T* gY, T* gw) {
   const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (b >= B) return;
-  const KabschFactors f = KabschFactors::load(factors + 3 * KabschFactors::kRows * b);
-  core::kabsch_backward_item(X + 3 * P * b, Y + 3 * P * b, w == nullptr ? nullptr : w + P * b, P,
-                             core::load_mat3(gR + 9 * b), core::load_vec3(gt + 3 * b), static_cast<double>(gs[b]),
-                             core::load_mat3(R + 9 * b), static_cast<double>(s[b]), f.polar.V, f.polar.sigma_p,
-                             f.stats, scale, gX + 3 * P * b, gY + 3 * P * b, gw == nullptr ? nullptr : gw + P * b);
+  core::kabsch_backward_item(gR, gt, gs, X, Y, w, R, s, factors, b, P, scale, gX, gY, gw);
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor> kabsch(const Tensor& X_in, const Tensor& Y_in, const OptionalTensor& w_in,
