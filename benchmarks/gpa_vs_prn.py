@@ -45,7 +45,7 @@ FORMULAS = {
     "fwd torch": ("O(K F P) time, O(F P) memory", "K batched torch ops per iteration"),
     "one_step": ("O(F P) time, O(F P) memory", ""),
     "unroll": ("O(K F P) time, O(K F P) memory", ""),
-    "implicit": ("O(F P^2 + P^3) time, O(F P + P^2) memory", "dense O(F^2 P + F^3) for few frames (structured_is_cheaper)"),
+    "implicit": ("O(K F P) time, O(F P) memory", "K: conjugate-gradient steps, 10-60 measured, not growing with F"),
     "prn_vjp": ("O(F^2 P + F^3) time, O(F^2 + F P) memory", ""),
     "prn": ("O(F^3 P + P^3 F^2) time, O(P^2 F^2) memory", "dense (3PF)^2 Jacobian"),
 }

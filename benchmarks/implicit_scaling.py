@@ -17,13 +17,15 @@ float32 by default (``--dtype``; the gpa_layer target's dtype), with ``torch.set
 Variants (``--variants``):
 
 * ``auto``: the default path users get: the compiled op ``gpa_implicit_backward``
-  (csrc/core/gpa_implicit.h), which picks the dense or the structured solve per shape;
-* ``compiled-structured``: the compiled op with its structured solve at every F
+  (csrc/core/gpa_implicit.h), which picks its iterative solve (conjugate gradients) wherever
+  there is a system, with a direct solve as the fallback;
+* ``compiled-dense``, ``compiled-structured``: the compiled op with that direct solve at every F
   (``gpa_implicit.COMPILED_SOLVE``);
 * ``torch``: the torch code of ``procrustes/gpa_implicit.py`` with its own rule
-  (``structured_is_cheaper``): the default before the compiled op;
-* ``torch-dense``, ``torch-structured``: the torch code with ``gpa_implicit.SOLVE_METHOD`` forced to
-  that solve (both in float64, around the same O(F P) part in the inputs' dtype);
+  (``solve_method``: the iterative solve, dense for the items it cannot vouch for);
+* ``torch-dense``, ``torch-structured``, ``torch-iterative``: the torch code with
+  ``gpa_implicit.SOLVE_METHOD`` forced to that solve (all in float64, around the same O(F P)
+  part in the inputs' dtype);
 * ``before``: ``procrustes/gpa_implicit.py`` as of ``--before-ref`` (default 960bbb6, the last
   commit before the structured solve), loaded from git into its own module and registered as
   the implicit mode for the duration of its measurement: the dense (3F-3)^2 Cholesky solve in the
@@ -71,10 +73,13 @@ from procrustes.testing import gpa_sequences
 
 B, P = 256, 17
 FRAMES = (8, 16, 32, 64, 128)
-VARIANTS = ("before", "torch-dense", "torch-structured", "torch", "compiled-structured", "auto")
+VARIANTS = ("before", "torch-dense", "torch-structured", "torch-iterative", "torch", "compiled-dense",
+            "compiled-structured", "auto")
 # variant -> (gpa_implicit.SOLVE_METHOD, gpa_implicit.COMPILED_SOLVE)
-SWITCHES = {"torch-dense": ("dense", "auto"), "torch-structured": ("structured", "auto"), "torch": ("torch", "auto"),
-            "compiled-structured": ("auto", "structured"), "auto": ("auto", "auto")}
+SWITCHES = {"torch-dense": ("dense", "auto"), "torch-structured": ("structured", "auto"),
+            "torch-iterative": ("iterative", "auto"), "torch": ("torch", "auto"),
+            "compiled-dense": ("auto", "dense"), "compiled-structured": ("auto", "structured"),
+            "auto": ("auto", "auto")}
 BEFORE_REF = "960bbb6"
 TARGET_F = 32
 TARGET_RATIO = 1.5
@@ -133,7 +138,7 @@ def compiled_solve(S):
         out = procrustes.gpa(S)
         _, solved = torch.ops.procrustes.gpa_implicit_backward(out.aligned, None, out.rotations, out.translations,
                                                                out.mean, 2 * out.aligned, None, None, None, True, 0)
-    names = {0: "unsolved", 1: "dense", 2: "structured"}
+    names = {0: "unsolved", 1: "dense", 2: "structured", 3: "iterative"}
     return "/".join(names[int(c)] for c in torch.unique(solved))
 
 

@@ -4,10 +4,11 @@ Implicit function theorem on the stationarity conditions g_i = sum_p w_ip a_ip x
 the output gauge (frame 1 never rotated, omega_1 = 0). The vector-Jacobian product solves one
 (3F - 3) x (3F - 3) symmetric system per sequence and never forms the (3PF) x (3PF) Jacobian.
 The frames couple only through the mean, so the system is 3x3 block diagonal minus a Gram
-product of rank <= 3P: ``structured_solve`` solves it by Woodbury in O(F P^2 + P^3), linear in
-F; ``_dense_solve`` (Cholesky of the assembled system, O(F^2 P + F^3)) is the tested reference,
-the fallback for items the structured solve cannot vouch for, and the cheaper choice for few
-frames (``structured_is_cheaper``). Derivation: docs/gpa.md, section "implicit".
+product of rank <= 3P. ``iterative_solve`` (the default) runs conjugate gradients preconditioned
+by the 3x3 diagonal blocks, O(F P) per step, in a number of steps that does not grow with F;
+``structured_solve`` solves it by Woodbury in O(F P^2 + P^3); ``_dense_solve`` (Cholesky of the
+assembled system, O(F^2 P + F^3)) is the tested reference and the fallback for items the other
+two cannot vouch for. Derivation: docs/gpa.md, section "implicit".
 
 This torch code is the reference. Where the compiled extension serves the device, the backward
 runs the op ``gpa_implicit_backward`` instead (procrustes/ops/gpa_implicit.py, over
@@ -19,8 +20,6 @@ only (so not at all), and its own cotangent as usual, except that a zero one add
 0 * NaN) where the aligned point is NaN.
 """
 from __future__ import annotations
-
-import math
 
 import torch
 
@@ -34,14 +33,14 @@ from .reference_gpa import exact_unit
 # undetermined (collinear frames), bounded by about 2 / (SOLVE_DAMPING |A|).
 SOLVE_DAMPING = 1e-7
 # What the backward runs (the tests and benchmarks switch it): "auto", the compiled op where it
-# serves the device and else this torch code with structured_is_cheaper's choice; "torch", this
-# code with that choice; "dense" or "structured", this code with that solve.
+# serves the device and else this torch code with solve_method's choice; "torch", this code with
+# that choice; "dense", "structured" or "iterative", this code with that solve.
 SOLVE_METHOD = "auto"
-SOLVE_METHODS = ("auto", "torch", "dense", "structured")
-# The compiled op's own choice under "auto": "auto" (the cheaper solve per shape, its rule in
-# csrc/core/gpa_implicit.h), "dense" or "structured" (a benchmark switches it).
+SOLVE_METHODS = ("auto", "torch", "dense", "structured", "iterative")
+# The compiled op's own choice under "auto": "auto" (the cheapest solve per shape, its rule in
+# csrc/core/gpa_implicit.h), "dense", "structured" or "iterative" (a benchmark switches it).
 COMPILED_SOLVE = "auto"
-_COMPILED_SOLVES = {"auto": 0, "dense": 1, "structured": 2}
+_COMPILED_SOLVES = {"auto": 0, "dense": 1, "structured": 2, "iterative": 3}
 _SOLVE_DTYPE = torch.float64
 
 
@@ -73,7 +72,9 @@ def _dense_solve(H, u):
     factorisation (LU takes over for items where it fails: a loosely converged input), then
     one refinement step against the unshifted system. The reference the structured solve is
     tested against, and its fallback."""
-    eps = SOLVE_DAMPING * H.flatten(-2).norm(dim=-1).clamp_min(torch.finfo(H.dtype).tiny)
+    frames = H.shape[-1] // 3
+    diagonal_blocks = H.unflatten(-1, (frames, 3)).unflatten(-3, (frames, 3)).diagonal(dim1=-4, dim2=-2)
+    eps = _shift(diagonal_blocks.flatten(-3).norm(dim=-1))
     H.diagonal(dim1=-2, dim2=-1).add_(eps[..., None])  # in place: these matrices are the big ones
     L, info = torch.linalg.cholesky_ex(H)
     cholesky_ok = bool((info == 0).all())
@@ -89,12 +90,23 @@ def _dense_solve(H, u):
     return lam - solve(residual)
 
 
-# Backward-error bound of the structured solve: an item whose first Woodbury solve leaves a
-# residual above WOODBURY_BACKWARD_ERROR * (|H|_F |lambda| + |u|) goes to the dense solve. A
+def _shift(diagonal_norm):
+    """eps = SOLVE_DAMPING |blockdiag(H)|_F, the shift of every solve (docs/gpa.md, "The shift"):
+    the norm of H's 3x3 diagonal blocks, which every solve has at O(F P) cost (|H|_F itself
+    would cost the structured and iterative solves a Gram product of their own)."""
+    return SOLVE_DAMPING * diagonal_norm.clamp_min(torch.finfo(diagonal_norm.dtype).tiny)
+
+
+# Backward-error bound of the structured and iterative solves: an item whose first solve leaves a
+# residual above BACKWARD_ERROR * (|blockdiag(H)|_F |lambda| + |u|) goes to a direct solve. A
 # backward-stable dense Cholesky leaves about 1e-16 in float64; Woodbury came within 3e-16 on
 # converged problems (F 4..128, P 3..100, weights, zero and collinear frames), and the tests
 # hold it to 1e-14, 100 times below this bound, on theirs.
-WOODBURY_BACKWARD_ERROR = 1e-12
+BACKWARD_ERROR = 1e-12
+# The iterative solve (conjugate gradients) stops once its residual is ITERATIVE_TOLERANCE times
+# that scale, and gives up (for a direct solve) after ITERATIVE_MAX_STEPS steps.
+ITERATIVE_TOLERANCE = 1e-16
+ITERATIVE_MAX_STEPS = 100
 
 
 def _cholesky3(D):
@@ -139,6 +151,53 @@ def _matvec3(M, x):
     return (M @ x[..., None])[..., 0]
 
 
+class _Coupling:
+    """The parts of the gauge-reduced system that the structured and iterative solves share:
+    b_ip = w_ip a_ip / sqrt(W_p) of frames 2..F as rows ``bt`` (B, n, 3, P), the products with V
+    (blocks V_ip = [b_ip]x) without forming V, the diagonal blocks ``Delta`` before the coupling,
+    ``H_diag`` of H itself, and the shift ``eps`` with its scale ``norm_H`` = |blockdiag(H)|_F."""
+
+    def __init__(self, a, m, w, W_point, u):
+        B, F, P, _ = a.shape
+        n = F - 1
+        self.B, self.n, self.P = B, n, P
+        dtype = u.dtype
+        self.eye3 = eye3 = torch.eye(3, dtype=dtype, device=u.device)
+        sqrt_W = W_point.sqrt()
+        inv_sqrt_W = _safe_reciprocal(sqrt_W)
+        scale = inv_sqrt_W[:, None, :] if w is None else w[:, 1:] * inv_sqrt_W[:, None, :]
+        self.bt = bt = u.new_empty(B, n, 3, P)  # b_ip,x at [i, x, p]; written in this layout (and dtype) in one pass
+        torch.mul(a[:, 1:].transpose(-1, -2), scale[:, :, None, :], out=bt)
+        self.bt_rows = bt.view(B, 3 * n, P)
+        self.bp = bt.permute(0, 3, 1, 2).reshape(B, P, 3 * n)  # b_ip,x at [p, (i, x)] (a view)
+        M = (self.bt_rows @ (m * sqrt_W[..., None])).view(B, n, 3, 3)  # sum_p b_ip (sqrt(W_p) m_p)^T = M_i
+        trM = M.diagonal(dim1=-2, dim2=-1).sum(-1)
+        self.Delta = trM[..., None, None] * eye3 - M.mT  # the diagonal blocks of H before the coupling: -D_i^T
+        E = bt @ bt.mT  # E_i = sum_p b_ip b_ip^T; H's diagonal blocks are Delta_i - (c_i I - E_i), c_i = tr E_i
+        c = E.diagonal(dim1=-2, dim2=-1).sum(-1)
+        self.H_diag = self.Delta - c[..., None, None] * eye3 + E
+        self.norm_H = torch.linalg.vector_norm(self.H_diag, dim=(-3, -2, -1))
+        self.eps = _shift(self.norm_H)
+        self.Delta_s = 0.5 * (self.Delta + self.Delta.mT) + self.eps[:, None, None, None] * eye3
+
+    def Vt(self, x):  # (V^T x)_p = sum_i [b_ip]x^T x_i = sum_i x_i x b_ip, (B, n, 3) -> (B, P, 3)
+        return -(self.bp @ hat(x).view(self.B, 3 * self.n, 3))
+
+    def V(self, t):  # (V t)_i = sum_p [b_ip]x t_p = sum_p b_ip x t_p, (B, P, 3) -> (B, n, 3)
+        C = (self.bt_rows @ t).view(self.B, self.n, 3, 3)  # sum_p b_ip t_p^T
+        return vee(C.mT - C)
+
+    def residuals(self, u, lam0):
+        """u + H lam0 against the unshifted system (refined against) and against the shifted
+        symmetric one that the structured solve factors and the iterative one iterates on."""
+        coupled = self.V(self.Vt(lam0))
+        return u + _matvec3(self.Delta, lam0) - coupled, u + _matvec3(self.Delta_s, lam0) - coupled
+
+    def vouched(self, u, lam0, factored):
+        norm = lambda x: torch.linalg.vector_norm(x, dim=(-2, -1))  # noqa: E731
+        return norm(factored) <= BACKWARD_ERROR * (self.norm_H * norm(lam0) + norm(u))
+
+
 def structured_solve(a, m, w, W_point, u):
     """(lambda, ok): the gauge-reduced solve of _dense_solve(negated_gauge_reduced_system(...), u)
     in O(F P^2 + P^3) per sequence, by Woodbury on the 3P-dimensional coupling through the mean
@@ -148,107 +207,116 @@ def structured_solve(a, m, w, W_point, u):
     u (B, F-1, 3) (frames 2..F); everything is computed in u's dtype (a may be narrower: it is
     cast as it is read). Returns lambda (B, F-1, 3) and ok (B,): False for an item the
     structured solve cannot vouch for (a 3x3 diagonal block or the capacitance matrix not
-    positive definite, a backward error above WOODBURY_BACKWARD_ERROR, non-finite values); the
+    positive definite, a backward error above BACKWARD_ERROR, non-finite values); the
     caller solves those items densely.
 
     With b_ip = w_ip a_ip / sqrt(W_p) and V (3n x 3P) the matrix of blocks V_ip = [b_ip]x, the
     system is H = Delta - V V^T, Delta = blockdiag_i(tr(M_i) I - M_i^T), M_i = sum_p w_ip a_ip m_p^T.
-    It is shifted by eps I (eps = SOLVE_DAMPING |H|_F, as in _dense_solve) and factored as
+    It is shifted by eps I (eps = SOLVE_DAMPING |blockdiag(H)|_F, as in _dense_solve) and factored as
     (Delta_s + eps I) = L L^T (Delta_s: the symmetric part; 3x3 closed form) and the capacitance
     S = I - Z^T Z, Z = L^{-1} V (3P x 3P Cholesky). V is never formed: V^T x and V t are two
     products with b; only Z (the size of V) is, for the one O(F P^2) product Z^T Z."""
-    B, F, P, _ = a.shape
-    n = F - 1
-    dtype = u.dtype
-    eye3 = torch.eye(3, dtype=dtype, device=u.device)
-    sqrt_W = W_point.sqrt()
-    inv_sqrt_W = _safe_reciprocal(sqrt_W)
-    scale = inv_sqrt_W[:, None, :] if w is None else w[:, 1:] * inv_sqrt_W[:, None, :]
-    bt = u.new_empty(B, n, 3, P)  # b_ip,x at [i, x, p]; written in this layout (and dtype) in one pass
-    torch.mul(a[:, 1:].transpose(-1, -2), scale[:, :, None, :], out=bt)
-    bt_rows = bt.view(B, 3 * n, P)
-    bp = bt.permute(0, 3, 1, 2).reshape(B, P, 3 * n)  # b_ip,x at [p, (i, x)] (a view)
-
-    def Vt(x):  # (V^T x)_p = sum_i [b_ip]x^T x_i = sum_i x_i x b_ip, (B, n, 3) -> (B, P, 3)
-        return -(bp @ hat(x).view(B, 3 * n, 3))
-
-    def V(t):  # (V t)_i = sum_p [b_ip]x t_p = sum_p b_ip x t_p, (B, P, 3) -> (B, n, 3)
-        C = (bt_rows @ t).view(B, n, 3, 3)  # sum_p b_ip t_p^T
-        return vee(C.mT - C)
-
-    M = (bt_rows @ (m * sqrt_W[..., None])).view(B, n, 3, 3)  # sum_p b_ip (sqrt(W_p) m_p)^T = M_i
-    trM = M.diagonal(dim1=-2, dim2=-1).sum(-1)
-    Delta = trM[..., None, None] * eye3 - M.mT  # the diagonal blocks of H before the coupling: -D_i^T
-
-    # |H|_F without forming H: diagonal blocks Delta_i - (c_i I - E_i), E_i = sum_p b_ip b_ip^T,
-    # c_i = tr E_i; all blocks of V V^T together: |V V^T|^2 = |V^T V|^2 = |K|^2 + |G|^2, with
-    # K = sum_i vec(b_i) vec(b_i)^T (3P x 3P; |K| = |the n x n Gram of the vec(b_i)|, the smaller
-    # one is formed) and G_pq = sum_i b_ip . b_iq.
-    E = bt @ bt.mT
-    c = E.diagonal(dim1=-2, dim2=-1).sum(-1)
-    flat = bt.view(B, n, 3 * P)
-    K = flat @ flat.mT if n <= 3 * P else flat.mT @ flat
-    G = bt_rows.mT @ bt_rows
-    sq = lambda x, dims: torch.linalg.vector_norm(x, dim=dims).square()  # noqa: E731
-    diagonal = sq(Delta - c[..., None, None] * eye3 + E, (-3, -2, -1))
-    off_diagonal = sq(K, (-2, -1)) + sq(G, (-2, -1)) - c.square().sum(-1) - sq(E, (-3, -2, -1))
-    norm_H = (diagonal + off_diagonal.clamp_min(0)).sqrt()
-    eps = SOLVE_DAMPING * norm_H.clamp_min(torch.finfo(dtype).tiny)
-
-    Delta_s = 0.5 * (Delta + Delta.mT) + eps[:, None, None, None] * eye3
-    entries, ok = _cholesky3(Delta_s)
+    sys = _Coupling(a, m, w, W_point, u)
+    B, n, P = sys.B, sys.n, sys.P
+    entries, ok = _cholesky3(sys.Delta_s)
     ok = ok.all(-1)
     Linv, hats = _lower_and_hats(entries)
     N = Linv.mT @ Linv  # (Delta_s + eps I)^{-1}
     # Z_i = L_i^{-1} [b_ip]x for all p at once: row x of L^{-1} [b]x is (l_x x b)^T, so the 9 x P
     # block [(x, y), p] of Z_i is [l_x]x (stacked over x) times b_i^T.
-    Z = (hats @ bt).view(B, 3 * n, 3 * P)  # rows (i, x), columns (y, p)
-    capacitance = torch.baddbmm(torch.eye(3 * P, dtype=dtype, device=u.device), Z.mT, Z, alpha=-1.0)
+    Z = (hats @ sys.bt).view(B, 3 * n, 3 * P)  # rows (i, x), columns (y, p)
+    capacitance = torch.baddbmm(torch.eye(3 * P, dtype=u.dtype, device=u.device), Z.mT, Z, alpha=-1.0)
     LS, info = torch.linalg.cholesky_ex(capacitance)
     ok = ok & (info == 0)
 
     def solve(r):  # (Delta_s + eps I - V V^T)^{-1} r = N r + N V S^{-1} V^T N r   (Woodbury)
         y = _matvec3(N, r)
-        t = Vt(y).mT.reshape(B, 3 * P, 1)  # ordered (y, p) like the columns of Z
+        t = sys.Vt(y).mT.reshape(B, 3 * P, 1)  # ordered (y, p) like the columns of Z
         s = torch.linalg.solve_triangular(LS.mT, torch.linalg.solve_triangular(LS, t, upper=False), upper=True)
         s = s.view(B, 3, P).mT
-        return y + _matvec3(N, V(s))
+        return y + _matvec3(N, sys.V(s))
 
     lam0 = -solve(u)
-    coupled = V(Vt(lam0))
-    residual = u + _matvec3(Delta, lam0) - coupled  # u + H lam0 = u - A^T lam0, unshifted
-    factored = u + _matvec3(Delta_s, lam0) - coupled  # in the system that was factored
+    residual, factored = sys.residuals(u, lam0)
     lam = lam0 - solve(residual)
-    norm = lambda x: torch.linalg.vector_norm(x, dim=(-2, -1))  # noqa: E731
-    ok = ok & (norm(factored) <= WOODBURY_BACKWARD_ERROR * (norm_H * norm(lam0) + norm(u)))
+    ok = ok & sys.vouched(u, lam0, factored)
     return lam, ok & torch.isfinite(lam).all(-1).all(-1)
 
 
-def structured_is_cheaper(F: int, P: int, B: int = 64) -> bool:
-    """The rule that picks the solve for B sequences of F frames of P points (docs/gpa.md):
-    structured when F - 1 >= 0.85 P + 6 + max(0, 64 / sqrt(B) - 8).
+def _conjugate_gradients(sys, apply_Ninv, rhs, stop, stop_x):
+    """x with (Delta_s - V V^T) x = rhs (Delta_s shifted) for every item, by conjugate gradients
+    from 0 preconditioned by ``apply_Ninv``; an item stops once its updated residual is at most
+    stop + stop_x |x| (per item), and (x, converged) comes back after ITERATIVE_MAX_STEPS steps at
+    most. Stopped items are frozen, so each item's iterates are those of its own run."""
+    norm = lambda v: torch.linalg.vector_norm(v, dim=(-2, -1))  # noqa: E731
+    x = torch.zeros_like(rhs)
+    r = rhs.clone()
+    done = norm(r) <= stop
+    ok = torch.ones_like(done)
+    z = apply_Ninv(r)
+    d = z.clone()
+    rz = (r * z).sum((-2, -1))
+    for _ in range(ITERATIVE_MAX_STEPS):
+        if bool(done.all()):
+            break
+        q = _matvec3(sys.Delta_s, d) - sys.V(sys.Vt(d))
+        curvature = (d * q).sum((-2, -1))
+        ok = ok & (done | ((curvature > 0) & (rz > 0)))
+        live = (~done & ok)[:, None, None]
+        alpha = torch.where(live[:, 0, 0], rz / torch.where(curvature > 0, curvature, 1.0), 0.0)[:, None, None]
+        x = torch.where(live, x + alpha * d, x)
+        r = torch.where(live, r - alpha * q, r)
+        done = done | (live[:, 0, 0] & (norm(r) <= stop + stop_x * norm(x)))
+        z = apply_Ninv(r)
+        rz_next = (r * z).sum((-2, -1))
+        beta = torch.where(rz != 0, rz_next / torch.where(rz != 0, rz, 1.0), 0.0)[:, None, None]
+        rz = rz_next
+        d = z + beta * d
+    return x, done & ok & torch.isfinite(x).all(-1).all(-1)
 
-    Per sequence the dense solve costs about 9 F^2 P + 9 F^3 multiply-adds and the structured
-    one 36 F P^2 + 9 P^3, plus a fixed cost of some 40 small batched operations that a small
-    batch does not amortise. The line is fitted to the measured crossovers (1 thread, 2-core Xeon
-    VM under load, float64 solves): F = 12, 24, 46-48, ~90 for P = 5, 17, 50, 100 at B = 64;
-    F ~ 21 at B = 256, ~36 at B = 8 (P = 17); F ~ 68, 80, 98 for P = 5, 17, 50 at B = 1."""
-    frames = STRUCTURED_FRAMES_PER_POINT * P + STRUCTURED_MIN_FRAMES + max(0.0, 64.0 / math.sqrt(max(B, 1)) - 8.0)
-    return F - 1 >= frames
+
+def iterative_solve(a, m, w, W_point, u):
+    """(lambda, ok): the gauge-reduced solve of structured_solve by conjugate gradients, O(F P)
+    per step (docs/gpa.md, "implicit", "Iterative solve"): on the same shifted symmetric system,
+    preconditioned by its 3x3 diagonal blocks (sym(H_ii) + eps I, closed-form Cholesky), to a
+    residual of ITERATIVE_TOLERANCE (|blockdiag(H)|_F |lambda| + |u|), then the same refinement
+    step against the unshifted system. ok is False for an item it cannot vouch for (a diagonal
+    block not positive definite, no convergence within ITERATIVE_MAX_STEPS steps, a true backward
+    error above BACKWARD_ERROR, non-finite values); the caller solves those items directly."""
+    sys = _Coupling(a, m, w, W_point, u)
+    entries, ok = _cholesky3(0.5 * (sys.H_diag + sys.H_diag.mT) + sys.eps[:, None, None, None] * sys.eye3)
+    ok = ok.all(-1)
+    Linv, _ = _lower_and_hats(entries)
+    N = Linv.mT @ Linv
+    apply_Ninv = lambda r: _matvec3(N, r)  # noqa: E731
+    norm = lambda v: torch.linalg.vector_norm(v, dim=(-2, -1))  # noqa: E731
+    norm_u = norm(u)
+    lam0, converged = _conjugate_gradients(sys, apply_Ninv, -u, ITERATIVE_TOLERANCE * norm_u,
+                                           ITERATIVE_TOLERANCE * sys.norm_H)
+    residual, factored = sys.residuals(u, lam0)
+    scale = sys.norm_H * norm(lam0) + norm_u
+    # A non-finite u or lambda makes the stopping bounds infinite, which x = 0 would meet.
+    ok = ok & converged & sys.vouched(u, lam0, factored) & torch.isfinite(scale)
+    correction, converged = _conjugate_gradients(sys, apply_Ninv, residual, ITERATIVE_TOLERANCE * scale,
+                                                 torch.zeros_like(scale))
+    lam = lam0 - correction
+    return lam, ok & converged & torch.isfinite(lam).all(-1).all(-1)
 
 
-STRUCTURED_FRAMES_PER_POINT = 0.85
-STRUCTURED_MIN_FRAMES = 6
 STRUCTURED_CHUNK_BYTES = 6 * 2**20
 
 
 def solve_method(F: int, P: int, method: str = "auto", B: int = 64) -> str:
-    """The solve that ``method`` ("auto", "dense" or "structured") means for B sequences of F
-    frames of P points."""
-    if method not in ("auto", "dense", "structured"):
-        raise ValueError(f"method must be 'auto', 'dense' or 'structured'; got {method!r}")
+    """The solve that ``method`` ("auto", "dense", "structured" or "iterative") means for B
+    sequences of F frames of P points: "auto" is the iterative solve wherever there is a system
+    (F > 1; it was the fastest of the three here too at every F measured,
+    benchmarks/results/implicit_scaling_cpu_time.md), and its fallback for the items it cannot
+    vouch for is the dense solve. (The compiled op falls back to the cheaper direct solve by
+    its own rule, csrc/core/gpa_implicit.h.)"""
+    if method not in ("auto", "dense", "structured", "iterative"):
+        raise ValueError(f"method must be 'auto', 'dense', 'structured' or 'iterative'; got {method!r}")
     if method == "auto":
-        return "structured" if structured_is_cheaper(F, P, B) else "dense"
+        return "iterative" if F > 1 else "dense"
     return method
 
 
@@ -256,11 +324,17 @@ def solve_gauge_reduced(a, m, w, W_point, u, method: str = "auto"):
     """lambda (B, F-1, 3) with A^T lambda = u on frames 2..F (omega_1 = 0), computed in u's
     dtype (m, w and W_point in it too; a may be narrower).
 
-    method: "dense" (_dense_solve of the assembled (3F-3)^2 system), "structured" (Woodbury;
-    the items it cannot vouch for, and only those, are then solved densely) or "auto"
-    (structured_is_cheaper)."""
+    method: "dense" (_dense_solve of the assembled (3F-3)^2 system), "structured" (Woodbury),
+    "iterative" (conjugate gradients; for both, the items it cannot vouch for, and only those,
+    are then solved densely) or "auto" (solve_method: the iterative one)."""
     B, F, P, _ = a.shape
-    if solve_method(F, P, method, B) == "structured":
+    picked = solve_method(F, P, method, B)
+    if picked == "iterative":
+        lam, ok = iterative_solve(a, m, w, W_point, u)
+        bad = (~ok).nonzero()[:, 0]
+        if bad.numel() == 0:
+            return lam
+    elif picked == "structured":
         # In batch chunks whose Z (9 (F-1) P numbers a sequence) stays near STRUCTURED_CHUNK_BYTES:
         # the per-chunk working set then stays in cache (measured, B = 256, P = 17: 15-20 % faster
         # at F = 64 and 128, the same at F = 32).

@@ -1,5 +1,6 @@
-"""The implicit backward's structured (Woodbury) solve against the dense reference solve, finite
-differences, degenerate inputs, the dense fallback and NaN isolation (docs/gpa.md, "implicit")."""
+"""The implicit backward's structured (Woodbury) and iterative (conjugate gradients) solves against
+the dense reference solve, finite differences, degenerate inputs, the dense fallback and NaN
+isolation (docs/gpa.md, "implicit")."""
 import pytest
 import torch
 from torch.autograd import gradcheck
@@ -20,7 +21,10 @@ def method(request, monkeypatch):
     return request.param
 
 
-both_methods = pytest.mark.parametrize("method", ["dense", "structured"], indirect=True)
+both_methods = pytest.mark.parametrize("method", ["dense", "structured", "iterative"], indirect=True)
+# The solves that vouch for each item (or leave it to the dense solve).
+FAST_SOLVES = {"structured": gi.structured_solve, "iterative": gi.iterative_solve}
+fast_solves = pytest.mark.parametrize("solve", list(FAST_SOLVES))
 
 
 def converged(B, F, P, seed, *, weights="none", center=True, deformation=0.3, tol=1e-26):
@@ -68,57 +72,94 @@ def degenerate_batch():
     return S
 
 
-class TestStructuredSolve:
+@fast_solves
+class TestFastSolves:
     @pytest.mark.parametrize("F, P", [(2, 4), (3, 5), (8, 17), (33, 17), (64, 6), (12, 40)])
     @pytest.mark.parametrize("weights", ["none", "positive", "zeros"])
     @pytest.mark.parametrize("center", [True, False])
-    def test_matches_the_dense_solve(self, F, P, weights, center, monkeypatch):
+    def test_matches_the_dense_solve(self, solve, F, P, weights, center, monkeypatch):
         _, w, result = converged(3, F, P, seed=F * P, weights=weights, center=center)
         inputs = system_inputs(result, w)
-        monkeypatch.setattr(gi, "WOODBURY_BACKWARD_ERROR", 1e-14)  # 100x below the shipped bound
-        lam, ok = gi.structured_solve(*inputs)
+        monkeypatch.setattr(gi, "BACKWARD_ERROR", 1e-14)  # 100x below the shipped bound
+        lam, ok = FAST_SOLVES[solve](*inputs)
         assert ok.all()  # well-posed fixed points: no item needs the fallback
         assert relative(lam, dense_reference(*inputs)) < 1e-10
 
-    def test_matches_the_dense_solve_at_a_loose_tolerance(self):
+    def test_matches_the_dense_solve_at_a_loose_tolerance(self, solve):
         """The default tol=1e-8 leaves the fixed point slightly off stationarity (D_i not exactly
-        symmetric): both solves refine against the same unsymmetrised system."""
+        symmetric): every solve refines against the same unsymmetrised system."""
         _, w, result = converged(4, 20, 9, seed=3, deformation=1.0, tol=1e-8)
         inputs = system_inputs(result, w)
-        lam, ok = gi.structured_solve(*inputs)
+        lam, ok = FAST_SOLVES[solve](*inputs)
         assert ok.all() and relative(lam, dense_reference(*inputs)) < 1e-10
 
-    def test_degenerate_frames_stay_finite_and_agree(self, monkeypatch):
+    def test_degenerate_frames_stay_finite_and_agree(self, solve, monkeypatch):
         """Collinear or zero frames: a rotation about the line is undetermined and only the
-        damping bounds it; the structured solve keeps the dense solve's damping exactly (the
+        damping bounds it; the fast solves keep the dense solve's damping exactly (the
         undetermined components are ~1e6 here, so agreement is limited by their conditioning)."""
         result = procrustes.gpa(degenerate_batch(), **TIGHT)
         inputs = system_inputs(result, None)
-        monkeypatch.setattr(gi, "WOODBURY_BACKWARD_ERROR", 1e-14)
-        lam, ok = gi.structured_solve(*inputs)
+        monkeypatch.setattr(gi, "BACKWARD_ERROR", 1e-14)
+        lam, ok = FAST_SOLVES[solve](*inputs)
         assert ok.all() and torch.isfinite(lam).all()
         assert relative(lam, dense_reference(*inputs)) < 1e-6
 
-    def test_items_it_cannot_vouch_for_are_solved_densely(self):
+    def test_strongly_deforming_and_unrelated_shapes(self, solve):
+        """Far from the benchmark's mild deformation: frames of unrelated random shapes (the
+        iterative solve's slowest case measured, some 60 steps) and heavy deformation with
+        missing points still give the dense answer, with no item left to the fallback."""
+        S = gpa_sequences(3, 96, 17, seed=21, deformation=1.0, shared_shape=False).S
+        result = procrustes.gpa(S, **TIGHT)
+        inputs = system_inputs(result, None)
+        lam, ok = FAST_SOLVES[solve](*inputs)
+        assert ok.all() and relative(lam, dense_reference(*inputs)) < 1e-9
+        _, w, result = converged(3, 40, 12, seed=22, weights="zeros", deformation=3.0)
+        inputs = system_inputs(result, w)
+        lam, ok = FAST_SOLVES[solve](*inputs)
+        assert ok.all() and relative(lam, dense_reference(*inputs)) < 1e-9
+
+    def test_items_it_cannot_vouch_for_are_solved_densely(self, solve):
         """Points that are not a fixed point (random a, m; one GPA iteration of a strongly
-        deforming sequence) make the system indefinite: those items get exactly the dense answer
-        and the others are untouched."""
+        deforming sequence) make the system indefinite: the structured solve gives up on exactly
+        those items (where the dense Cholesky fails too); the iterative one gives up on those
+        where its steps meet negative curvature or do not converge, and any it vouches for is the
+        dense answer. Items given up on get exactly the dense answer, the others are untouched."""
         g = torch.Generator().manual_seed(3)
         _, _, good = converged(3, 7, 5, seed=5)
         early = procrustes.gpa(gpa_sequences(2, 7, 5, seed=7, deformation=2.0).S, tol=0.0, max_iter=1)
         a = torch.cat((good.aligned, early.aligned, torch.randn(2, 7, 5, 3, dtype=F64, generator=g)))
         m = torch.cat((good.mean, early.mean, torch.randn(2, 5, 3, dtype=F64, generator=g)))
         inputs = fixed_point_inputs(a, m, None)
-        _, ok = gi.structured_solve(*inputs)
-        assert ok.tolist() == [True] * 3 + [False] * 4
+        fast, ok = FAST_SOLVES[solve](*inputs)
         H = gi.negated_gauge_reduced_system(a, m, torch.ones(7, 7, 5, dtype=F64), 1 / inputs[3])
-        assert ok.tolist() == (torch.linalg.cholesky_ex(H)[1] == 0).tolist()  # where the dense Cholesky fails too
-        lam = gi.solve_gauge_reduced(*inputs, method="structured")
+        definite = torch.linalg.cholesky_ex(H)[1] == 0
+        assert definite.tolist() == [True] * 3 + [False] * 4
         dense = dense_reference(*inputs)
-        assert torch.equal(lam[3:], dense[3:])
-        alone = gi.solve_gauge_reduced(*(x[:3] if x is not None else x for x in inputs), method="structured")
+        if solve == "structured":
+            assert ok.tolist() == definite.tolist()
+        else:
+            assert ok[:3].all() and not ok.all()
+            assert relative(fast[ok], dense[ok]) < 1e-8
+        lam = gi.solve_gauge_reduced(*inputs, method=solve)
+        assert torch.equal(lam[~ok], dense[~ok])
+        alone = gi.solve_gauge_reduced(*(x[:3] if x is not None else x for x in inputs), method=solve)
         assert torch.equal(lam[:3], alone)
 
+    def test_non_finite_item_is_isolated(self, solve):
+        _, _, result = converged(4, 24, 7, seed=8)
+        a, m, w, W_point, u = system_inputs(result, None)
+        clean = gi.solve_gauge_reduced(a, m, w, W_point, u, method=solve)
+        a = a.clone()
+        a[1, 5, 2, 0] = float("nan")
+        u = u.clone()
+        u[2, 3, 1] = float("inf")
+        lam = gi.solve_gauge_reduced(a, m, w, W_point, u, method=solve)
+        assert not torch.isfinite(lam[1]).all() and not torch.isfinite(lam[2]).all()
+        torch.testing.assert_close(lam[[0, 3]], clean[[0, 3]], rtol=0, atol=0)
+
+
+
+class TestStructuredSolve:
     def test_batch_chunks_change_nothing(self, monkeypatch):
         """The structured solve runs in batch chunks (cache); chunks of 8 give the unchunked answer,
         with a NaN item in one chunk and an indefinite one in another."""
@@ -133,26 +174,10 @@ class TestStructuredSolve:
         torch.testing.assert_close(chunked, whole, rtol=1e-12, atol=0, equal_nan=True)
         assert torch.isfinite(whole[[i for i in range(20) if i != 3]]).all()
 
-    def test_non_finite_item_is_isolated(self):
-        _, _, result = converged(4, 24, 7, seed=8)
-        a, m, w, W_point, u = system_inputs(result, None)
-        clean = gi.solve_gauge_reduced(a, m, w, W_point, u, method="structured")
-        a = a.clone()
-        a[1, 5, 2, 0] = float("nan")
-        u = u.clone()
-        u[2, 3, 1] = float("inf")
-        lam = gi.solve_gauge_reduced(a, m, w, W_point, u, method="structured")
-        assert not torch.isfinite(lam[1]).all() and not torch.isfinite(lam[2]).all()
-        torch.testing.assert_close(lam[[0, 3]], clean[[0, 3]], rtol=0, atol=0)
-
     def test_the_rule(self):
-        """Dense where its (3F)^3 is small against the 3P-dimensional capacitance (and, for small
-        batches, against the structured solve's fixed cost); structured from a few dozen frames
-        on (docs/gpa.md)."""
-        cheaper = gi.structured_is_cheaper
-        assert not cheaper(8, 17, 256) and not cheaper(16, 17, 256) and cheaper(32, 17, 256)
-        assert cheaper(64, 17, 64) and not cheaper(32, 100, 64) and cheaper(512, 100, 64)
-        assert not cheaper(32, 17, 1) and not cheaper(64, 17, 1) and cheaper(128, 17, 1)
+        """The iterative solve wherever there is a system (docs/gpa.md); a named solve as named."""
+        assert gi.solve_method(2, 17, "auto", 256) == gi.solve_method(128, 100, "auto", 1) == "iterative"
+        assert gi.solve_method(1, 17, "auto", 256) == "dense"  # no system: nothing to iterate on
         assert gi.solve_method(8, 17, "structured", 256) == "structured"
         assert gi.solve_method(128, 17, "dense", 256) == "dense"
         with pytest.raises(ValueError, match="method must be"):
@@ -172,16 +197,17 @@ def _all_outputs_loss(seed, F, P):
 class TestGradients:
     @pytest.mark.parametrize("weights", ["none", "zeros"])
     @pytest.mark.parametrize("center", [True, False])
-    def test_structured_and_dense_give_the_same_gradient(self, weights, center, monkeypatch):
+    def test_every_solve_gives_the_same_gradient(self, weights, center, monkeypatch):
         S, w, _ = converged(3, 40, 9, seed=21, weights=weights, center=center)
         loss = _all_outputs_loss(0, 40, 9)
         grads = {}
-        for name in ("dense", "structured"):
+        for name in ("dense", "structured", "iterative"):
             monkeypatch.setattr(gi, "SOLVE_METHOD", name)
             x = S.clone().requires_grad_()
             result = procrustes.gpa(x, w, center=center, backward="implicit", **TIGHT)
             (grads[name],) = torch.autograd.grad(loss(result), x)
-        assert (grads["structured"] - grads["dense"]).norm() <= 1e-10 * grads["dense"].norm()
+        for name in ("structured", "iterative"):
+            assert (grads[name] - grads["dense"]).norm() <= 1e-10 * grads["dense"].norm()
 
     @both_methods
     @pytest.mark.parametrize("weights", ["none", "zeros"])

@@ -1,6 +1,6 @@
 """The compiled implicit backward (op gpa_implicit_backward, csrc/core/gpa_implicit.h) against
 the torch code it replaces (procrustes.gpa_implicit.torch_backward): parity over weights, masks,
-centring, cotangent subsets and frame counts, both compiled solves and their fallback, extreme
+centring, cotangent subsets and frame counts, the three compiled solves and their fallback, extreme
 scales, non-finite and degenerate sequences, and the SIMD builds (docs/gpa.md, "implicit")."""
 import os
 import subprocess
@@ -23,7 +23,8 @@ pytestmark = pytest.mark.skipif(not _library.serves_compiled(gi.COMPILED_OP, tor
 F64 = torch.float64
 TIGHT = dict(tol=1e-24, max_iter=3000)
 OP = torch.ops.procrustes.gpa_implicit_backward
-SOLVES = {"auto": 0, "dense": 1, "structured": 2}
+SOLVES = {"auto": 0, "dense": 1, "structured": 2, "iterative": 3}
+CODES = {"dense": 1, "structured": 2, "iterative": 3}
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -56,16 +57,16 @@ class TestParity:
     @pytest.mark.parametrize("F", [1, 2, 3, 32])
     @pytest.mark.parametrize("weights", ["none", "positive", "zeros"])
     @pytest.mark.parametrize("center", [True, False])
-    @pytest.mark.parametrize("solve", ["dense", "structured"])
+    @pytest.mark.parametrize("solve", ["dense", "structured", "iterative"])
     def test_float64_matches_the_torch_code(self, F, weights, center, solve):
         w, fixed, grads = problem(3, F, 7, seed=F, weights=weights, center=center)
         grad_S, solved = compiled(w, fixed, grads, center, solve)
-        assert solved.tolist() == [1 if solve == "dense" or F == 1 else 2] * 3
+        assert solved.tolist() == [1 if F == 1 else CODES[solve]] * 3
         assert relative(grad_S, reference(w, fixed, grads, center)) < 1e-11
 
     @settings(max_examples=25, deadline=None)
     @given(present=st.lists(st.booleans(), min_size=4, max_size=4), weights=st.sampled_from(["none", "zeros"]),
-           center=st.booleans(), F=st.integers(2, 9), solve=st.sampled_from(["auto", "dense", "structured"]),
+           center=st.booleans(), F=st.integers(2, 9), solve=st.sampled_from(list(SOLVES)),
            seed=st.integers(0, 2**16))
     def test_any_subset_of_cotangents(self, present, weights, center, F, solve, seed):
         w, fixed, grads = problem(2, F, 6, seed=seed, weights=weights, center=center)
@@ -88,9 +89,33 @@ class TestParity:
         assert relative(grad_S.double(), expected) < 1e-4
 
     def test_the_auto_solve_follows_the_measured_rule(self):
-        for F, code in ((8, 1), (16, 1), (32, 2), (64, 2)):
-            w, fixed, grads = problem(1, F, 17, seed=F, deformation=0.1)
+        """The iterative solve, the cheapest measured at every shape (docs/gpa.md), wherever
+        there is a system; F = 1 has none (reported as dense)."""
+        for F, P, code in ((1, 17, 1), (2, 3, 3), (8, 17, 3), (32, 17, 3), (64, 100, 3)):
+            w, fixed, grads = problem(1, F, P, seed=F, deformation=0.1)
             assert compiled(w, fixed, grads, True)[1].tolist() == [code]
+
+    @pytest.mark.parametrize("case", ["unrelated shapes", "heavy deformation, missing points", "weights 1e-12..1"])
+    def test_iterative_solve_on_hard_problems(self, case):
+        """Far from the benchmark's mild deformation the iterative solve takes more steps (some
+        60 for unrelated shapes) but still answers, within its step budget, with the dense
+        answer."""
+        if case == "unrelated shapes":
+            seqs = gpa_sequences(2, 200, 17, seed=3, deformation=1.0, shared_shape=False)
+            w = None
+        elif case == "heavy deformation, missing points":
+            seqs = gpa_sequences(2, 60, 12, seed=4, deformation=3.0, missing=0.4)
+            w = seqs.weights
+        else:
+            seqs = gpa_sequences(2, 60, 12, seed=5, deformation=1.0)
+            w = 10 ** (-12 * torch.rand(2, 60, 12, dtype=F64, generator=torch.Generator().manual_seed(1)))
+        r = procrustes.gpa(seqs.S, w, **TIGHT)
+        fixed = (r.aligned, r.rotations, r.translations, r.mean)
+        g = torch.Generator().manual_seed(9)
+        grads = [torch.randn(x.shape, generator=g, dtype=F64) for x in fixed]
+        grad_S, solved = compiled(w, fixed, grads, True, "iterative")
+        assert solved.tolist() == [3, 3]
+        assert relative(grad_S, reference(w, fixed, grads, True)) < 1e-9
 
     def test_through_gpa_matches_the_torch_path(self, monkeypatch):
         seqs = gpa_sequences(3, 30, 8, seed=4, missing=0.2)
@@ -117,7 +142,7 @@ class TestMasksAndIsolation:
         ga = torch.randn(r.aligned.shape, generator=g, dtype=F64).masked_fill((seqs.weights == 0)[..., None], 0.0)
         grads = [ga, torch.randn(r.rotations.shape, generator=g, dtype=F64), None, torch.randn(r.mean.shape, dtype=F64)]
         fixed = (r.aligned, r.rotations, r.translations, r.mean)
-        for solve in ("dense", "structured"):
+        for solve in CODES:
             grad_S, solved = compiled(seqs.weights, fixed, grads, True, solve)
             assert bool(solved.all()) and torch.isfinite(grad_S).all()
             assert relative(grad_S, reference(seqs.weights, fixed, grads, True)) < 1e-11
@@ -138,7 +163,7 @@ class TestMasksAndIsolation:
         aligned = fixed[0].clone()
         aligned[1, 3, 2, 0] = float("nan")
         grad_S, solved = compiled(w, (aligned,) + fixed[1:], grads, True)
-        assert solved.tolist() == [2, 0, 2, 2]  # unsolved: the Python code redoes it
+        assert solved.tolist() == [3, 0, 3, 3]  # unsolved: the Python code redoes it
         assert torch.isnan(grad_S[1]).all()
         assert torch.equal(grad_S[[0, 2, 3]], clean[[0, 2, 3]])
         alone = compiled(w, [x[2:3] for x in fixed], [g[2:3] for g in grads], True)[0]
@@ -154,8 +179,9 @@ class TestMasksAndIsolation:
         assert torch.isfinite(grad).all()
         fixed = tuple(v.detach() for v in (r.aligned, r.rotations, r.translations, r.mean))
         grads = [2 * fixed[0], None, None, torch.ones_like(fixed[3])]
-        torch.testing.assert_close(compiled(None, fixed, grads, True, "structured")[0],
-                                   reference(None, fixed, grads, True), rtol=1e-11, atol=1e-12)
+        for solve in ("structured", "iterative"):
+            torch.testing.assert_close(compiled(None, fixed, grads, True, solve)[0],
+                                       reference(None, fixed, grads, True), rtol=1e-11, atol=1e-12)
 
     def test_collinear_frames_are_damped_and_finite(self):
         """A collinear frame's rotation about its line is undetermined: only the shift bounds it,
@@ -169,7 +195,7 @@ class TestMasksAndIsolation:
         g = torch.Generator().manual_seed(2)
         grads = [torch.randn(x.shape, generator=g, dtype=F64) for x in fixed]
         expected = reference(None, fixed, grads, True)
-        for solve in ("dense", "structured"):
+        for solve in CODES:
             grad_S, solved = compiled(None, fixed, grads, True, solve)
             assert bool(solved.all()) and torch.isfinite(grad_S).all()
             assert relative(grad_S, expected) < 1e-6  # the conditioning of the damped direction
@@ -202,8 +228,9 @@ class TestScales:
 class TestFallback:
     def test_indefinite_items_fall_back_as_in_the_torch_code(self):
         """Not fixed points (one GPA iteration of a strongly deforming sequence; random points):
-        the systems are indefinite, so neither compiled solve can factor them (the capacitance
-        is positive definite exactly when the system is, docs/gpa.md). The op leaves them
+        the systems are indefinite, so no compiled solve can vouch for them (the capacitance
+        is positive definite exactly when the system is, docs/gpa.md; the iterative solve meets
+        negative curvature or does not converge, and falls back to those). The op leaves them
         unsolved (NaN, status 0) and the backward redoes those, and only those, with the torch
         code, whose LU fallback answers; the converged item keeps the compiled answer."""
         _, good, _ = problem(1, 30, 5, seed=13)
@@ -214,7 +241,7 @@ class TestFallback:
         fixed = [torch.cat(parts) for parts in zip(good, (early.aligned, early.rotations, early.translations,
                                                           early.mean), rand)]
         grads = [torch.randn(x.shape, generator=g, dtype=F64) for x in fixed]
-        for solve in ("auto", "dense", "structured"):
+        for solve in SOLVES:
             grad_S, solved = compiled(None, fixed, grads, True, solve)
             assert solved.tolist()[1:] == [0, 0] and torch.isnan(grad_S[1:]).all()
         full = gi.backward_vjp(None, *fixed, *grads, True)
@@ -226,7 +253,7 @@ class TestFallback:
     def test_direct_calls_get_the_contract_errors(self):
         w, (a, R, t, m), grads = problem(1, 3, 4, seed=0)
         with pytest.raises(ValueError, match="solve must be 0"):
-            OP(a, w, R, t, m, *grads, True, 3)
+            OP(a, w, R, t, m, *grads, True, 4)
         with pytest.raises(ValueError, match=r"mean must have shape \(1, 4, 3\)"):
             OP(a, w, R, t, m[:, :3], *grads, True, 0)
 
@@ -265,7 +292,7 @@ def _gradients():
     for dtype in (F64, torch.float32):
         for F in (2, 9, 33):
             w, fixed, grads = problem(3, F, 11, seed=F, weights="zeros", dtype=dtype)
-            for solve in ("dense", "structured"):
+            for solve in ("dense", "structured", "iterative"):
                 out[f"{dtype} {F} {solve}"] = compiled(w, fixed, grads, True, solve)[0]
     return out
 

@@ -6,12 +6,14 @@
 // Everything runs in double whatever the storage dtype, on the points times one exact power
 // of two (exact_scale.h), so that the system, quadratic in the points, neither over- nor
 // underflows. The gauge-reduced system H lambda = -u (H = -A^T, frames 2..F) is solved
+//   - iterative: conjugate gradients preconditioned by H's 3x3 diagonal blocks, O(F P) per
+//     iteration, iterations independent of F (falls back to a direct solve when it stalls);
 //   - structured: Woodbury on the 3P-dimensional coupling through the mean, O(F P^2 + P^3);
 //   - dense: Cholesky of the assembled (3F-3)^2 system, O(F^2 P + F^3);
-// both shifted by eps = SOLVE_DAMPING |H|_F and refined once against the unshifted system, as
-// the Python code does. The status says which solve answered, or that neither could vouch for
-// the sequence (the structured solve's rule, or the dense Cholesky failing, or a non-finite
-// input): the caller then solves it with the Python code (its LU fallback included).
+// all shifted by eps = SOLVE_DAMPING |blockdiag(H)|_F and refined once against the unshifted
+// system, as the Python code does. The status says which solve answered, or that none could
+// vouch for the sequence (the structured solve's rule, or the dense Cholesky failing, or a
+// non-finite input): the caller then solves it with the Python code (its LU fallback included).
 //
 // Matrices live in caller-owned scratch, row-major with rows padded to kImplicitPad doubles;
 // symmetric ones hold their upper triangle. The inner loops run over contiguous rows from a
@@ -32,40 +34,64 @@
 namespace procrustes {
 namespace core {
 
-// procrustes/gpa_implicit.py's SOLVE_DAMPING and WOODBURY_BACKWARD_ERROR.
+// procrustes/gpa_implicit.py's SOLVE_DAMPING, BACKWARD_ERROR, ITERATIVE_TOLERANCE and
+// ITERATIVE_MAX_STEPS.
 constexpr double kImplicitDamping = 1e-7;
-constexpr double kWoodburyBackwardError = 1e-12;
+constexpr double kImplicitBackwardError = 1e-12;
+constexpr double kIterativeTolerance = 1e-16;
+constexpr int kIterativeMaxSteps = 100;
 constexpr int64_t kImplicitPad = 4;  // doubles: an AVX2 vector, two SSE2 ones
 static_assert(kImplicitPad == 4, "the partial sums and panels below are written out for four lanes");
 
 // The op's `solve` argument, and (as kImplicitUnsolved/Dense/Structured) what answered.
-enum ImplicitSolve : int { kImplicitAuto = 0, kImplicitDense = 1, kImplicitStructured = 2 };
-enum ImplicitStatus : int { kImplicitUnsolved = 0, kImplicitSolvedDense = 1, kImplicitSolvedStructured = 2 };
+enum ImplicitSolve : int { kImplicitAuto = 0, kImplicitDense = 1, kImplicitStructured = 2, kImplicitIterative = 3 };
+enum ImplicitStatus : int {
+  kImplicitUnsolved = 0,
+  kImplicitSolvedDense = 1,
+  kImplicitSolvedStructured = 2,
+  kImplicitSolvedIterative = 3
+};
 
 PROCRUSTES_HD int64_t implicit_padded(int64_t n) { return (n + kImplicitPad - 1) / kImplicitPad * kImplicitPad; }
 
-// Multiply-adds per sequence of the two solves (n = F - 1 solved frames, Q = 3P): the
-// structured one forms the Q x Q Gram T (n Q^2 / 2) and capacitance (3 n Q^2 / 2) and factors
-// it (Q^3 / 6); the dense one forms the 3n x 3n Gram (P (3n)^2 / 2) and factors it
-// ((3n)^3 / 6). The other work (O(n P)) is common to both. The structured solve's run about
-// 30 % faster (all of them in the packed rank updates): with that factor the rule reproduces
-// the measured crossovers (1 thread, AVX2, B = 256): F = 25 for P = 17, 11 for P = 5, 60 for P = 50.
+// Multiply-adds per sequence of the direct solves (n = F - 1 solved frames, Q = 3P): the
+// structured one forms the capacitance (3 n Q^2 / 2) and factors it (Q^3 / 6); the dense one
+// forms the 3n x 3n Gram (P (3n)^2 / 2) and factors it ((3n)^3 / 6). The other work (O(n P))
+// is common to both. The structured solve's run about 30 % faster (all of them in the packed
+// rank updates).
 PROCRUSTES_HD bool implicit_structured_is_cheaper(int64_t F, int64_t P) {
   const double n = static_cast<double>(F - 1), Q = 3.0 * static_cast<double>(P), N = 3.0 * n;
-  return 0.7 * (2.0 * n * Q * Q + Q * Q * Q / 6.0) < 0.5 * static_cast<double>(P) * N * N + N * N * N / 6.0;
+  return 0.7 * (1.5 * n * Q * Q + Q * Q * Q / 6.0) < 0.5 * static_cast<double>(P) * N * N + N * N * N / 6.0;
+}
+
+PROCRUSTES_HD int implicit_direct_solve(int64_t F, int64_t P) {
+  return implicit_structured_is_cheaper(F, P) ? kImplicitStructured : kImplicitDense;
+}
+
+// The iterative solve costs O(n P) per step, and on converged problems it takes 10 to 60 steps
+// (two solves together) whatever F. Measured on the op (1 thread, AVX2, deformation 0.3) it is
+// the cheapest solve at every shape tried, P = 3 to 100 and F = 3 to 128 (docs/gpa.md), so
+// "auto" picks it wherever there is a system to solve; where it stalls, the direct solve takes
+// over.
+PROCRUSTES_HD bool implicit_iterative_is_cheaper(int64_t F, int64_t P) {
+  (void)P;
+  return F > 1;
 }
 
 PROCRUSTES_HD int implicit_pick_solve(int solve, int64_t F, int64_t P) {
   if (solve != kImplicitAuto) return solve;
-  return implicit_structured_is_cheaper(F, P) ? kImplicitStructured : kImplicitDense;
+  return implicit_iterative_is_cheaper(F, P) ? kImplicitIterative : implicit_direct_solve(F, P);
 }
 
-// The matrix scratch of a solve, in doubles: the structured one's Q x Q capacitance (Q = 3P;
-// it holds the Gram T first), or the dense one's P x 3n transpose of b and 3n x 3n system.
+// The matrix scratch of a solve, in doubles: the structured one's Q x Q capacitance (Q = 3P),
+// or the dense one's P x 3n transpose of b and 3n x 3n system; the iterative one needs none
+// but keeps its direct fallback's.
 PROCRUSTES_HD int64_t implicit_matrix_doubles(int64_t F, int64_t P, int solve) {
   const int64_t n = F - 1;
   if (n <= 0) return 0;
-  if (implicit_pick_solve(solve, F, P) == kImplicitStructured) return 3 * P * implicit_padded(3 * P);
+  int picked = implicit_pick_solve(solve, F, P);
+  if (picked == kImplicitIterative) picked = implicit_direct_solve(F, P);
+  if (picked == kImplicitStructured) return 3 * P * implicit_padded(3 * P);
   return (P + 3 * n) * implicit_padded(3 * n);
 }
 
@@ -101,11 +127,14 @@ struct ImplicitScratch {
   double* g_c;         // F*3    dL/dc from the translations
   double* W_frame;     // F
   double* Delta;       // n*9    the diagonal blocks of H before the coupling
+  double* H_diag;      // n*9    the diagonal blocks of H: Delta_i - (c_i I - E_i)
   double* Linv;        // n*6    L_i^{-1} of sym(Delta_i) + eps I = L_i L_i^T
   double* lam0;        // n*3
   double* y;           // n*3
   double* r;           // n*3
   double* x;           // n*3
+  double* step;        // n*3    the iterative solve's search direction
+  double* image;       // n*3    and its image under the system
   double* tq;          // Qp     a vector of the coupling space
   double* inv_diag;    // max(Qp, 3n)  1 / the pivots of the Cholesky factor
   double* zx;          // 12*Qp  the rows of Z_i for four frames
@@ -137,11 +166,14 @@ PROCRUSTES_HD int64_t implicit_scratch_at(double* base, double* matrix, int64_t 
   s.g_c = implicit_take(base, at, 3 * F);
   s.W_frame = implicit_take(base, at, F);
   s.Delta = implicit_take(base, at, 9 * n);
+  s.H_diag = implicit_take(base, at, 9 * n);
   s.Linv = implicit_take(base, at, 6 * n);
   s.lam0 = implicit_take(base, at, 3 * n);
   s.y = implicit_take(base, at, 3 * n);
   s.r = implicit_take(base, at, 3 * n);
   s.x = implicit_take(base, at, 3 * n);
+  s.step = implicit_take(base, at, 3 * n);
+  s.image = implicit_take(base, at, 3 * n);
   s.tq = implicit_take(base, at, Qp);
   s.inv_diag = implicit_take(base, at, Qp > 3 * n ? Qp : 3 * n);
   s.zx = implicit_take(base, at, 12 * Qp);
@@ -383,43 +415,11 @@ PROCRUSTES_HD void implicit_residual(const ImplicitScratch& s, int64_t n, int64_
 // the solves of H lambda = -u on frames 2..F
 // ---------------------------------------------------------------------------------------------
 
-// The norms of H's diagonal blocks that the structured shift needs besides T (docs/gpa.md,
-// "The same shift"), accumulated over the solved frames.
-struct ImplicitBlockNorms {
-  double diagonal = 0.0;  // sum_i |Delta_i - (c_i I - E_i)|^2
-  double sum_c2 = 0.0;    // sum_i c_i^2, c_i = tr E_i
-  double sum_E2 = 0.0;    // sum_i |E_i|^2, E_i = sum_p b_ip b_ip^T
-};
-
-// The shift eps = SOLVE_DAMPING |H|_F, with |H|_F from the blocks of the structure
-// (docs/gpa.md, "The same shift"): T = sum_i vec(b_i) vec(b_i)^T (upper triangle, in `matrix`)
-// gives |K|^2 = |T|^2 and G_pq = sum_x T[(x,p),(x,q)].
-PROCRUSTES_HD double implicit_structured_norm(const ImplicitScratch& s, int64_t n, int64_t P,
-                                              const ImplicitBlockNorms& norms, double* __restrict__ T) {
-  const int64_t Q = 3 * P, Qp = implicit_padded(Q);
-  for (int64_t k = 0; k < Q * Qp; ++k) T[k] = 0.0;
-  for (int64_t i0 = 0; i0 < n; i0 += 4) {  // T += sum_i vec(b_i) vec(b_i)^T, four frames at a time
-    for (int f = 0; f < 4; ++f)
-      for (int64_t c = 0; c < Qp; ++c)
-        s.zx[implicit_packed<4>(f, c)] = (i0 + f < n && c < Q) ? s.b[3 * P * (i0 + f) + c] : 0.0;
-    implicit_rank_update_packed<4, false>(T, Q, Qp, Qp, s.zx);
-  }
-  double K2 = 0.0;
-  for (int64_t j = 0; j < Q; ++j) {
-    const double* row = T + j * Qp;
-    K2 += row[j] * row[j];
-    double off = 0.0;
-    for (int64_t k = j + 1; k < Q; ++k) off += row[k] * row[k];
-    K2 += 2.0 * off;
-  }
-  double G2 = 0.0;
-  for (int64_t p = 0; p < P; ++p)
-    for (int64_t q = p; q < P; ++q) {
-      const double g = T[p * Qp + q] + T[(P + p) * Qp + P + q] + T[(2 * P + p) * Qp + 2 * P + q];
-      G2 += (p == q ? 1.0 : 2.0) * g * g;
-    }
-  const double off_diagonal = K2 + G2 - norms.sum_c2 - norms.sum_E2;
-  return std::sqrt(norms.diagonal + (off_diagonal > 0.0 ? off_diagonal : 0.0));
+// The shift eps = SOLVE_DAMPING |blockdiag(H)|_F (the same in every solve; docs/gpa.md, "The
+// shift"), from the squared norm of the diagonal blocks that the frame pass accumulates.
+PROCRUSTES_HD double implicit_shift(double diagonal_norm) {
+  return kImplicitDamping * (diagonal_norm > std::numeric_limits<double>::min() ? diagonal_norm
+                                                                                 : std::numeric_limits<double>::min());
 }
 
 // x = (Delta_s - V V^T)^{-1} r by Woodbury: y = N r, x = y + N V S^{-1} V^T y.
@@ -438,17 +438,16 @@ PROCRUSTES_HD void implicit_woodbury_solve(const ImplicitScratch& s, int64_t n, 
 
 // lambda from the structured solve; false where it cannot vouch for it (procrustes/
 // gpa_implicit.py, structured_solve: a 3x3 block or the capacitance not positive definite, the
-// backward error of the first solve above kWoodburyBackwardError, a non-finite value).
-PROCRUSTES_HD bool implicit_structured(const ImplicitScratch& s, int64_t n, int64_t P, const ImplicitBlockNorms& norms) {
+// backward error of the first solve above kImplicitBackwardError, a non-finite value).
+// `norm_H` is |blockdiag(H)|_F, the scale of the shift and of the backward error.
+PROCRUSTES_HD bool implicit_structured(const ImplicitScratch& s, int64_t n, int64_t P, double norm_H) {
   const int64_t Q = 3 * P, Qp = implicit_padded(Q);
   double* __restrict__ S = s.matrix;
-  const double norm_H = implicit_structured_norm(s, n, P, norms, S);
-  const double eps = kImplicitDamping * (norm_H > std::numeric_limits<double>::min() ? norm_H
-                                                                                     : std::numeric_limits<double>::min());
+  const double eps = implicit_shift(norm_H);
   if (!std::isfinite(eps)) return false;
   for (int64_t k = 0; k < Q * Qp; ++k) S[k] = 0.0;
   for (int64_t j = 0; j < Q; ++j) S[j * Qp + j] = 1.0;
-  for (int64_t k = 0; k < 12 * Qp; ++k) s.zx[k] = 0.0;  // the padding columns stay 0 (T's packing rewrote them)
+  for (int64_t k = 0; k < 12 * Qp; ++k) s.zx[k] = 0.0;  // the padding columns stay 0
   for (int64_t i0 = 0; i0 < n; i0 += 4) {
     const int frames = static_cast<int>(n - i0 < 4 ? n - i0 : 4);
     for (int f = 0; f < frames; ++f) {
@@ -515,14 +514,14 @@ PROCRUSTES_HD bool implicit_structured(const ImplicitScratch& s, int64_t n, int6
     lam[k] = s.lam0[k] - s.x[k];
     finite = finite && std::isfinite(lam[k]);
   }
-  const double bound = kWoodburyBackwardError * (norm_H * std::sqrt(implicit_sq(s.lam0, n)) + std::sqrt(implicit_sq(u, n)));
+  const double bound = kImplicitBackwardError * (norm_H * std::sqrt(implicit_sq(s.lam0, n)) + std::sqrt(implicit_sq(u, n)));
   return finite && std::sqrt(factored2) <= bound;
 }
 
 // lambda from the dense solve (procrustes/gpa_implicit.py, _dense_solve of
 // negated_gauge_reduced_system): the lower triangle of H + eps I factored (held as the upper
 // triangle of its transpose), one refinement step; false where that Cholesky fails.
-PROCRUSTES_HD bool implicit_dense(const ImplicitScratch& s, int64_t n, int64_t P) {
+PROCRUSTES_HD bool implicit_dense(const ImplicitScratch& s, int64_t n, int64_t P, double norm_H) {
   const int64_t N = 3 * n, Np = implicit_padded(N);
   double* __restrict__ bt = s.matrix;       // P x Np: bt[p][(i, x)] = b_ip,x
   double* __restrict__ H = bt + P * Np;     // N x Np
@@ -544,7 +543,6 @@ PROCRUSTES_HD bool implicit_dense(const ImplicitScratch& s, int64_t n, int64_t P
   }
   // Blocks (i, k), i <= k, of G hold sum_p b_ip b_kp^T; H's block (k, i) is sum_p b_ip b_kp^T -
   // (b_ip . b_kp) I (+ Delta_k for k = i), and its transpose is what is factored there.
-  double norm2 = 0.0;
   for (int64_t i = 0; i < n; ++i)
     for (int64_t k = i; k < n; ++k) {
       double G[9];
@@ -557,16 +555,11 @@ PROCRUSTES_HD bool implicit_dense(const ImplicitScratch& s, int64_t n, int64_t P
         for (int y = 0; y < 3; ++y) blk[3 * x + y] = G[3 * x + y] - (x == y ? tr : 0.0);
       if (k == i)
         for (int q = 0; q < 9; ++q) blk[q] += s.Delta[9 * i + q];
-      double sq = 0.0;
-      for (int q = 0; q < 9; ++q) sq += blk[q] * blk[q];
-      norm2 += (k == i ? 1.0 : 2.0) * sq;
       for (int x = 0; x < 3; ++x)  // the upper triangle of H^T: H^T[(i, y), (k, x)] = H[(k, x), (i, y)]
         for (int y = 0; y < 3; ++y)
           if (k != i || y <= x) H[(3 * i + y) * Np + 3 * k + x] = blk[3 * x + y];
     }
-  const double norm_H = std::sqrt(norm2);
-  const double eps = kImplicitDamping * (norm_H > std::numeric_limits<double>::min() ? norm_H
-                                                                                     : std::numeric_limits<double>::min());
+  const double eps = implicit_shift(norm_H);
   for (int64_t j = 0; j < N; ++j) H[j * Np + j] += eps;
   if (!implicit_cholesky_upper(H, N, Np, s.inv_diag)) return false;
   for (int64_t k = 0; k < N; ++k) s.lam0[k] = -s.u[3 + k];
@@ -575,6 +568,113 @@ PROCRUSTES_HD bool implicit_dense(const ImplicitScratch& s, int64_t n, int64_t P
   implicit_cholesky_solve(H, s.inv_diag, N, Np, s.r);
   for (int64_t k = 0; k < N; ++k) s.lam[3 + k] = s.lam0[k] - s.r[k];
   return true;
+}
+
+// out = (sym(Delta) + eps I - V V^T) x: the system the iterative solve works on, the one the
+// structured solve factors.
+PROCRUSTES_HD void implicit_apply_shifted(const ImplicitScratch& s, int64_t n, int64_t P, double eps, const double* x,
+                                          double* out) {
+  implicit_coupled(s, n, P, x, out);
+  for (int64_t i = 0; i < n; ++i) {
+    const double* D = s.Delta + 9 * i;
+    const double* l = x + 3 * i;
+    for (int r = 0; r < 3; ++r) {
+      double sym = 0.0;
+      for (int c = 0; c < 3; ++c) sym += (0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0)) * l[c];
+      out[3 * i + r] = sym - out[3 * i + r];
+    }
+  }
+}
+
+// x = (sym(Delta) + eps I - V V^T)^{-1} rhs by conjugate gradients from x = 0, preconditioned by
+// the system's 3x3 diagonal blocks (their inverse factors in s.Linv). Stops once the updated
+// residual |rhs - A x| is at most stop + stop_x |x|; false where it is not within
+// kIterativeMaxSteps steps, or where a step finds the system not positive definite.
+PROCRUSTES_HD bool implicit_cg(const ImplicitScratch& s, int64_t n, int64_t P, double eps, const double* rhs,
+                               double* x, double stop, double stop_x) {
+  const int64_t N = 3 * n;
+  double* __restrict__ r = s.r;
+  double* __restrict__ z = s.y;
+  double* __restrict__ d = s.step;
+  double* __restrict__ q = s.image;
+  double rz = 0.0, rr = 0.0;
+  for (int64_t k = 0; k < N; ++k) x[k] = 0.0, r[k] = rhs[k], rr += rhs[k] * rhs[k];
+  if (std::sqrt(rr) <= stop) return true;
+  for (int64_t i = 0; i < n; ++i) implicit_put(implicit_apply_N(s.Linv + 6 * i, implicit_vec(r + 3 * i)), z + 3 * i);
+  for (int64_t k = 0; k < N; ++k) d[k] = z[k], rz += r[k] * z[k];
+  for (int step = 0; step < kIterativeMaxSteps; ++step) {
+    implicit_apply_shifted(s, n, P, eps, d, q);
+    const double curvature = implicit_dot(d, q, N);
+    if (!(curvature > 0.0) || !(rz > 0.0)) return false;
+    const double alpha = rz / curvature;
+    double xx = 0.0;
+    rr = 0.0;
+    for (int64_t k = 0; k < N; ++k) {
+      x[k] += alpha * d[k];
+      r[k] -= alpha * q[k];
+      xx += x[k] * x[k];
+      rr += r[k] * r[k];
+    }
+    if (!std::isfinite(rr)) return false;
+    if (std::sqrt(rr) <= stop + stop_x * std::sqrt(xx)) return true;
+    for (int64_t i = 0; i < n; ++i) implicit_put(implicit_apply_N(s.Linv + 6 * i, implicit_vec(r + 3 * i)), z + 3 * i);
+    const double rz_next = implicit_dot(r, z, N), beta = rz_next / rz;
+    rz = rz_next;
+    for (int64_t k = 0; k < N; ++k) d[k] = z[k] + beta * d[k];
+  }
+  return false;
+}
+
+// lambda from the iterative solve (procrustes/gpa_implicit.py, iterative_solve): conjugate
+// gradients on the system the structured solve factors, then the same refinement against the
+// unshifted system; false where it cannot vouch for lambda (a diagonal block not positive
+// definite, no convergence, the first solve's true backward error above kImplicitBackwardError,
+// a non-finite value). The caller then solves the sequence directly.
+PROCRUSTES_HD bool implicit_iterative(const ImplicitScratch& s, int64_t n, int64_t P, double norm_H) {
+  const int64_t N = 3 * n;
+  const double eps = implicit_shift(norm_H);
+  if (!std::isfinite(eps)) return false;
+  for (int64_t i = 0; i < n; ++i) {
+    const double* D = s.H_diag + 9 * i;
+    Mat3 Ds;
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) Ds(r, c) = 0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0);
+    if (!implicit_cholesky3(Ds, s.Linv + 6 * i)) return false;
+  }
+  const double* u = s.u + 3;  // frames 2..F
+  const double norm_u = std::sqrt(implicit_sq(u, n));
+  if (!std::isfinite(norm_u)) return false;  // else its infinite stopping bound would accept x = 0
+  for (int64_t k = 0; k < N; ++k) s.x[k] = -u[k];
+  if (!implicit_cg(s, n, P, eps, s.x, s.lam0, kIterativeTolerance * norm_u, kIterativeTolerance * norm_H)) return false;
+  // The true residuals, as in the structured solve: against the factored system (vouched for)
+  // and against the unshifted one (refined against).
+  implicit_coupled(s, n, P, s.lam0, s.x);
+  double factored2 = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    const double* D = s.Delta + 9 * i;
+    const double* l = s.lam0 + 3 * i;
+    for (int r = 0; r < 3; ++r) {
+      double full = 0.0, sym = 0.0;
+      for (int c = 0; c < 3; ++c) {
+        full += D[3 * r + c] * l[c];
+        sym += (0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0)) * l[c];
+      }
+      const double coupled = s.x[3 * i + r], ur = u[3 * i + r];
+      const double f = ur + sym - coupled;
+      factored2 += f * f;
+      s.x[3 * i + r] = ur + full - coupled;
+    }
+  }
+  const double scale = norm_H * std::sqrt(implicit_sq(s.lam0, n)) + norm_u;
+  if (!std::isfinite(scale) || !(std::sqrt(factored2) <= kImplicitBackwardError * scale)) return false;
+  double* lam = s.lam + 3;
+  if (!implicit_cg(s, n, P, eps, s.x, lam, kIterativeTolerance * scale, 0.0)) return false;
+  bool finite = true;
+  for (int64_t k = 0; k < N; ++k) {
+    lam[k] = s.lam0[k] - lam[k];
+    finite = finite && std::isfinite(lam[k]);
+  }
+  return finite;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -649,10 +749,12 @@ PROCRUSTES_HD void implicit_weights(const ImplicitInputs<T>& in, int64_t F, int6
 // / W_p (kept in `V`, null without cotangents of aligned and mean), u_i = sum_p a_ip x v_ip +
 // vee(G_R R^T - R G_R^T) + t_i x g_t,i, dL/dc_i = -R_i^T g_t,i and sum_p v_ip; for frames
 // 2..F also b (rows b[i][x][p]), Delta_i = tr(M_i) I - M_i^T with M_i = sum_p b_ip (sqrt(W_p)
-// m_p)^T, and (`norms` not null) the block norms.
+// m_p)^T, H's diagonal blocks H_ii = Delta_i - (c_i I - E_i) (E_i = sum_p b_ip b_ip^T, c_i =
+// tr E_i) and the sum of their squared norms, returned.
 template <typename T>
-PROCRUSTES_HD void implicit_frame_pass(const ImplicitInputs<T>& in, int64_t F, int64_t P, double down, bool center,
-                                       const ImplicitScratch& s, double* V, double* v_sum, ImplicitBlockNorms* norms) {
+PROCRUSTES_HD double implicit_frame_pass(const ImplicitInputs<T>& in, int64_t F, int64_t P, double down, bool center,
+                                         const ImplicitScratch& s, double* V, double* v_sum) {
+  double diagonal = 0.0;
   for (int64_t i = 0; i < F; ++i) {
     double* b0 = s.b + 3 * P * (i > 0 ? i - 1 : 0);  // written for frames 2..F only
     double* b1 = b0 + P;
@@ -721,19 +823,17 @@ PROCRUSTES_HD void implicit_frame_pass(const ImplicitInputs<T>& in, int64_t F, i
     double* D = s.Delta + 9 * (i - 1);
     for (int r = 0; r < 3; ++r)
       for (int c = 0; c < 3; ++c) D[3 * r + c] = (r == c ? tr : 0.0) - M[3 * c + r];
-    if (norms != nullptr) {
-      double Ef[9];
-      for (int r = 0; r < 3; ++r)
-        for (int c = r; c < 3; ++c) Ef[3 * r + c] = Ef[3 * c + r] = implicit_dot(rows[r], rows[c], P);
-      const double c = Ef[0] + Ef[4] + Ef[8];
-      for (int q = 0; q < 9; ++q) {
-        const double d = D[q] - (q % 4 == 0 ? c : 0.0) + Ef[q];
-        norms->diagonal += d * d;
-        norms->sum_E2 += Ef[q] * Ef[q];
-      }
-      norms->sum_c2 += c * c;
+    double Ef[9];
+    for (int r = 0; r < 3; ++r)
+      for (int c = r; c < 3; ++c) Ef[3 * r + c] = Ef[3 * c + r] = implicit_dot(rows[r], rows[c], P);
+    const double c = Ef[0] + Ef[4] + Ef[8];
+    double* Hd = s.H_diag + 9 * (i - 1);
+    for (int q = 0; q < 9; ++q) {
+      Hd[q] = D[q] - (q % 4 == 0 ? c : 0.0) + Ef[q];
+      diagonal += Hd[q] * Hd[q];
     }
   }
+  return diagonal;
 }
 
 // dL/dS_kp = R_k^T v_kp + w_kp (R_k^T (z_p + lambda_k x m_p) + h_k / W_k), with h_k (centring)
@@ -786,24 +886,36 @@ PROCRUSTES_HD void implicit_vjp(const ImplicitInputs<T>& in, int64_t F, int64_t 
 
 // dL/dS of one sequence into grad_S; the status says which solve answered, or kImplicitUnsolved
 // (grad_S then NaN) where the chosen solve could not vouch for it. `solve` is an ImplicitSolve;
-// kImplicitAuto picks the cheaper one.
+// kImplicitAuto picks the cheapest one. The iterative solve falls back to the cheaper direct
+// solve in the same call (the scratch holds its matrix); the status names the one that answered.
 template <typename T>
 PROCRUSTES_HD int gpa_implicit_sequence(const ImplicitInputs<T>& in, int64_t F, int64_t P, bool center, int solve,
                                         const ImplicitScratch& s, T* grad_S) {
   const int64_t n = F - 1;
-  const bool structured = n > 0 && implicit_pick_solve(solve, F, P) == kImplicitStructured;
+  const int picked = n > 0 ? implicit_pick_solve(solve, F, P) : kImplicitDense;
   const double down = implicit_down(in.aligned, in.w, F, P);
   implicit_weights(in, F, P, down, s);
   double* V = (in.g_aligned != nullptr || in.g_mean != nullptr) ? s.V : nullptr;
-  ImplicitBlockNorms norms;
-  implicit_frame_pass(in, F, P, down, center, s, V, s.v_sum, structured ? &norms : nullptr);
+  const double norm_H = std::sqrt(implicit_frame_pass(in, F, P, down, center, s, V, s.v_sum));
   for (int k = 0; k < 3; ++k) s.lam[k] = 0.0;
-  if (n > 0 && !(structured ? implicit_structured(s, n, P, norms) : implicit_dense(s, n, P))) {
+  int status = kImplicitSolvedDense;  // also for F = 1 (no solve)
+  if (n > 0) {
+    int direct = picked;
+    if (picked == kImplicitIterative) {
+      status = kImplicitSolvedIterative;
+      direct = implicit_iterative(s, n, P, norm_H) ? kImplicitIterative : implicit_direct_solve(F, P);
+    }
+    if (direct == kImplicitStructured)
+      status = implicit_structured(s, n, P, norm_H) ? kImplicitSolvedStructured : kImplicitUnsolved;
+    else if (direct == kImplicitDense)
+      status = implicit_dense(s, n, P, norm_H) ? kImplicitSolvedDense : kImplicitUnsolved;
+  }
+  if (status == kImplicitUnsolved) {
     fill_nan(grad_S, 3 * F * P);
     return kImplicitUnsolved;
   }
   implicit_vjp(in, F, P, center, s, V, s.v_sum, grad_S);
-  return structured ? kImplicitSolvedStructured : kImplicitSolvedDense;  // dense also for F = 1 (no solve)
+  return status;
 }
 
 }  // namespace core

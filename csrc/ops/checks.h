@@ -192,7 +192,8 @@ inline SequenceSizes check_gpa_implicit_backward(const char* op, const Tensor& a
   check_optional_sizes(op, "grad_R", grad_R, aligned, {n.B, n.F, 3, 3});
   check_optional_sizes(op, "grad_t", grad_t, aligned, {n.B, n.F, 3});
   check_optional_sizes(op, "grad_mean", grad_mean, aligned, {n.B, n.P, 3});
-  if (solve < 0 || solve > 2) fail(op, "solve must be 0 (auto), 1 (dense) or 2 (structured); got ", solve);
+  if (solve < 0 || solve > 3)
+    fail(op, "solve must be 0 (auto), 1 (dense), 2 (structured) or 3 (iterative); got ", solve);
   return n;
 }
 

@@ -4,12 +4,13 @@ rotations, translations, mean).
 
 Kernels: csrc/ops/cpu/gpa_implicit.cpp and csrc/ops/cuda/gpa_implicit.cu over
 csrc/core/gpa_implicit.h, in double whatever the dtype. The reference kernel is the torch code
-of ``procrustes.gpa_implicit`` (``torch_backward``). ``solve``: 0 picks the cheaper of the
-structured (Woodbury) and the dense solve per shape, 1 and 2 force one. Returns (grad_S,
-solved): solved (B,) int8 says per sequence which solve answered (2 structured, 1 dense; F = 1
-needs none and reads 1), or 0 where neither could vouch for it (an indefinite system, a
-non-finite input; the CUDA kernel also gives 0 where the structured solve fails, without trying
-the dense one): grad_S is NaN there and ``procrustes.gpa_implicit.backward_vjp`` redoes those
+of ``procrustes.gpa_implicit`` (``torch_backward``). ``solve``: 0 picks the cheapest of the
+iterative (conjugate gradients), structured (Woodbury) and dense solves per shape, 1, 2 and 3
+force the dense, structured or iterative one (the iterative one falls back to the cheaper direct
+one for a sequence it cannot vouch for). Returns (grad_S, solved): solved (B,) int8 says per
+sequence which solve answered (3 iterative, 2 structured, 1 dense; F = 1 needs none and reads 1),
+or 0 where none could vouch for it (an indefinite system, a non-finite input; the CUDA kernel
+also gives 0 where the structured solve fails, without trying the dense one): grad_S is NaN there and ``procrustes.gpa_implicit.backward_vjp`` redoes those
 sequences with the torch code. The reference kernel never leaves one unsolved and reports the
 solve torch's rule picks.
 
@@ -24,13 +25,14 @@ from .. import _library
 from ..gpa_implicit import solve_method, torch_backward
 from ._autograd import contiguous_outputs
 
-_METHODS = {0: "auto", 1: "dense", 2: "structured"}
-_SOLVED = {"dense": 1, "structured": 2}
+_METHODS = {0: "auto", 1: "dense", 2: "structured", 3: "iterative"}
+_SOLVED = {"dense": 1, "structured": 2, "iterative": 3}
 
 
 def reference_kernel(aligned, weights, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean, center, solve):
     if solve not in _METHODS:
-        raise ValueError(f"gpa_implicit_backward: solve must be 0 (auto), 1 (dense) or 2 (structured); got {solve}")
+        raise ValueError(
+            f"gpa_implicit_backward: solve must be 0 (auto), 1 (dense), 2 (structured) or 3 (iterative); got {solve}")
     B, F, P, _ = aligned.shape
     method = _METHODS[solve]
     with torch.no_grad():
@@ -86,7 +88,7 @@ def samples(device="cpu", dtype=torch.float64):
     w = torch.rand(2, 5, 6, generator=g, dtype=dtype).add(0.5)
     w[0, 2, 1] = 0.0
     out = []
-    for weights, center, solve in ((None, True, 0), (w, True, 1), (w, False, 2)):
+    for weights, center, solve in ((None, True, 0), (w, True, 1), (w, False, 2), (w, True, 3)):
         S, (aligned, R, t, _, mean, _, _) = _converged(g, 2, 5, 6, dtype, device, weights)
         grads = [torch.randn(x.shape, generator=g, dtype=dtype).to(device) for x in (aligned, R, t, mean)]
         if solve == 2:

@@ -1,6 +1,7 @@
 // CPU kernel of gpa_implicit_backward (csrc/core/gpa_implicit.h): sequences handed out one by
 // one (each is tens of microseconds of work), with scratch memory allocated once per task.
-// A sequence the structured solve cannot vouch for is solved densely here; one the dense
+// A sequence the structured solve cannot vouch for (tried after the iterative one where that
+// comes first) is solved densely here; one the dense
 // solve cannot factor either is reported unsolved (status 0) for the Python code to redo. The
 // core runs as compiled for AVX2 where gpa_implicit_avx2.cpp registered it (same results).
 #include <vector>
@@ -35,6 +36,8 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
                                                                    grad_mean_in, solve);
   const int64_t F = io.F, P = io.P;
   const int picked = core::implicit_pick_solve(static_cast<int>(solve), F, P);
+  // The last solve the core tries: the iterative one falls back to the cheaper direct one.
+  const int direct = picked == core::kImplicitIterative ? core::implicit_direct_solve(F, P) : picked;
   int8_t* solved = mutable_data<int8_t>(io.solved);
   dispatch_floating(io.aligned.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
@@ -62,7 +65,7 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
                                    at(gr_ptr, 9 * F, b),    at(gt_ptr, 3 * F, b),  at(gm_ptr, 3 * P, b)};
         core::implicit_scratch_at(common.data(), matrix.data(), F, P, s);
         int status = sequence(in, F, P, center, picked, s, gs_ptr + 3 * F * P * b);
-        if (status == core::kImplicitUnsolved && picked == core::kImplicitStructured) {
+        if (status == core::kImplicitUnsolved && direct == core::kImplicitStructured) {
           if (dense.empty()) dense.resize(core::implicit_matrix_doubles(F, P, core::kImplicitDense));
           s.matrix = dense.data();
           status = sequence(in, F, P, center, core::kImplicitDense, s, gs_ptr + 3 * F * P * b);
