@@ -247,12 +247,14 @@ def _conjugate_gradients(sys, apply_Ninv, rhs, stop, stop_x):
     """x with (Delta_s - V V^T) x = rhs (Delta_s shifted) for every item, by conjugate gradients
     from 0 preconditioned by ``apply_Ninv``; an item stops once its updated residual is at most
     stop + stop_x |x| (per item), and (x, converged) comes back after ITERATIVE_MAX_STEPS steps at
-    most. Stopped items are frozen, so each item's iterates are those of its own run."""
+    most. Stopped items are frozen, so each item's iterates are those of its own run. Also returns
+    each item's step count."""
     norm = lambda v: torch.linalg.vector_norm(v, dim=(-2, -1))  # noqa: E731
     x = torch.zeros_like(rhs)
     r = rhs.clone()
     done = norm(r) <= stop
     ok = torch.ones_like(done)
+    steps = torch.zeros(done.shape, dtype=torch.int64, device=done.device)
     z = apply_Ninv(r)
     d = z.clone()
     rz = (r * z).sum((-2, -1))
@@ -266,23 +268,26 @@ def _conjugate_gradients(sys, apply_Ninv, rhs, stop, stop_x):
         alpha = torch.where(live[:, 0, 0], rz / torch.where(curvature > 0, curvature, 1.0), 0.0)[:, None, None]
         x = torch.where(live, x + alpha * d, x)
         r = torch.where(live, r - alpha * q, r)
+        steps += live[:, 0, 0]
         done = done | (live[:, 0, 0] & (norm(r) <= stop + stop_x * norm(x)))
         z = apply_Ninv(r)
         rz_next = (r * z).sum((-2, -1))
         beta = torch.where(rz != 0, rz_next / torch.where(rz != 0, rz, 1.0), 0.0)[:, None, None]
         rz = rz_next
         d = z + beta * d
-    return x, done & ok & torch.isfinite(x).all(-1).all(-1)
+    return x, done & ok & torch.isfinite(x).all(-1).all(-1), steps
 
 
-def iterative_solve(a, m, w, W_point, u):
+def iterative_solve(a, m, w, W_point, u, *, return_steps: bool = False):
     """(lambda, ok): the gauge-reduced solve of structured_solve by conjugate gradients, O(F P)
     per step (docs/gpa.md, "implicit", "Iterative solve"): on the same shifted symmetric system,
     preconditioned by its 3x3 diagonal blocks (sym(H_ii) + eps I, closed-form Cholesky), to a
     residual of ITERATIVE_TOLERANCE (|blockdiag(H)|_F |lambda| + |u|), then the same refinement
     step against the unshifted system. ok is False for an item it cannot vouch for (a diagonal
     block not positive definite, no convergence within ITERATIVE_MAX_STEPS steps, a true backward
-    error above BACKWARD_ERROR, non-finite values); the caller solves those items directly."""
+    error above BACKWARD_ERROR, non-finite values); the caller solves those items directly.
+    With ``return_steps`` also the steps each item took, both solves together (the benchmark
+    benchmarks/implicit_iterations.py reports them)."""
     sys = _Coupling(a, m, w, W_point, u)
     entries, ok = _cholesky3(0.5 * (sys.H_diag + sys.H_diag.mT) + sys.eps[:, None, None, None] * sys.eye3)
     ok = ok.all(-1)
@@ -291,16 +296,17 @@ def iterative_solve(a, m, w, W_point, u):
     apply_Ninv = lambda r: _matvec3(N, r)  # noqa: E731
     norm = lambda v: torch.linalg.vector_norm(v, dim=(-2, -1))  # noqa: E731
     norm_u = norm(u)
-    lam0, converged = _conjugate_gradients(sys, apply_Ninv, -u, ITERATIVE_TOLERANCE * norm_u,
-                                           ITERATIVE_TOLERANCE * sys.norm_H)
+    lam0, converged, steps = _conjugate_gradients(sys, apply_Ninv, -u, ITERATIVE_TOLERANCE * norm_u,
+                                                  ITERATIVE_TOLERANCE * sys.norm_H)
     residual, factored = sys.residuals(u, lam0)
     scale = sys.norm_H * norm(lam0) + norm_u
     # A non-finite u or lambda makes the stopping bounds infinite, which x = 0 would meet.
     ok = ok & converged & sys.vouched(u, lam0, factored) & torch.isfinite(scale)
-    correction, converged = _conjugate_gradients(sys, apply_Ninv, residual, ITERATIVE_TOLERANCE * scale,
-                                                 torch.zeros_like(scale))
+    correction, converged, refinement_steps = _conjugate_gradients(sys, apply_Ninv, residual,
+                                                                   ITERATIVE_TOLERANCE * scale, torch.zeros_like(scale))
     lam = lam0 - correction
-    return lam, ok & converged & torch.isfinite(lam).all(-1).all(-1)
+    ok = ok & converged & torch.isfinite(lam).all(-1).all(-1)
+    return (lam, ok, steps + refinement_steps) if return_steps else (lam, ok)
 
 
 STRUCTURED_CHUNK_BYTES = 6 * 2**20
