@@ -17,6 +17,22 @@ def check_floating_tensor(x, name: str, fn: str) -> None:
         )
 
 
+def check_weights_tensor(w, fn: str, name: str = "weights") -> None:
+    """Weights are floating-point, or a boolean mask (True = keep, False = a zero weight)."""
+    if isinstance(w, torch.Tensor) and w.dtype == torch.bool:
+        return
+    if isinstance(w, torch.Tensor) and w.dtype not in FLOATING_DTYPES:
+        raise TypeError(f"{fn}: {name} must be a floating-point tensor or a boolean mask; got {w.dtype}")
+    check_floating_tensor(w, name, fn)
+
+
+def weights_as_values(w, like: torch.Tensor):
+    """A boolean mask as 0/1 weights in ``like``'s dtype; other weights unchanged (None too)."""
+    if w is not None and w.dtype == torch.bool:
+        return w.to(like.dtype)
+    return w
+
+
 def check_same_device(fn: str, **tensors) -> None:
     items = [(n, t) for n, t in tensors.items() if t is not None]
     first_name, first = items[0]

@@ -16,20 +16,23 @@ from torch import nn
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from . import gpa_modes
-from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
+from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
+                          compute_dtypes)
 
 REFERENCES = ("first", "mean")
+# Backward modes with a derivation for every dimension; the others are derived for D = 3 only.
+ANY_DIMENSION_MODES = ("one_step", "unroll")
 
 
 class GPAResult(NamedTuple):
     """Result of :func:`gpa`. ``aligned[..., i, p, :] = scales[..., i] * rotations[..., i] @
     S[..., i, p, :] + translations[..., i]``."""
 
-    aligned: torch.Tensor  # (..., F, P, 3)
-    rotations: torch.Tensor  # (..., F, 3, 3); rotations[..., 0, :, :] = I (the gauge)
-    translations: torch.Tensor  # (..., F, 3)
+    aligned: torch.Tensor  # (..., F, P, D)
+    rotations: torch.Tensor  # (..., F, D, D); rotations[..., 0, :, :] = I (the gauge)
+    translations: torch.Tensor  # (..., F, D)
     scales: torch.Tensor  # (..., F); ones unless scale=True
-    mean: torch.Tensor  # (..., P, 3), the converged reference shape
+    mean: torch.Tensor  # (..., P, D), the converged reference shape
     n_iter: torch.Tensor  # (...) int64, iterations run
     converged: torch.Tensor  # (...) bool; False if max_iter was reached or the input is not finite
 
@@ -37,14 +40,15 @@ class GPAResult(NamedTuple):
 def _validate(S, weights, tol, max_iter, reference, backward, scale, center=True):
     fn = "gpa"
     check_floating_tensor(S, "S", fn)
-    if S.dim() < 3 or S.shape[-1] != 3:
-        raise ValueError(f"{fn}: S must have shape (..., F, P, 3) (frames of points as rows); got {tuple(S.shape)}")
-    F, P = S.shape[-3], S.shape[-2]
-    if F < 1 or P < 3:
-        raise ValueError(f"{fn}: S needs F >= 1 frames of P >= 3 points; got F={F}, P={P}")
+    if S.dim() < 3 or S.shape[-1] < 2:
+        raise ValueError(f"{fn}: S must have shape (..., F, P, D) with D >= 2 (frames of points as rows); "
+                         f"got {tuple(S.shape)}")
+    F, P, D = S.shape[-3], S.shape[-2], S.shape[-1]
+    if F < 1 or P < D:
+        raise ValueError(f"{fn}: S needs F >= 1 frames of P >= D points (D={D}); got F={F}, P={P}")
     shapes = {"S": S.shape[:-3]}
     if weights is not None:
-        check_floating_tensor(weights, "weights", fn)
+        check_weights_tensor(weights, fn)
         if weights.dim() < 2 or tuple(weights.shape[-2:]) != (F, P):
             raise ValueError(f"{fn}: weights must have shape (..., F, P) = (..., {F}, {P}); got {tuple(weights.shape)}")
         shapes["weights"] = weights.shape[:-2]
@@ -57,6 +61,10 @@ def _validate(S, weights, tol, max_iter, reference, backward, scale, center=True
         raise ValueError(f"{fn}: reference must be one of {REFERENCES}; got {reference!r}")
     mode = gpa_modes.get_mode(backward)
     mode.check_options(weights=weights is not None, scale=bool(scale), center=bool(center))
+    if D != 3 and mode.name not in ANY_DIMENSION_MODES:
+        raise NotImplementedError(
+            f"{fn}: backward={mode.name!r} is derived for 3-D points only; for D={D} use one of "
+            f"{', '.join(ANY_DIMENSION_MODES)}")
     return broadcast_batch_shapes(fn, **shapes), mode
 
 
@@ -103,6 +111,20 @@ def _refuse_unsupported_autograd(mode, S, weights):
         )
 
 
+def _fixed_point(S, w, options):
+    """The converged GPA of the flattened (B, F, P, D) inputs: the fused kernel for D = 3, the
+    torch loop (in float64, like the kernel, and returned in S's dtype) for any other D."""
+    if S.shape[-1] == 3:
+        return torch.ops.procrustes.gpa(S, w, *options)
+    from . import reference_gpa
+    from .polar_nd import solve_dtype
+
+    wide = solve_dtype(S.device)
+    out = reference_gpa.gpa_loop(S.to(wide), None if w is None else w.to(wide), options.tol, options.max_iter,
+                                 options.scale, options.center, options.init_mean)
+    return (*(x.to(S.dtype) for x in out[:5]), out[5], out[6])
+
+
 def gpa(
     S: torch.Tensor,
     weights: Optional[torch.Tensor] = None,
@@ -117,7 +139,10 @@ def gpa(
     r"""Aligns every frame of each sequence to the sequence's mean shape.
 
     Args:
-        S: (..., F, P, 3) sequences of F frames of P points (rows); any leading batch dims.
+        S: (..., F, P, D) sequences of F frames of P >= D points (rows), any D >= 2; any
+            leading batch dims. D = 3 runs the fused C++ kernel; any other D (2-D landmarks
+            among them) runs the same algorithm in torch (procrustes.reference_gpa, with the
+            polar factor of procrustes.polar_nd) with the backward modes one_step and unroll.
         weights: optional (..., F, P), non-negative. A zero weight is a mask (a point absent
             from a frame): it influences no output and gets exactly zero gradient (coordinates
             and weight), even where its coordinates are NaN or Inf; only its own ``aligned``
@@ -161,21 +186,21 @@ def gpa(
                   or _has_tangent(S) or _has_tangent(weights))
     if needs_grad:
         _refuse_unsupported_autograd(mode, S, weights)
-    F, P = S.shape[-3], S.shape[-2]
+    F, P, D = S.shape[-3], S.shape[-2], S.shape[-1]
     compute, out_dtype = compute_dtypes(S, weights)
-    Sf = S.to(compute).expand(*batch, F, P, 3).reshape(-1, F, P, 3)
+    Sf = S.to(compute).expand(*batch, F, P, D).reshape(-1, F, P, D)
     wf = None if weights is None else weights.to(compute).expand(*batch, F, P).reshape(-1, F, P)
     options = gpa_modes.GPAOptions(float(tol), int(max_iter), bool(scale), bool(center), reference == "mean")
     with torch.no_grad():
-        fixed_point = torch.ops.procrustes.gpa(Sf.detach(), None if wf is None else wf.detach(), *options)
+        fixed_point = _fixed_point(Sf.detach(), None if wf is None else wf.detach(), options)
     outs = mode.backward(Sf, wf, fixed_point, options) if needs_grad else fixed_point
     aligned, R, t, s, mean, n_iter, converged = outs
     return GPAResult(
-        aligned.reshape(*batch, F, P, 3).to(out_dtype),
-        R.reshape(*batch, F, 3, 3).to(out_dtype),
-        t.reshape(*batch, F, 3).to(out_dtype),
+        aligned.reshape(*batch, F, P, D).to(out_dtype),
+        R.reshape(*batch, F, D, D).to(out_dtype),
+        t.reshape(*batch, F, D).to(out_dtype),
         s.reshape(*batch, F).to(out_dtype),
-        mean.reshape(*batch, P, 3).to(out_dtype),
+        mean.reshape(*batch, P, D).to(out_dtype),
         n_iter.reshape(batch),
         converged.reshape(batch),
     )

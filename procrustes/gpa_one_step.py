@@ -7,7 +7,8 @@ The step runs on one of three code paths, picked by the options (same math on ea
 * ``center=True, scale=False`` (the paper's setting): the fused ``gpa_step`` op (C++ forward
   and backward);
 * ``center=True, scale=True``: the fused ``kabsch`` op plus Gower's rescaling in torch;
-* ``center=False``: torch ops and the differentiable polar op.
+* ``center=False``, or points of any dimension other than 3: torch ops and the differentiable
+  polar factor (the op for D = 3, procrustes.polar_nd otherwise).
 
 Zero weights are masks on every path (docs/api.md): see ``procrustes.reference_gpa``.
 """
@@ -39,10 +40,10 @@ def _kabsch_step(S, w, mean):
     return aligned, R, t, s
 
 
-def _uncentred_step(S, w, mean, scale: bool):
+def _torch_step(S, w, mean, scale: bool, center: bool):
     weights, keep = zero_weight_masks(w)
     weights = torch.ones_like(S[..., 0]) if weights is None else weights
-    c, X = reference_gpa.centre_frames(S, weights, False)
+    c, X = reference_gpa.centre_frames(S, weights, center)
     X_weighted = masked(keep, X)
     norm2 = (weights * X_weighted.square().sum(-1)).sum(-1)
     R, s = reference_gpa.fit_frames(X_weighted, weights, mean, norm2, scale, reference_gpa.special_polar)
@@ -53,8 +54,8 @@ def _uncentred_step(S, w, mean, scale: bool):
 def one_step(S, w, fixed_point, options):
     """(aligned, R, t, s, mean, n_iter, converged): one step against ``fixed_point``'s detached mean."""
     mean = fixed_point[4].detach()
-    if not options.center:
-        step = _uncentred_step(S, w, mean, options.scale)
+    if not options.center or S.shape[-1] != 3:
+        step = _torch_step(S, w, mean, options.scale, options.center)
     elif options.scale:
         step = _kabsch_step(S, w, mean)
     else:

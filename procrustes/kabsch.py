@@ -1,7 +1,8 @@
 r"""Weighted rigid (and similarity) alignment of corresponding point sets.
 
-Convention, used everywhere in the library: points are rows, ``X, Y`` of shape (..., P, 3),
-and the alignment of X onto Y is
+Convention, used everywhere in the library: points are rows, ``X, Y`` of shape (..., P, D)
+(D = 3 runs the fused op; any other D >= 2, procrustes.kabsch_nd), and the alignment of X
+onto Y is
 
     aligned = s * X @ R^T + t        (point by point: s R x_p + t),
 
@@ -15,16 +16,16 @@ import torch
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from .ops.kabsch import kabsch as _kabsch_op
-from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
-
-MIN_POINTS = 3
+from .kabsch_nd import kabsch_nd
+from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
+                          compute_dtypes, weights_as_values)
 
 
 class KabschResult(NamedTuple):
     """Result of :func:`kabsch`: ``aligned = scale * X @ rotation^T + translation``."""
 
-    rotation: torch.Tensor  # (..., 3, 3)
-    translation: torch.Tensor  # (..., 3)
+    rotation: torch.Tensor  # (..., D, D)
+    translation: torch.Tensor  # (..., D)
     scale: torch.Tensor  # (...); ones unless scale=True
 
 
@@ -32,30 +33,35 @@ def _prepare(fn, X, Y, weights):
     check_floating_tensor(X, "X", fn)
     check_floating_tensor(Y, "Y", fn)
     for name, t in (("X", X), ("Y", Y)):
-        if t.dim() < 2 or t.shape[-1] != 3:
-            raise ValueError(f"{fn}: {name} must have shape (..., P, 3) (points as rows); got {tuple(t.shape)}")
+        if t.dim() < 2 or t.shape[-1] < 2:
+            raise ValueError(f"{fn}: {name} must have shape (..., P, D) with D >= 2 (points as rows); "
+                             f"got {tuple(t.shape)}")
+    D = X.shape[-1]
+    if Y.shape[-1] != D:
+        raise ValueError(f"{fn}: X and Y must have the same dimension D; got X {tuple(X.shape)} and Y {tuple(Y.shape)}")
     P = X.shape[-2]
     if Y.shape[-2] != P:
         raise ValueError(
             f"{fn}: X and Y must have the same number of points P; got X {tuple(X.shape)} (P={P}) "
             f"and Y {tuple(Y.shape)} (P={Y.shape[-2]})"
         )
-    if P < MIN_POINTS:
-        raise ValueError(f"{fn}: needs at least {MIN_POINTS} points per set to determine a rotation; got P={P}")
+    if P < D:
+        raise ValueError(f"{fn}: needs at least D={D} points per set to determine a rotation; got P={P}")
     shapes = {"X": X.shape[:-2], "Y": Y.shape[:-2]}
     if weights is not None:
-        check_floating_tensor(weights, "weights", fn)
+        check_weights_tensor(weights, fn)
         if weights.dim() < 1 or weights.shape[-1] != P:
             raise ValueError(f"{fn}: weights must have shape (..., P) with P={P}; got {tuple(weights.shape)}")
         shapes["weights"] = weights.shape[:-1]
     check_same_device(fn, X=X, Y=Y, weights=weights)
     batch = broadcast_batch_shapes(fn, **shapes)
     compute, out = compute_dtypes(X, Y, weights)
+    weights = weights_as_values(weights, X)
 
     def flat(t, tail):
         return t.to(compute).expand(*batch, *tail).reshape(-1, *tail)
 
-    Xf, Yf = flat(X, (P, 3)), flat(Y, (P, 3))
+    Xf, Yf = flat(X, (P, D)), flat(Y, (P, D))
     wf = None if weights is None else flat(weights, (P,))
     return Xf, Yf, wf, batch, out
 
@@ -76,8 +82,11 @@ def kabsch(
     ``t = ybar - s R xbar``.
 
     Args:
-        X, Y: (..., P, 3) corresponding points as rows, P >= 3; batch dims broadcast.
-        weights: optional (..., P), non-negative. They enter the objective once (not
+        X, Y: (..., P, D) corresponding points as rows, any D >= 2 and P >= D; batch dims
+            broadcast. D = 3 runs the fused C++ op; any other D the same math in torch
+            (procrustes.kabsch_nd; D = 2 with the closed-form polar factor).
+        weights: optional (..., P), non-negative, or a boolean mask (True = weight 1, False =
+            weight 0). They enter the objective once (not
             squared). A zero weight is a mask: exactly the same as deleting the point, even
             where its coordinates are NaN or Inf, and the gradients of its coordinates and of
             the zero weight itself are exactly 0 (docs/api.md, "Zero weights are masks"). If
@@ -87,16 +96,20 @@ def kabsch(
         allow_reflection: allow det(R) = -1.
 
     Returns:
-        :class:`KabschResult` (rotation (..., 3, 3), translation (..., 3), scale (...)).
+        :class:`KabschResult` (rotation (..., D, D), translation (..., D), scale (...)).
 
     Raises ``TypeError`` for non-floating inputs and ``ValueError`` for wrong shapes, devices,
-    negative weights or P < 3. A NaN or Inf in one item (other than at a zero-weight point)
+    negative weights or P < D. A NaN or Inf in one item (other than at a zero-weight point)
     makes that item's outputs NaN only.
     """
     fn = "kabsch"
     Xf, Yf, wf, batch, out = _prepare(fn, X, Y, weights)
-    R, t, s, _ = _kabsch_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
-    return KabschResult(R.reshape(*batch, 3, 3).to(out), t.reshape(*batch, 3).to(out), s.reshape(batch).to(out))
+    D = Xf.shape[-1]
+    if D == 3:
+        R, t, s, _ = _kabsch_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
+    else:
+        R, t, s = kabsch_nd(Xf, Yf, wf, bool(scale), bool(allow_reflection))
+    return KabschResult(R.reshape(*batch, D, D).to(out), t.reshape(*batch, D).to(out), s.reshape(batch).to(out))
 
 
 def align_points(
@@ -108,7 +121,7 @@ def align_points(
     allow_reflection: bool = False,
 ) -> torch.Tensor:
     """X aligned onto Y: ``s * X @ R^T + t`` with (R, t, s) from :func:`kabsch`; shape of the
-    broadcast batch (..., P, 3). Points of zero weight are aligned too, from their given
+    broadcast batch (..., P, D). Points of zero weight are aligned too, from their given
     coordinates (NaN where they are NaN), without influencing the pose."""
     R, t, s = kabsch(X, Y, weights, scale=scale, allow_reflection=allow_reflection)
     return s[..., None, None] * (X.to(R.dtype) @ R.mT) + t[..., None, :]

@@ -1,4 +1,4 @@
-"""Nearest rotation to a 3x3 matrix: the special orthogonal Procrustes problem."""
+"""Nearest rotation to a square matrix: the special orthogonal Procrustes problem."""
 from __future__ import annotations
 
 import torch
@@ -6,10 +6,11 @@ import torch
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from .ops.special_procrustes import special_procrustes as _special_procrustes_op
 from ._validation import check_floating_tensor, compute_dtypes
+from .polar_nd import special_procrustes_nd
 
 
 def special_procrustes(M: torch.Tensor, *, allow_reflection: bool = False) -> torch.Tensor:
-    r"""Rotation nearest to each 3x3 matrix in the Frobenius norm.
+    r"""Rotation nearest to each D x D matrix in the Frobenius norm (any D >= 2).
 
     For ``M = U \Sigma V^T`` (an SVD), returns ``R = U diag(1, 1, d) V^T`` with
     ``d = sign(det(U V^T))``: the special polar factor, i.e. ``argmax_{R in SO(3)} tr(R^T M)``.
@@ -17,12 +18,15 @@ def special_procrustes(M: torch.Tensor, *, allow_reflection: bool = False) -> to
     (``argmax`` over O(3)) instead.
 
     Args:
-        M: (..., 3, 3) floating tensor; any leading batch dims. float16/bfloat16 compute in
-            float32 and return in the input dtype.
+        M: (..., D, D) floating tensor, D >= 2; any leading batch dims. D = 3 runs the
+            compiled op (float16/bfloat16 compute in float32 and return in the input dtype);
+            any other D runs procrustes.polar_nd in float64 (D = 2 in closed form,
+            R = rot(atan2(M10 - M01, M00 + M11)); larger D by LAPACK's SVD), with the same
+            damped analytic derivatives (docs/derivations.md, section 6).
         allow_reflection: return the nearest orthogonal matrix (det may be -1).
 
     Returns:
-        (..., 3, 3) tensor, orthonormal, with det = +1 unless reflections are allowed.
+        (..., D, D) tensor, orthonormal, with det = +1 unless reflections are allowed.
 
     The gradient is analytic (docs/derivations.md, section 2): it uses only the sums
     sigma'_i + sigma'_j of det-corrected singular values, damped near zero, so it is finite
@@ -30,9 +34,11 @@ def special_procrustes(M: torch.Tensor, *, allow_reflection: bool = False) -> to
     Non-finite items give NaN in that item only.
     """
     check_floating_tensor(M, "M", "special_procrustes")
-    if M.dim() < 2 or tuple(M.shape[-2:]) != (3, 3):
-        raise ValueError(f"special_procrustes: M must have shape (..., 3, 3); got {tuple(M.shape)}")
+    if M.dim() < 2 or M.shape[-1] != M.shape[-2] or M.shape[-1] < 2:
+        raise ValueError(f"special_procrustes: M must have shape (..., D, D) with D >= 2; got {tuple(M.shape)}")
     compute, out = compute_dtypes(M)
+    if M.shape[-1] != 3:
+        return special_procrustes_nd(M.to(compute), allow_reflection).to(out)
     batch = M.shape[:-2]
     R, _ = _special_procrustes_op(M.to(compute).reshape(-1, 3, 3), bool(allow_reflection))
     return R.reshape(*batch, 3, 3).to(out)

@@ -15,7 +15,12 @@ from .reference import _safe_reciprocal, masked, special_procrustes_svd, zero_we
 
 
 def special_polar(C: torch.Tensor) -> torch.Tensor:
-    """Batched nearest rotations through the library op, differentiable in every mode."""
+    """Batched nearest rotations (..., D, D), differentiable in every mode: the library op for
+    D = 3, procrustes.polar_nd for any other D."""
+    if C.shape[-1] != 3:
+        from .polar_nd import special_procrustes_nd
+
+        return special_procrustes_nd(C)
     from .ops.special_procrustes import special_procrustes  # lazy: procrustes.ops imports this module
 
     return special_procrustes(C.reshape(-1, 3, 3), False)[0].reshape(C.shape)
@@ -56,12 +61,12 @@ def exact_unit(S, keep):
         return torch.ldexp(one, -e), torch.ldexp(one, e)
 
 
-def stopping_threshold(tol: float, norm2, w):
-    """tol times the squared size of each sequence's data, sum_ip w_ip |x~_ip|^2 / (3 sum_ip
-    w_ip) (0 when it has no weight): what the mean squared change of the reference per coordinate
-    is compared with (csrc/core/gpa.h, gpa_threshold)."""
+def stopping_threshold(tol: float, norm2, w, dims: int = 3):
+    """tol times the squared size of each sequence's data, sum_ip w_ip |x~_ip|^2 / (D sum_ip
+    w_ip) (0 when it has no weight; D = 3 unless given): what the mean squared change of the
+    reference per coordinate is compared with (csrc/core/gpa.h, gpa_threshold)."""
     total_w = w.sum((-2, -1))
-    size2 = norm2.sum(-1) / torch.where(total_w > 0, 3.0 * total_w, torch.ones_like(total_w))
+    size2 = norm2.sum(-1) / torch.where(total_w > 0, float(dims) * total_w, torch.ones_like(total_w))
     return torch.where(total_w > 0, tol * size2, torch.zeros_like(size2))
 
 
@@ -150,15 +155,15 @@ def gpa_loop(
     n_iter: Optional[torch.Tensor] = None,
     polar: Callable[[torch.Tensor], torch.Tensor] = special_polar,
 ):
-    """GPA of S (B, F, P, 3). Returns (aligned, rotations, translations, scales, mean, n_iter,
-    converged) like the op. With ``n_iter`` (B,) given, sequence b runs exactly n_iter[b]
+    """GPA of S (B, F, P, D), any D >= 2 (the op's kernel is D = 3). Returns (aligned, rotations,
+    translations, scales, mean, n_iter, converged) like the op. With ``n_iter`` (B,) given, sequence b runs exactly n_iter[b]
     iterations whatever ``tol`` says (the unroll mode), and ``converged`` is all False.
 
     Zero weights are masks: such a point reaches no sum and receives no gradient (nor does its
     weight); only its own ``aligned`` is computed, from its given coordinates. The stopping test
     is relative to the data's size (``stopping_threshold``) and the iteration runs on the data
     times an exact power of two (``exact_unit``), both as in the kernel."""
-    B, F, P, _ = S.shape
+    B, F, P, D = S.shape
     w, keep = zero_weight_masks(weights)
     w = torch.ones_like(S[..., 0]) if w is None else w
     c, X_given = centre_frames(S, w, center)
@@ -171,12 +176,12 @@ def gpa_loop(
     finite = torch.isfinite(X.sum((-3, -2, -1)) + w.sum((-2, -1)) + norm2.sum(-1) + c.sum((-2, -1)))
     X = torch.where(finite[:, None, None, None], X, torch.zeros_like(X))  # keep NaN out of shared ops
     norm2 = torch.where(finite[:, None], norm2, torch.zeros_like(norm2))
-    threshold = stopping_threshold(tol, norm2, w)
+    threshold = stopping_threshold(tol, norm2, w, D)
     if init_mean:
         M = (w[..., None] * X).sum(1) * inv_W_point[..., None]
     else:
         M = X[:, 0]  # 0 where frame 1 masks the point
-    R = torch.eye(3, dtype=S.dtype, device=S.device).expand(B, F, 3, 3)
+    R = torch.eye(D, dtype=S.dtype, device=S.device).expand(B, F, D, D)
     s = torch.ones_like(norm2)
     count = torch.zeros(B, dtype=torch.long, device=S.device)
     converged = torch.zeros(B, dtype=torch.bool, device=S.device)
@@ -190,7 +195,7 @@ def gpa_loop(
         R_new, s_new = fit_frames(X, w, M, norm2, scale, polar)
         M_next = torch.einsum("bf,bfp,bfij,bfpj->bpi", s_new, w, R_new, X) * inv_W_point[..., None]
         M_next = torch.where(seen[..., None], M_next, M)
-        change = (M_next - M).square().sum((-2, -1)) / (3.0 * n_seen)
+        change = (M_next - M).square().sum((-2, -1)) / (float(D) * n_seen)
         R = torch.where(active[:, None, None, None], R_new, R)
         s = torch.where(active[:, None], s_new, s)
         M = torch.where(active[:, None, None], M_next, M)

@@ -238,7 +238,9 @@ class TestGradients:
 
 class TestBadInput:
     def test_last_dim(self):
-        with pytest.raises(ValueError, match=r"X must have shape \(\.\.\., P, 3\).*got \(5, 2\)"):
+        with pytest.raises(ValueError, match=r"X must have shape \(\.\.\., P, D\) with D >= 2.*got \(5, 1\)"):
+            procrustes.kabsch(torch.randn(5, 1), torch.randn(5, 1))
+        with pytest.raises(ValueError, match=r"same dimension D; got X \(5, 2\) and Y \(5, 3\)"):
             procrustes.kabsch(torch.randn(5, 2), torch.randn(5, 3))
 
     def test_mismatched_points(self):
@@ -268,5 +270,7 @@ class TestBadInput:
             procrustes.kabsch(torch.randn(5, 3), torch.randn(5, 3), torch.ones(4))
 
     def test_too_few_points(self):
-        with pytest.raises(ValueError, match="at least 3 points.*P=2"):
+        with pytest.raises(ValueError, match="at least D=3 points.*P=2"):
             procrustes.kabsch(torch.randn(2, 3), torch.randn(2, 3))
+        with pytest.raises(ValueError, match="at least D=2 points.*P=1"):
+            procrustes.kabsch(torch.randn(1, 2), torch.randn(1, 2))

@@ -155,8 +155,10 @@ class TestGradients:
 
 class TestBadInput:
     def test_wrong_shape(self):
-        with pytest.raises(ValueError, match=r"M must have shape \(\.\.\., 3, 3\); got \(4, 3, 2\)"):
+        with pytest.raises(ValueError, match=r"M must have shape \(\.\.\., D, D\) with D >= 2; got \(4, 3, 2\)"):
             procrustes.special_procrustes(torch.randn(4, 3, 2))
+        with pytest.raises(ValueError, match=r"D >= 2; got \(1, 1\)"):
+            procrustes.special_procrustes(torch.randn(1, 1))
 
     def test_integer_dtype(self):
         with pytest.raises(TypeError, match="M must be a floating-point tensor.*torch.int64"):

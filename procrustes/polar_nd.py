@@ -1,0 +1,175 @@
+r"""The special polar factor in any dimension D >= 2: the rotation R in SO(D) (or O(D)) that
+maximises tr(R^T M). D = 3 runs the compiled op (procrustes.polar); this module serves every
+other D, in torch, with the same contract (docs/derivations.md, section 6).
+
+Forward: D = 2 in closed form, R = rot(atan2(M10 - M01, M00 + M11)) (exact, and no SVD);
+other D by LAPACK's SVD, R = U diag(1, ..., 1, d) V^T with d = sign(det(U V^T)). Everything
+is computed in float64 (float32 and half inputs too; MPS, which has no float64, in float32).
+
+Derivatives, from M = R Y with Y = R^T M symmetric: a perturbation dR = R W (W skew) solves
+W Y + Y W = R^T dM - dM^T R. The map L(W) = W Y + Y W is symmetric on skew matrices, with
+eigenvalues sigma'_i + sigma'_j (sigma' the det-corrected singular values), so
+
+    dR = R L^{-1}(R^T dM - dM^T R),        dL/dM = 2 R L^{-1}(skew(R^T G)),   G = dL/dR,
+
+with L^{-1} damped to L (L^2 + eps^2)^{-1}, eps = 1e-5 |M|_F, exactly as the 3x3 kernel damps
+1 / (sigma'_i + sigma'_j): finite where R is not determined (rank-deficient M, M = 0). L is
+assembled in an orthonormal basis of the D (D - 1) / 2 skew matrices from R and M only, so the
+backward is a smooth function of (G, M) and differentiates again (double backward, forward
+over reverse); for D = 2 it is the scalar tr(Y).
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from .reference import _nan_where
+
+DAMPING = 1e-5  # relative to |M|_F, as the 3x3 kernel's (docs/derivations.md, section 2)
+
+
+def solve_dtype(device: torch.device) -> torch.dtype:
+    return torch.float32 if device.type == "mps" else torch.float64
+
+
+@functools.lru_cache(maxsize=None)
+def _skew_basis_cpu(D: int) -> torch.Tensor:
+    """(m, D, D), m = D (D - 1) / 2: (E_ij - E_ji) / sqrt(2) for i < j, orthonormal in the
+    Frobenius inner product."""
+    pairs = [(i, j) for i in range(D) for j in range(i + 1, D)]
+    B = torch.zeros(len(pairs), D, D, dtype=torch.float64)
+    for a, (i, j) in enumerate(pairs):
+        B[a, i, j], B[a, j, i] = 2 ** -0.5, -(2 ** -0.5)
+    return B
+
+
+def skew_basis(D: int, dtype, device) -> torch.Tensor:
+    return _skew_basis_cpu(D).to(dtype=dtype, device=device)
+
+
+def _rotation_2d(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
+    """The closed form in 2-D: the best rotation by theta = atan2(M10 - M01, M00 + M11) (whose
+    objective is the hypotenuse of those two), or with reflections allowed the best reflection
+    [[c, s], [s, -c]], phi = atan2(M10 + M01, M00 - M11), where its objective is larger. M = 0
+    gives the identity (atan2(0, 0) = 0)."""
+    a, b = M[..., 0, 0] + M[..., 1, 1], M[..., 1, 0] - M[..., 0, 1]
+    theta = torch.atan2(b, a)
+    c, s = torch.cos(theta), torch.sin(theta)
+    R = torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)
+    if not allow_reflection:
+        return R
+    p, q = M[..., 0, 0] - M[..., 1, 1], M[..., 1, 0] + M[..., 0, 1]
+    phi = torch.atan2(q, p)
+    cr, sr = torch.cos(phi), torch.sin(phi)
+    F = torch.stack((torch.stack((cr, sr), -1), torch.stack((sr, -cr), -1)), -2)
+    use_reflection = torch.hypot(p, q) > torch.hypot(a, b)
+    return torch.where(use_reflection[..., None, None], F, R)
+
+
+def _rotation_svd(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
+    """R = U diag(1, ..., 1, d) V^T by LAPACK; non-finite items are NaN (LAPACK would otherwise
+    fail on the whole batch)."""
+    D = M.shape[-1]
+    bad = ~torch.isfinite(M).flatten(-2).all(-1)
+    eye = torch.eye(D, dtype=M.dtype, device=M.device).expand_as(M)
+    U, _, Vh = torch.linalg.svd(torch.where(bad[..., None, None], eye, M))
+    if not allow_reflection:
+        d = torch.where(torch.linalg.det(U @ Vh) < 0, -1.0, 1.0).to(M.dtype)
+        U = torch.cat((U[..., :-1], U[..., -1:] * d[..., None, None]), -1)
+    return _nan_where(bad, U @ Vh)
+
+
+def rotation_factor(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
+    """The forward alone (no graph): (..., D, D) rotations for (..., D, D) matrices."""
+    if M.shape[-1] == 2:
+        return _rotation_2d(M, allow_reflection)
+    return _rotation_svd(M, allow_reflection)
+
+
+def damped_skew_solve(Y: torch.Tensor, C: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """W = L (L^2 + eps^2)^{-1} C for L(W) = W Y + Y W on skew matrices (Y symmetric, C skew),
+    batched. Solved in the orthonormal skew basis after scaling by c = |Y|_F (detached: the
+    scale cancels exactly), so that the squares neither under- nor overflow. A non-finite item
+    gives NaN, alone (it is solved as 0 first: LAPACK would fail on the whole batch); eps = 0
+    (M = 0, so Y = 0 and L = 0) gives W = 0."""
+    D = Y.shape[-1]
+    B = skew_basis(D, Y.dtype, Y.device)
+    bad = ~(torch.isfinite(Y).flatten(-2).all(-1) & torch.isfinite(C).flatten(-2).all(-1) & torch.isfinite(eps))
+    zero = torch.zeros((), dtype=Y.dtype, device=Y.device)
+    Y = torch.where(bad[..., None, None], zero, Y)
+    C = torch.where(bad[..., None, None], zero, C)
+    eps = torch.where(bad, zero, eps)
+    c = torch.linalg.matrix_norm(Y).detach()
+    c = torch.where(c > 0, c, torch.ones_like(c))
+    Yn = Y / c[..., None, None]
+    epsn = eps / c
+    images = B @ Yn[..., None, :, :] + Yn[..., None, :, :] @ B  # L(B_b), (..., m, D, D)
+    L = torch.einsum("aij,...bij->...ab", B, images)
+    rhs = torch.einsum("aij,...ij->...a", B, C)
+    m = B.shape[0]
+    shift2 = torch.where(epsn > 0, epsn * epsn, torch.ones_like(epsn))  # eps = 0 only where L = 0
+    Q = L @ L + shift2[..., None, None] * torch.eye(m, dtype=Y.dtype, device=Y.device)
+    w = (L @ torch.linalg.solve(Q, rhs[..., None]))[..., 0] / c[..., None]
+    return _nan_where(bad, torch.einsum("...a,aij->...ij", w, B))
+
+
+def _unit_scale(M: torch.Tensor) -> torch.Tensor:
+    """The power of two s (...,) that brings max |M| into [0.5, 1) (1 for M = 0 or non-finite):
+    L and eps are linear in M, so L_M^{-1} = s L_{sM}^{-1} exactly, and |M|_F and the squares
+    in the solve stay in range at any magnitude (1e-300 or 1e300)."""
+    top = M.detach().abs().flatten(-2).amax(-1)
+    usable = torch.isfinite(top) & (top > 0)
+    _, exponent = torch.frexp(torch.where(usable, top, torch.ones_like(top)))
+    return torch.where(usable, torch.ldexp(torch.ones_like(top), -exponent), torch.ones_like(top))
+
+
+def _skew_solve_of(M: torch.Tensor, R: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """L_M^{-1}(C), damped with eps = DAMPING |M|_F, for Y = sym(R^T M)."""
+    s = _unit_scale(M)[..., None, None]
+    Y = R.mT @ (M * s)
+    Y = 0.5 * (Y + Y.mT)
+    return damped_skew_solve(Y, C, DAMPING * torch.linalg.matrix_norm(M * s)) * s
+
+
+def polar_vjp(M: torch.Tensor, R: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """dL/dM = 2 R L^{-1}(skew(R^T G)), damped; smooth in (G, M) given the differentiable R."""
+    K = R.mT @ G
+    return 2.0 * R @ _skew_solve_of(M, R, 0.5 * (K - K.mT))
+
+
+def polar_jvp(M: torch.Tensor, R: torch.Tensor, dM: torch.Tensor) -> torch.Tensor:
+    """dR = R L^{-1}(R^T dM - dM^T R), damped."""
+    K = R.mT @ dM
+    return R @ _skew_solve_of(M, R, K - K.mT)
+
+
+class _SpecialProcrustesND(torch.autograd.Function):
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(M, allow_reflection):
+        return rotation_factor(M, allow_reflection)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        M, _ = inputs
+        ctx.save_for_backward(M, output)
+        ctx.save_for_forward(M, output)
+
+    @staticmethod
+    def backward(ctx, G):
+        M, R = ctx.saved_tensors
+        return polar_vjp(M, R, G), None
+
+    @staticmethod
+    def jvp(ctx, dM, _):
+        M, R = ctx.saved_tensors
+        return polar_jvp(M, R, dM)
+
+
+def special_procrustes_nd(M: torch.Tensor, allow_reflection: bool = False) -> torch.Tensor:
+    """(..., D, D) -> (..., D, D) rotations, computed in float64 (solve_dtype) and returned in
+    M's dtype. Non-finite items are NaN, alone."""
+    compute = solve_dtype(M.device)
+    return _SpecialProcrustesND.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)
