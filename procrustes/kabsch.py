@@ -28,6 +28,33 @@ class KabschResult(NamedTuple):
     translation: torch.Tensor  # (..., D)
     scale: torch.Tensor  # (...); ones unless scale=True
 
+    def apply(self, X: torch.Tensor) -> torch.Tensor:
+        """``scale * X @ rotation^T + translation`` for points X (..., P, D) as rows."""
+        return self.scale[..., None, None] * (X.to(self.rotation.dtype) @ self.rotation.mT) + self.translation[..., None, :]
+
+    def rmsd(self, X: torch.Tensor, Y: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+        r"""The weighted root-mean-square deviation of the fit, ``sqrt(sum_p w_p |s R x_p + t -
+        y_p|^2 / sum_p w_p)`` (...), for the X, Y (and weights) it was fitted to (any others
+        are accepted too). Evaluated directly from the residuals in float64 (not from the
+        moments, which cancel for a near-exact fit), differentiable; zero weights are masks (a
+        NaN there does not reach it); 0 for an item with no weight. The rssd of scipy's
+        ``align_vectors`` is ``rmsd * sqrt(sum_p w_p)``."""
+        fn = "KabschResult.rmsd"
+        check_floating_tensor(X, "X", fn)
+        check_floating_tensor(Y, "Y", fn)
+        wide = torch.float64 if X.device.type != "mps" else torch.float32
+        residual = self.apply(X.to(wide)) - Y.to(wide)
+        if weights is None:
+            return residual.square().sum(-1).mean(-1).sqrt().to(self.rotation.dtype)
+        check_weights_tensor(weights, fn)
+        w = weights_as_values(weights, residual).to(wide)
+        keep = w != 0
+        squared = torch.where(keep, residual.square().sum(-1), torch.zeros_like(w))
+        total = (w * squared).sum(-1)
+        W = w.sum(-1)
+        mean_square = torch.where(W > 0, total / torch.where(W > 0, W, torch.ones_like(W)), torch.zeros_like(W))
+        return mean_square.sqrt().to(self.rotation.dtype)
+
 
 def _prepare(fn, X, Y, weights):
     check_floating_tensor(X, "X", fn)
