@@ -60,9 +60,10 @@ def _prepare(fn, a, b, weights):
 
 def _safe_sqrt(x):
     """sqrt(x) for x >= 0 with derivative 0 (not inf) at 0: rssd = 0 is a minimum of a norm,
-    where 0 is a valid subgradient, and every first and second derivative stays finite."""
+    where 0 is a valid subgradient, and every first and second derivative stays finite. NaN
+    stays NaN (``0 * x``), so a poisoned item is not reported as perfectly aligned."""
     positive = x > 0
-    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), 0.0 * x)
 
 
 def _primary_matrix(M, a, b, primary):
