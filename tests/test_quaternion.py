@@ -58,7 +58,8 @@ def test_matches_roma():
     assert_same_up_to_sign(ours, theirs, 1e-15)
     canonical = rotation_to_quaternion(R)
     torch.testing.assert_close(canonical, torch.where(theirs[..., 3:] < 0, -theirs, theirs), atol=1e-15, rtol=0)
-    q = torch.nn.functional.normalize(torch.randn(500, 4, dtype=F64, generator=torch.Generator().manual_seed(4)), dim=-1)
+    q = torch.randn(500, 4, dtype=F64, generator=torch.Generator().manual_seed(4))
+    q = q / q.norm(dim=-1, keepdim=True)
     torch.testing.assert_close(quaternion_to_rotation(q), roma.unitquat_to_rotmat(q), atol=2e-15, rtol=0)
 
 
@@ -128,7 +129,8 @@ def test_canonical_sign_rule_where_w_is_zero():
     R = quaternion_to_rotation(raw)
     expected = torch.from_numpy(Rotation.from_quat(raw.numpy()).as_quat(canonical=True))
     torch.testing.assert_close(rotation_to_quaternion(R), expected, atol=1e-15, rtol=0)
-    torch.testing.assert_close(rotation_to_quaternion(R, scalar_first=True), expected[:, [3, 0, 1, 2]], atol=1e-15, rtol=0)
+    torch.testing.assert_close(rotation_to_quaternion(R, scalar_first=True), expected[:, [3, 0, 1, 2]],
+                               atol=1e-15, rtol=0)
 
 
 def test_batch_dims_and_empty_batch():
