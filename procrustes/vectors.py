@@ -12,7 +12,8 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from ._validation import broadcast_batch_shapes, check_floating_tensor, check_same_device, compute_dtypes
+from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
+                          compute_dtypes, weights_as_values)
 from .polar import special_procrustes
 
 MIN_VECTORS = 1
@@ -44,7 +45,8 @@ def _prepare(fn, a, b, weights):
         raise ValueError(f"{fn}: needs at least {MIN_VECTORS} vector pair per item; got P={P}")
     shapes = {"a": a.shape[:-2], "b": b.shape[:-2]}
     if weights is not None:
-        check_floating_tensor(weights, "weights", fn)
+        check_weights_tensor(weights, fn)
+        weights = weights_as_values(weights, a)
         if weights.dim() < 1 or weights.shape[-1] != P:
             raise ValueError(f"{fn}: weights must have shape (..., P) with P={P}; got {tuple(weights.shape)}")
         shapes["weights"] = weights.shape[:-1]
@@ -134,7 +136,8 @@ def align_vectors(
     Args:
         a, b: (..., P, D) vectors as rows, P >= 1; batch dims broadcast. D = 3, or any D that
             :func:`special_procrustes` supports.
-        weights: optional (..., P), non-negative, entering the objective once (not squared).
+        weights: optional (..., P), non-negative, entering the objective once (not squared),
+            or a boolean mask (True = 1, False = 0).
             A zero weight is a mask: the pair counts exactly as if deleted, even where its
             vectors hold NaN or Inf, and the gradients of its vectors and of the zero weight
             itself are exactly 0. All weights zero gives R = I and rssd = 0.

@@ -27,6 +27,25 @@ def test_orthonormal_with_det_one(M, allow_reflection):
             assert torch.allclose(det, torch.ones_like(det), atol=1e-6)
 
 
+@pytest.mark.parametrize("rank", [1, 2])
+def test_rank_deficient_input_gives_an_orthonormal_rotation_to_rounding(rank):
+    """Rank-one and rank-two M with zero entries and widely spread magnitudes (outer products of
+    sparse vectors): R is undetermined about the null space, but it must still be a rotation to
+    rounding (a fallback direction nearly parallel to the first left singular vector once left
+    it orthonormal only to ~1e-11)."""
+    g = torch.Generator().manual_seed(rank)
+    worst = 0.0
+    for k in range(12):
+        a = torch.randn(500, 3, rank, dtype=torch.float64, generator=g)
+        b = torch.randn(500, 3, rank, dtype=torch.float64, generator=g)
+        a[:, k % 3] = 0.0
+        b[:, (k + 1) % 3] *= 10.0 ** (-k)
+        R = procrustes.special_procrustes(a @ b.mT)
+        worst = max(worst, (R.mT @ R - torch.eye(3, dtype=torch.float64)).abs().max().item())
+        assert torch.allclose(torch.linalg.det(R), torch.ones(500, dtype=torch.float64), atol=1e-14)
+    assert worst < 1e-14
+
+
 @given(matrices)
 def test_maximises_trace_over_rotations(M):
     """R = argmax tr(R^T M) over SO(3): no random rotation does better."""

@@ -223,6 +223,11 @@ PROCRUSTES_HD void orthogonal_unit(const T (&u)[3], const T (&b)[3], const T& sc
     select(n1 > T(1e-6), w1, w2, w1);
     select(has_part, unit, w1, unit);
   }
+  // Once more against u ("twice is enough"): a fallback direction nearly parallel to u (n1 just
+  // above 1e-6) leaves unit . u near eps / n1, which made R orthonormal only to about 1e-11
+  // for some rank-one M; after this step it is at eps.
+  minus_scaled(unit, dot(u, unit), u, w);
+  divide(w, norm(w), unit);
 }
 
 // Swaps columns p and q of A where `where` holds.
