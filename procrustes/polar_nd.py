@@ -164,6 +164,9 @@ class _SpecialProcrustesND(torch.autograd.Function):
 
     @staticmethod
     def jvp(ctx, dM, _):
+        from .ops._functional import refuse_forward_over_forward  # lazy: procrustes.ops imports procrustes
+
+        refuse_forward_over_forward("special_procrustes")  # the saved R carries no outer tangent
         M, R = ctx.saved_tensors
         return polar_jvp(M, R, dM)
 

@@ -92,8 +92,11 @@ class TestSpecialProcrustes:
         torch.testing.assert_close((f(M + E) - f(M - E)) / (2 * eps), J[..., 0, 1], rtol=1e-6, atol=1e-8)
         H = tf.hessian(lambda m: f(m)[0].sum())(M)
         assert H.shape == (D, D, D, D) and torch.isfinite(H).all()
+        torch.testing.assert_close(tf.jacrev(tf.jacrev(lambda m: f(m)[0].sum()))(M), H, rtol=1e-9, atol=1e-10)
         batch = torch.randn(5, D, D, dtype=F64, generator=torch.Generator().manual_seed(5))
         torch.testing.assert_close(tf.vmap(f)(batch), f(batch))
+        with pytest.raises(NotImplementedError, match="forward-mode over forward-mode"):
+            tf.jacfwd(tf.jacfwd(lambda m: f(m)[0, 0]))(M)
 
     def test_the_torch_path_at_d3_matches_the_compiled_op(self):
         """polar_nd is the plain-PyTorch reference for any D: at D = 3 it matches the compiled
