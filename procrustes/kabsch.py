@@ -1,8 +1,8 @@
 r"""Weighted rigid (and similarity) alignment of corresponding point sets.
 
 Convention, used everywhere in the library: points are rows, ``X, Y`` of shape (..., P, D)
-(D = 3 runs the fused op; any other D >= 2, procrustes.kabsch_nd), and the alignment of X
-onto Y is
+(D = 3 and D = 2 run fused ops; any other D >= 2, procrustes.kabsch_nd), and the alignment of
+X onto Y is
 
     aligned = s * X @ R^T + t        (point by point: s R x_p + t),
 
@@ -16,6 +16,7 @@ import torch
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from .ops.kabsch import kabsch as _kabsch_op
+from .ops.kabsch2d import kabsch2d as _kabsch2d_op
 from .kabsch_nd import kabsch_nd
 from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
                           compute_dtypes, weights_as_values)
@@ -110,8 +111,8 @@ def kabsch(
 
     Args:
         X, Y: (..., P, D) corresponding points as rows, any D >= 2 and P >= D; batch dims
-            broadcast. D = 3 runs the fused C++ op; any other D the same math in torch
-            (procrustes.kabsch_nd; D = 2 with the closed-form polar factor).
+            broadcast. D = 3 and D = 2 run fused C++ ops (2-D in closed form,
+            docs/kabsch2d.md); any other D the same math in torch (procrustes.kabsch_nd).
         weights: optional (..., P), non-negative, or a boolean mask (True = weight 1, False =
             weight 0). They enter the objective once (not
             squared). A zero weight is a mask: exactly the same as deleting the point, even
@@ -134,6 +135,8 @@ def kabsch(
     D = Xf.shape[-1]
     if D == 3:
         R, t, s, _ = _kabsch_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
+    elif D == 2:
+        R, t, s, _ = _kabsch2d_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
     else:
         R, t, s = kabsch_nd(Xf, Yf, wf, bool(scale), bool(allow_reflection))
     return KabschResult(R.reshape(*batch, D, D).to(out), t.reshape(*batch, D).to(out), s.reshape(batch).to(out))

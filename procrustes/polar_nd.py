@@ -20,8 +20,6 @@ over reverse); for D = 2 it is the scalar tr(Y).
 """
 from __future__ import annotations
 
-import functools
-
 import torch
 
 from .reference import _nan_where
@@ -33,19 +31,16 @@ def solve_dtype(device: torch.device) -> torch.dtype:
     return torch.float32 if device.type == "mps" else torch.float64
 
 
-@functools.lru_cache(maxsize=None)
-def _skew_basis_cpu(D: int) -> torch.Tensor:
-    """(m, D, D), m = D (D - 1) / 2: (E_ij - E_ji) / sqrt(2) for i < j, orthonormal in the
-    Frobenius inner product."""
-    pairs = [(i, j) for i in range(D) for j in range(i + 1, D)]
-    B = torch.zeros(len(pairs), D, D, dtype=torch.float64)
-    for a, (i, j) in enumerate(pairs):
-        B[a, i, j], B[a, j, i] = 2 ** -0.5, -(2 ** -0.5)
-    return B
-
-
 def skew_basis(D: int, dtype, device) -> torch.Tensor:
-    return _skew_basis_cpu(D).to(dtype=dtype, device=device)
+    """(m, D, D), m = D (D - 1) / 2: (E_ij - E_ji) / sqrt(2) for i < j, orthonormal in the
+    Frobenius inner product. Built by torch ops on each call (a cached tensor would be a
+    constant that torch.compile's fake tensors reject)."""
+    i, j = torch.triu_indices(D, D, 1, device=device)
+    a = torch.arange(i.numel(), device=device)
+    B = torch.zeros(i.numel(), D, D, dtype=dtype, device=device)
+    B[a, i, j] = 2 ** -0.5
+    B[a, j, i] = -(2 ** -0.5)
+    return B
 
 
 def _rotation_2d(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
@@ -144,7 +139,10 @@ def polar_jvp(M: torch.Tensor, R: torch.Tensor, dM: torch.Tensor) -> torch.Tenso
     return R @ _skew_solve_of(M, R, K - K.mT)
 
 
-class _SpecialProcrustesND(torch.autograd.Function):
+class _SpecialProcrustesNDReverse(torch.autograd.Function):
+    """Reverse mode only: what torch.compile traces (Dynamo cannot trace a custom JVP), as the
+    3-D ops do under compilation (docs/derivations.md, section 5)."""
+
     generate_vmap_rule = True
 
     @staticmethod
@@ -162,6 +160,10 @@ class _SpecialProcrustesND(torch.autograd.Function):
         M, R = ctx.saved_tensors
         return polar_vjp(M, R, G), None
 
+
+class _SpecialProcrustesND(_SpecialProcrustesNDReverse):
+    """Every autodiff mode: reverse (any order), forward, and the torch.func transforms."""
+
     @staticmethod
     def jvp(ctx, dM, _):
         from .ops._functional import refuse_forward_over_forward  # lazy: procrustes.ops imports procrustes
@@ -175,4 +177,5 @@ def special_procrustes_nd(M: torch.Tensor, allow_reflection: bool = False) -> to
     """(..., D, D) -> (..., D, D) rotations, computed in float64 (solve_dtype) and returned in
     M's dtype. Non-finite items are NaN, alone."""
     compute = solve_dtype(M.device)
-    return _SpecialProcrustesND.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)
+    function = _SpecialProcrustesNDReverse if torch.compiler.is_compiling() else _SpecialProcrustesND
+    return function.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)

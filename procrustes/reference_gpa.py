@@ -44,6 +44,10 @@ def centre_frames(S, w, center: bool):
     return c, S - c[..., None, :]
 
 
+# Run eagerly under torch.compile: Inductor (torch 2.13) generates C++ that does not compile for
+# this frexp / clamp / ldexp chain on float64 (a Vectorized<int> where VectorizedN<int, 2> is
+# expected), and the result is a per-sequence constant anyway.
+@torch.compiler.disable
 def exact_unit(S, keep):
     """(down, up) per sequence (B,): the power of two with max |x| * down in [0.5, 1) over the
     unmasked coordinates of S (B, F, P, 3), and up = 1 / down exactly; (1, 1) for all-zero or

@@ -291,3 +291,24 @@ class TestGPA:
         for backward in ("implicit", "prn", "prn_vjp"):
             with pytest.raises(NotImplementedError, match="derived for 3-D points only"):
                 procrustes.gpa(S, backward=backward)
+
+
+@pytest.mark.parametrize("D", [4])  # D = 2 kabsch is the compiled 2-D op: tests/test_kabsch2d_op.py
+def test_torch_compile_fullgraph(D):
+    """special_procrustes and kabsch for D != 3 trace into one graph (reverse mode, as the
+    3-D ops under compilation); gpa's torch loop has data-dependent stopping, so it compiles
+    with graph breaks."""
+    M = torch.randn(5, D, D, dtype=F64, requires_grad=True)
+    X = torch.randn(5, 8, D, dtype=F64, requires_grad=True)
+    Y = torch.randn(5, 8, D, dtype=F64)
+    for fn, args in ((lambda m: procrustes.special_procrustes(m), (M,)),
+                     (lambda x, y: procrustes.kabsch(x, y).rotation, (X, Y))):
+        compiled = torch.compile(fn, fullgraph=True)
+        out, expected = compiled(*args), fn(*args)
+        (g,) = torch.autograd.grad(out.sum(), args[0])
+        (g0,) = torch.autograd.grad(expected.sum(), args[0])
+        torch.testing.assert_close(out, expected)
+        torch.testing.assert_close(g, g0)
+    S = torch.randn(2, 4, 6, D, dtype=F64, requires_grad=True)
+    aligned = torch.compile(lambda s: procrustes.gpa(s).aligned)(S)
+    torch.testing.assert_close(aligned, procrustes.gpa(S).aligned)
