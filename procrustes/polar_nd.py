@@ -62,17 +62,24 @@ def _rotation_2d(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
     return torch.where(use_reflection[..., None, None], F, R)
 
 
-def _rotation_svd(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
-    """R = U diag(1, ..., 1, d) V^T by LAPACK; non-finite items are NaN (LAPACK would otherwise
-    fail on the whole batch)."""
+def svd_factors(M: torch.Tensor, allow_reflection: bool):
+    """(R, U', sigma', V) with M = U' diag(sigma') V^T and R = U' V^T: LAPACK's SVD with the last
+    column of U and the last singular value negated where det(U V^T) < 0 (unless reflections
+    are allowed), so that sigma' are the det-corrected singular values. Non-finite items are NaN
+    (they are solved as I first: LAPACK would otherwise fail on the whole batch)."""
     D = M.shape[-1]
     bad = ~torch.isfinite(M).flatten(-2).all(-1)
     eye = torch.eye(D, dtype=M.dtype, device=M.device).expand_as(M)
-    U, _, Vh = torch.linalg.svd(torch.where(bad[..., None, None], eye, M))
+    U, S, Vh = torch.linalg.svd(torch.where(bad[..., None, None], eye, M))
     if not allow_reflection:
         d = torch.where(torch.linalg.det(U @ Vh) < 0, -1.0, 1.0).to(M.dtype)
         U = torch.cat((U[..., :-1], U[..., -1:] * d[..., None, None]), -1)
-    return _nan_where(bad, U @ Vh)
+        S = torch.cat((S[..., :-1], S[..., -1:] * d[..., None]), -1)
+    return tuple(_nan_where(bad, x) for x in (U @ Vh, U, S, Vh.mT))
+
+
+def _rotation_svd(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
+    return svd_factors(M, allow_reflection)[0]
 
 
 def rotation_factor(M: torch.Tensor, allow_reflection: bool) -> torch.Tensor:
@@ -173,9 +180,110 @@ class _SpecialProcrustesND(_SpecialProcrustesNDReverse):
         return polar_jvp(M, R, dM)
 
 
+def pair_reciprocals(sigma_p: torch.Tensor) -> torch.Tensor:
+    """d(sigma'_i + sigma'_j) = t / (t^2 + eps^2), eps = DAMPING |sigma'| (= DAMPING |M|_F), as a
+    (..., D, D) matrix; evaluated on sigma' / c, c = max |sigma'| (exact scaling, so the squares
+    stay in range), and 0 where t = eps = 0 (M = 0)."""
+    c = sigma_p.detach().abs().amax(-1, keepdim=True)
+    c = torch.where(c > 0, c, torch.ones_like(c))
+    sn = sigma_p / c
+    t = sn[..., :, None] + sn[..., None, :]
+    eps = DAMPING * torch.linalg.vector_norm(sn, dim=-1)[..., None, None]
+    den = t * t + eps * eps
+    return t / torch.where(den > 0, den, torch.ones_like(den)) / c[..., None]
+
+
+def factored_vjp(G, U, sigma_p, V):
+    """dL/dM = U' [(H - H^T) o d(sigma'_i + sigma'_j)] V^T, H = U'^T G V (section 2's form)."""
+    H = U.mT @ G @ V
+    return U @ ((H - H.mT) * pair_reciprocals(sigma_p)) @ V.mT
+
+
+def factored_jvp(dM, U, sigma_p, V):
+    """dR = U' [(E - E^T) o d(sigma'_i + sigma'_j)] V^T, E = U'^T dM V."""
+    E = U.mT @ dM @ V
+    return U @ ((E - E.mT) * pair_reciprocals(sigma_p)) @ V.mT
+
+
+class _FactoredPolarVJP(torch.autograd.Function):
+    """The first-order VJP from the saved SVD factors, O(D^3) per item. Its own derivatives
+    (double backward, forward over reverse) differentiate the basis-free form polar_vjp, which
+    is smooth in (G, M) where the factors are not (repeated singular values)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(G, M, U, sigma_p, V, allow_reflection):
+        return factored_vjp(G, U, sigma_p, V)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        G, M, _, _, _, allow_reflection = inputs
+        ctx.allow_reflection = allow_reflection
+        ctx.save_for_backward(G, M)
+        ctx.save_for_forward(G, M)
+
+    @staticmethod
+    def _smooth(ctx):
+        reflect = ctx.allow_reflection
+        return lambda G, M: polar_vjp(M, _SpecialProcrustesND.apply(M, reflect), G)
+
+    @staticmethod
+    def backward(ctx, gg):
+        G, M = ctx.saved_tensors
+        _, pull = torch.func.vjp(_FactoredPolarVJP._smooth(ctx), G, M)
+        dG, dM = pull(gg)
+        return dG, dM, None, None, None, None
+
+    @staticmethod
+    def jvp(ctx, dG, dM, *_):
+        from .ops._functional import linearized  # lazy: procrustes.ops imports procrustes
+
+        G, M = ctx.saved_tensors
+        dG = torch.zeros_like(G) if dG is None else dG
+        dM = torch.zeros_like(M) if dM is None else dM
+        (out,) = linearized(_FactoredPolarVJP._smooth(ctx), (G, M), (dG, dM))
+        return out
+
+
+class _FactoredPolar(torch.autograd.Function):
+    """D >= 3: R by LAPACK's SVD, with the factors saved, so that the first-order derivatives
+    cost O(D^3) per item instead of the basis-free form's O(D^6) (the assembled m x m map L)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(M, allow_reflection):
+        return svd_factors(M, allow_reflection)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        M, allow_reflection = inputs
+        ctx.allow_reflection = allow_reflection
+        ctx.mark_non_differentiable(*output[1:])
+        ctx.save_for_backward(M, *output[1:])
+        ctx.save_for_forward(M, *output[1:])
+
+    @staticmethod
+    def backward(ctx, G, *_):
+        M, U, sigma_p, V = ctx.saved_tensors
+        return _FactoredPolarVJP.apply(G, M, U, sigma_p, V, ctx.allow_reflection), None
+
+    @staticmethod
+    def jvp(ctx, dM, _):
+        from .ops._functional import refuse_forward_over_forward  # lazy: procrustes.ops imports procrustes
+
+        refuse_forward_over_forward("special_procrustes")
+        _, U, sigma_p, V = ctx.saved_tensors
+        return factored_jvp(dM, U, sigma_p, V), None, None, None
+
+
 def special_procrustes_nd(M: torch.Tensor, allow_reflection: bool = False) -> torch.Tensor:
     """(..., D, D) -> (..., D, D) rotations, computed in float64 (solve_dtype) and returned in
     M's dtype. Non-finite items are NaN, alone."""
     compute = solve_dtype(M.device)
-    function = _SpecialProcrustesNDReverse if torch.compiler.is_compiling() else _SpecialProcrustesND
-    return function.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)
+    if torch.compiler.is_compiling():
+        return _SpecialProcrustesNDReverse.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)
+    if M.shape[-1] == 2:
+        return _SpecialProcrustesND.apply(M.to(compute), bool(allow_reflection)).to(M.dtype)
+    return _FactoredPolar.apply(M.to(compute), bool(allow_reflection))[0].to(M.dtype)
