@@ -41,7 +41,7 @@ $(EIGEN_INCLUDE_DIR)/Eigen/Core:
 $(DEPS_STAMP): pyproject.toml | $(EIGEN_INCLUDE_DIR)/Eigen/Core
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	if [ -n "$(TORCH_SPEC)" ]; then $(PIP) install -q "$(TORCH_SPEC)"; fi
-	$(PIP) install -q numpy scipy matplotlib pytest hypothesis setuptools wheel ninja
+	$(PIP) install -q numpy scipy matplotlib pytest hypothesis setuptools wheel ninja "roma==1.8.0"
 	touch $@
 
 # --no-build-isolation: the extension must compile against the torch installed above.

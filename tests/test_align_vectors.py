@@ -4,7 +4,6 @@ import warnings
 
 import numpy as np
 import pytest
-import roma
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
@@ -159,6 +158,7 @@ def test_scipy_docstring_examples():
 
 
 def test_matches_roma():
+    roma = pytest.importorskip("roma")
     # roma.rigid_vectors_registration(x, y) maps x onto y, as we do.
     a, b, w, _ = problem(1, 6, 0.5, B=(20,))
     torch.testing.assert_close(align_vectors(a, b, w).rotation, roma.rigid_vectors_registration(a, b, w),
@@ -366,6 +366,7 @@ def _special_procrustes_supports(D):
 
 @pytest.mark.skipif(not _special_procrustes_supports(2), reason="special_procrustes has no 2x2 support yet")
 def test_two_dimensions_match_roma():
+    roma = pytest.importorskip("roma")
     g = torch.Generator().manual_seed(15)
     a = torch.randn(10, 4, 2, dtype=F64, generator=g)
     b = torch.randn(10, 4, 2, dtype=F64, generator=g)

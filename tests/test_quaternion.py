@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-import roma
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
@@ -51,6 +50,7 @@ def test_quaternion_to_rotation_matches_scipy_from_quat(scalar_first):
 
 
 def test_matches_roma():
+    roma = pytest.importorskip("roma")
     # roma is scalar last (XYZW) too, not canonicalised; it picks the same largest branch.
     R = random_rotations(2000, seed=11)
     ours = rotation_to_quaternion(R, canonical=False)
