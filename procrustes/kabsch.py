@@ -56,6 +56,36 @@ class KabschResult(NamedTuple):
         mean_square = torch.where(W > 0, total / torch.where(W > 0, W, torch.ones_like(W)), torch.zeros_like(W))
         return mean_square.sqrt().to(self.rotation.dtype)
 
+    def singular_values(self, X: torch.Tensor, Y: torch.Tensor, weights: Optional[torch.Tensor] = None, *,
+                        signed: bool = False) -> torch.Tensor:
+        r"""The singular values (..., D), descending, of the weighted covariance
+        ``M = sum_p w_p (y_p - ybar)(x_p - xbar)^T`` that the fit maximised ``tr(R^T M)`` over
+        (roma's ``return_singular_values``): how well determined the rotation is (it is
+        unique when the two smallest det-corrected ones do not sum to zero). ``signed=True``
+        gives the det-corrected ones, the last negated where the best rotation needs a
+        reflection of the SVD's (then ``tr(R^T M)`` is their sum). Computed in float64 by
+        LAPACK's ``svdvals`` (differentiable); zero weights are masks."""
+        from .reference import weighted_moments  # the same moments as the fit
+
+        fn = "KabschResult.singular_values"
+        check_floating_tensor(X, "X", fn)
+        check_floating_tensor(Y, "Y", fn)
+        wide = torch.float64 if X.device.type != "mps" else torch.float32
+        w = None
+        if weights is not None:
+            check_weights_tensor(weights, fn)
+            w = weights_as_values(weights, X).to(wide)
+        X, Y = torch.broadcast_tensors(X.to(wide), Y.to(wide))
+        M = weighted_moments(X, Y, w)[6]
+        finite = torch.isfinite(M).flatten(-2).all(-1)
+        M = torch.where(finite[..., None, None], M, torch.zeros_like(M))
+        sigma = torch.linalg.svdvals(M)
+        if signed:
+            flip = torch.linalg.det(M) < 0
+            sigma = torch.cat((sigma[..., :-1], torch.where(flip, -sigma[..., -1], sigma[..., -1])[..., None]), -1)
+        sigma = torch.where(finite[..., None], sigma, torch.full_like(sigma, float("nan")))
+        return sigma.to(self.rotation.dtype)
+
 
 def _prepare(fn, X, Y, weights):
     check_floating_tensor(X, "X", fn)

@@ -209,6 +209,32 @@ class TestKabsch:
         torch.testing.assert_close(fit.rotation[3], identity(D))
         torch.testing.assert_close(fit.translation[3], torch.zeros(D, dtype=F64))
 
+    @pytest.mark.parametrize("D", [2, 3, 5])
+    def test_singular_values(self, D):
+        X, Y, _, _ = rigid_problem(4, 9, D, seed=60 + D, noise=0.4)
+        w = torch.rand(4, 9, dtype=F64, generator=torch.Generator().manual_seed(3)) + 0.1
+        w[:, 2] = 0.0
+        Xn = X.clone()
+        Xn[:, 2] = float("nan")
+        fit = procrustes.kabsch(Xn, Y, w)
+        sigma = fit.singular_values(Xn, Y, w)
+        signed = fit.singular_values(Xn, Y, w, signed=True)
+        for b in range(4):
+            keep = w[b] > 0
+            x, y, wb = X[b][keep].numpy(), Y[b][keep].numpy(), w[b][keep].numpy()
+            xc = x - (wb[:, None] * x).sum(0) / wb.sum()
+            yc = y - (wb[:, None] * y).sum(0) / wb.sum()
+            M = (wb[:, None] * yc).T @ xc
+            expected = np.linalg.svd(M, compute_uv=False)
+            torch.testing.assert_close(sigma[b], torch.from_numpy(expected), rtol=1e-12, atol=1e-12)
+        # tr(R^T M) = the sum of the det-corrected singular values
+        M = (w[..., None] * (Y - (w[..., None] * Y).sum(-2, keepdim=True) / w.sum(-1)[..., None, None])).mT @ (
+            X - (w[..., None] * X).sum(-2, keepdim=True) / w.sum(-1)[..., None, None])
+        torch.testing.assert_close((fit.rotation * M).sum((-2, -1)), signed.sum(-1), rtol=1e-12, atol=1e-12)
+        x = Xn.clone().requires_grad_()
+        (g,) = torch.autograd.grad(procrustes.kabsch(x, Y, w).singular_values(x, Y, w).sum(), x)
+        assert torch.isfinite(g).all() and torch.equal(g[:, 2], torch.zeros_like(g[:, 2]))
+
     def test_rmsd_matches_scipy_rssd(self):
         from scipy.spatial.transform import Rotation
 

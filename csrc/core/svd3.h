@@ -221,13 +221,14 @@ PROCRUSTES_HD void orthogonal_unit(const T (&u)[3], const T (&b)[3], const T& sc
     divide(w1, n1, w1);
     divide(w2, norm(w2), w2);
     select(n1 > T(1e-6), w1, w2, w1);
+    // Once more against u ("twice is enough"): a fallback direction nearly parallel to u (n1
+    // just above 1e-6) leaves w1 . u near eps / n1, which made R orthonormal only to about
+    // 1e-11 for some rank-one M; after this step it is at eps. (The main path needs no second
+    // pass: the Jacobi sweeps leave b nearly orthogonal to u already, so nothing cancels.)
+    minus_scaled(w1, dot(u, w1), u, w2);
+    divide(w2, norm(w2), w1);
     select(has_part, unit, w1, unit);
   }
-  // Once more against u ("twice is enough"): a fallback direction nearly parallel to u (n1 just
-  // above 1e-6) leaves unit . u near eps / n1, which made R orthonormal only to about 1e-11
-  // for some rank-one M; after this step it is at eps.
-  minus_scaled(unit, dot(u, unit), u, w);
-  divide(w, norm(w), unit);
 }
 
 // Swaps columns p and q of A where `where` holds.
