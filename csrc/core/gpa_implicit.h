@@ -422,6 +422,33 @@ PROCRUSTES_HD double implicit_shift(double diagonal_norm) {
                                                                                  : std::numeric_limits<double>::min());
 }
 
+// The true residuals of lam0 (frames 2..F): u + H lam0 against the unshifted, unsymmetrised
+// system into `unshifted` (what the refinement step solves against), and the squared norm of
+// u + (sym(Delta) + eps I - V V^T) lam0, the residual in the system the structured solve
+// factors and the iterative one iterates on (the backward error both vouch for), returned.
+PROCRUSTES_HD double implicit_true_residuals(const ImplicitScratch& s, int64_t n, int64_t P, double eps,
+                                             const double* lam0, double* unshifted) {
+  const double* u = s.u + 3;
+  implicit_coupled(s, n, P, lam0, unshifted);
+  double factored2 = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    const double* D = s.Delta + 9 * i;
+    const double* l = lam0 + 3 * i;
+    for (int r = 0; r < 3; ++r) {
+      double full = 0.0, sym = 0.0;
+      for (int c = 0; c < 3; ++c) {
+        full += D[3 * r + c] * l[c];
+        sym += (0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0)) * l[c];
+      }
+      const double coupled = unshifted[3 * i + r], ur = u[3 * i + r];
+      const double f = ur + sym - coupled;
+      factored2 += f * f;
+      unshifted[3 * i + r] = ur + full - coupled;
+    }
+  }
+  return factored2;
+}
+
 // x = (Delta_s - V V^T)^{-1} r by Woodbury: y = N r, x = y + N V S^{-1} V^T y.
 PROCRUSTES_HD void implicit_woodbury_solve(const ImplicitScratch& s, int64_t n, int64_t P, const double* S,
                                            const double* r, double* x) {
@@ -488,25 +515,7 @@ PROCRUSTES_HD bool implicit_structured(const ImplicitScratch& s, int64_t n, int6
   const double* u = s.u + 3;  // frames 2..F
   implicit_woodbury_solve(s, n, P, S, u, s.lam0);
   for (int64_t k = 0; k < 3 * n; ++k) s.lam0[k] = -s.lam0[k];
-  // The residual against the unshifted system (refined against), and against the factored one
-  // (sym(Delta_i) + eps I in place of Delta_i: the backward error the solve vouches for).
-  implicit_coupled(s, n, P, s.lam0, s.r);
-  double factored2 = 0.0;
-  for (int64_t i = 0; i < n; ++i) {
-    const double* D = s.Delta + 9 * i;
-    const double* l = s.lam0 + 3 * i;
-    for (int r = 0; r < 3; ++r) {
-      double full = 0.0, sym = 0.0;
-      for (int c = 0; c < 3; ++c) {
-        full += D[3 * r + c] * l[c];
-        sym += (0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0)) * l[c];
-      }
-      const double coupled = s.r[3 * i + r], ur = u[3 * i + r];
-      const double f = ur + sym - coupled;
-      factored2 += f * f;
-      s.r[3 * i + r] = ur + full - coupled;
-    }
-  }
+  const double factored2 = implicit_true_residuals(s, n, P, eps, s.lam0, s.r);
   implicit_woodbury_solve(s, n, P, S, s.r, s.x);
   double* lam = s.lam + 3;
   bool finite = true;
@@ -646,25 +655,7 @@ PROCRUSTES_HD bool implicit_iterative(const ImplicitScratch& s, int64_t n, int64
   if (!std::isfinite(norm_u)) return false;  // else its infinite stopping bound would accept x = 0
   for (int64_t k = 0; k < N; ++k) s.x[k] = -u[k];
   if (!implicit_cg(s, n, P, eps, s.x, s.lam0, kIterativeTolerance * norm_u, kIterativeTolerance * norm_H)) return false;
-  // The true residuals, as in the structured solve: against the factored system (vouched for)
-  // and against the unshifted one (refined against).
-  implicit_coupled(s, n, P, s.lam0, s.x);
-  double factored2 = 0.0;
-  for (int64_t i = 0; i < n; ++i) {
-    const double* D = s.Delta + 9 * i;
-    const double* l = s.lam0 + 3 * i;
-    for (int r = 0; r < 3; ++r) {
-      double full = 0.0, sym = 0.0;
-      for (int c = 0; c < 3; ++c) {
-        full += D[3 * r + c] * l[c];
-        sym += (0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0)) * l[c];
-      }
-      const double coupled = s.x[3 * i + r], ur = u[3 * i + r];
-      const double f = ur + sym - coupled;
-      factored2 += f * f;
-      s.x[3 * i + r] = ur + full - coupled;
-    }
-  }
+  const double factored2 = implicit_true_residuals(s, n, P, eps, s.lam0, s.x);
   const double scale = norm_H * std::sqrt(implicit_sq(s.lam0, n)) + norm_u;
   if (!std::isfinite(scale) || !(std::sqrt(factored2) <= kImplicitBackwardError * scale)) return false;
   double* lam = s.lam + 3;
