@@ -187,6 +187,10 @@ def gpa(
     if needs_grad:
         _refuse_unsupported_autograd(mode, S, weights)
     F, P, D = S.shape[-3], S.shape[-2], S.shape[-1]
+    if D != 3 and "vmap" in _active_transforms():
+        raise NotImplementedError(
+            f"gpa: points of dimension D={D} do not run under torch.func.vmap (their torch loop stops on "
+            f"data-dependent tests); gpa is batched already: pass the vmapped dim as a leading batch dim")
     compute, out_dtype = compute_dtypes(S, weights)
     Sf = S.to(compute).expand(*batch, F, P, D).reshape(-1, F, P, D)
     wf = None if weights is None else weights.to(compute).expand(*batch, F, P).reshape(-1, F, P)

@@ -312,6 +312,24 @@ class TestGPA:
         torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-12)
         assert torch.isfinite(a.rotations).all()
 
+    def test_torch_func_grad_and_a_clear_error_under_vmap(self):
+        S = torch.randn(2, 4, 6, 2, dtype=F64, generator=torch.Generator().manual_seed(11))
+
+        def loss(s):
+            return procrustes.gpa(s, backward="unroll", tol=0.0, max_iter=4).aligned.square().sum()
+
+        x = S[0].clone().requires_grad_()
+        (expected,) = torch.autograd.grad(loss(x), x)
+        torch.testing.assert_close(tf.grad(loss)(S[0]), expected)
+        with pytest.raises(NotImplementedError, match="D=2 do not run under torch.func.vmap"):
+            tf.vmap(loss)(S)
+
+    def test_gpa_layer_in_2d(self):
+        S = torch.randn(3, 5, 7, 2, dtype=F64, generator=torch.Generator().manual_seed(12)).requires_grad_()
+        aligned = procrustes.GPALayer()(S)
+        (g,) = torch.autograd.grad(aligned.square().sum(), S)
+        assert aligned.shape == S.shape and torch.isfinite(g).all()
+
     def test_3d_only_modes_say_so(self):
         S = torch.randn(1, 4, 5, 2, dtype=F64)
         for backward in ("implicit", "prn", "prn_vjp"):
