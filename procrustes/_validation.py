@@ -33,6 +33,13 @@ def weights_as_values(w, like: torch.Tensor):
     return w
 
 
+def check_non_negative_weights(w, fn: str) -> None:
+    """The compiled kernels refuse a negative weight as they read it; the torch paths (points of
+    dimension other than 2 and 3) check here, with the kernels' message."""
+    if w is not None and bool((w < 0).any()):
+        raise ValueError(f"{fn}: weights must be non-negative; got a negative weight")
+
+
 def check_same_device(fn: str, **tensors) -> None:
     items = [(n, t) for n, t in tensors.items() if t is not None]
     first_name, first = items[0]

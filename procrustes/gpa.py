@@ -16,8 +16,8 @@ from torch import nn
 
 from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from . import gpa_modes
-from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
-                          compute_dtypes)
+from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_non_negative_weights,
+                          check_same_device, check_weights_tensor, compute_dtypes)
 
 REFERENCES = ("first", "mean")
 # Backward modes with a derivation for every dimension; the others are derived for D = 3 only.
@@ -119,6 +119,7 @@ def _fixed_point(S, w, options):
     from . import reference_gpa
     from .polar_nd import solve_dtype
 
+    check_non_negative_weights(w, "gpa")
     wide = solve_dtype(S.device)
     out = reference_gpa.gpa_loop(S.to(wide), None if w is None else w.to(wide), options.tol, options.max_iter,
                                  options.scale, options.center, options.init_mean)

@@ -18,8 +18,8 @@ from . import ops  # noqa: F401  (defines the torch.ops.procrustes ops)
 from .ops.kabsch import kabsch as _kabsch_op
 from .ops.kabsch2d import kabsch2d as _kabsch2d_op
 from .kabsch_nd import kabsch_nd
-from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_same_device, check_weights_tensor,
-                          compute_dtypes, weights_as_values)
+from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_non_negative_weights,
+                          check_same_device, check_weights_tensor, compute_dtypes, weights_as_values)
 
 
 class KabschResult(NamedTuple):
@@ -28,6 +28,17 @@ class KabschResult(NamedTuple):
     rotation: torch.Tensor  # (..., D, D)
     translation: torch.Tensor  # (..., D)
     scale: torch.Tensor  # (...); ones unless scale=True
+
+    def _points(self, fn, X, Y, weights):
+        """X, Y (and weights) checked as :func:`kabsch` checks them and broadcast to the batch, in
+        float64 (float32 on MPS), for the fit's own dimension D."""
+        Xf, Yf, wf, batch, _ = _prepare(fn, X, Y, weights)
+        P, D = Xf.shape[-2:]
+        if D != self.rotation.shape[-1]:
+            raise ValueError(f"{fn}: the points have dimension D={D} but the fit has D={self.rotation.shape[-1]}")
+        wide = torch.float64 if Xf.device.type != "mps" else torch.float32
+        X, Y = (t.reshape(*batch, P, D).to(wide) for t in (Xf, Yf))
+        return X, Y, None if wf is None else wf.reshape(*batch, P).to(wide)
 
     def apply(self, X: torch.Tensor) -> torch.Tensor:
         """``scale * X @ rotation^T + translation`` for points X (..., P, D) as rows."""
@@ -40,15 +51,10 @@ class KabschResult(NamedTuple):
         moments, which cancel for a near-exact fit), differentiable; zero weights are masks (a
         NaN there does not reach it); 0 for an item with no weight. The rssd of scipy's
         ``align_vectors`` is ``rmsd * sqrt(sum_p w_p)``."""
-        fn = "KabschResult.rmsd"
-        check_floating_tensor(X, "X", fn)
-        check_floating_tensor(Y, "Y", fn)
-        wide = torch.float64 if X.device.type != "mps" else torch.float32
-        residual = self.apply(X.to(wide)) - Y.to(wide)
-        if weights is None:
+        X, Y, w = self._points("KabschResult.rmsd", X, Y, weights)
+        residual = self.apply(X) - Y
+        if w is None:
             return residual.square().sum(-1).mean(-1).sqrt().to(self.rotation.dtype)
-        check_weights_tensor(weights, fn)
-        w = weights_as_values(weights, residual).to(wide)
         keep = w != 0
         squared = torch.where(keep, residual.square().sum(-1), torch.zeros_like(w))
         total = (w * squared).sum(-1)
@@ -67,15 +73,7 @@ class KabschResult(NamedTuple):
         LAPACK's ``svdvals`` (differentiable); zero weights are masks."""
         from .reference import weighted_moments  # the same moments as the fit
 
-        fn = "KabschResult.singular_values"
-        check_floating_tensor(X, "X", fn)
-        check_floating_tensor(Y, "Y", fn)
-        wide = torch.float64 if X.device.type != "mps" else torch.float32
-        w = None
-        if weights is not None:
-            check_weights_tensor(weights, fn)
-            w = weights_as_values(weights, X).to(wide)
-        X, Y = torch.broadcast_tensors(X.to(wide), Y.to(wide))
+        X, Y, w = self._points("KabschResult.singular_values", X, Y, weights)
         M = weighted_moments(X, Y, w)[6]
         finite = torch.isfinite(M).flatten(-2).all(-1)
         M = torch.where(finite[..., None, None], M, torch.zeros_like(M))
@@ -168,6 +166,7 @@ def kabsch(
     elif D == 2:
         R, t, s, _ = _kabsch2d_op(Xf, Yf, wf, bool(scale), bool(allow_reflection))
     else:
+        check_non_negative_weights(wf, fn)
         R, t, s = kabsch_nd(Xf, Yf, wf, bool(scale), bool(allow_reflection))
     return KabschResult(R.reshape(*batch, D, D).to(out), t.reshape(*batch, D).to(out), s.reshape(batch).to(out))
 

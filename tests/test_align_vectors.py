@@ -356,15 +356,6 @@ def test_vmap_without_weights():
     torch.testing.assert_close(R, align_vectors(a, b).rotation, atol=1e-15, rtol=0)
 
 
-def _special_procrustes_supports(D):
-    try:
-        procrustes.special_procrustes(torch.eye(D, dtype=F64))
-        return True
-    except ValueError:
-        return False
-
-
-@pytest.mark.skipif(not _special_procrustes_supports(2), reason="special_procrustes has no 2x2 support yet")
 def test_two_dimensions_match_roma():
     roma = pytest.importorskip("roma")
     g = torch.Generator().manual_seed(15)

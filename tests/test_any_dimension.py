@@ -235,6 +235,19 @@ class TestKabsch:
         (g,) = torch.autograd.grad(procrustes.kabsch(x, Y, w).singular_values(x, Y, w).sum(), x)
         assert torch.isfinite(g).all() and torch.equal(g[:, 2], torch.zeros_like(g[:, 2]))
 
+    @pytest.mark.parametrize("D", [2, 4])
+    def test_bad_input_errors(self, D):
+        X, Y = torch.randn(3, 6, D, dtype=F64), torch.randn(3, 6, D, dtype=F64)
+        with pytest.raises(ValueError, match="weights must be non-negative"):
+            procrustes.kabsch(X, Y, -torch.ones(3, 6, dtype=F64))
+        with pytest.raises(ValueError, match="weights must be non-negative"):
+            procrustes.gpa(X[None], -torch.ones(1, 3, 6, dtype=F64))
+        fit = procrustes.kabsch(X, Y)
+        with pytest.raises(ValueError, match="same number of points P"):
+            fit.rmsd(X[:, :5], Y)
+        with pytest.raises(ValueError, match=f"dimension D={D + 1} but the fit has D={D}"):
+            fit.singular_values(torch.randn(3, 6, D + 1, dtype=F64), torch.randn(3, 6, D + 1, dtype=F64))
+
     def test_rmsd_matches_scipy_rssd(self):
         from scipy.spatial.transform import Rotation
 
