@@ -70,12 +70,18 @@ struct PointSetSizes {
   int64_t B, P;
 };
 
-inline PointSetSizes check_kabsch(const char* op, const Tensor& X, const Tensor& Y, const OptionalTensor& w) {
+// X, Y (B, P, D) and weights (B, P) of the Kabsch ops (kabsch: D = 3; kabsch2d: D = 2, which
+// also checks P >= min_points itself; kabsch leaves that to the Python API).
+inline PointSetSizes check_point_sets(const char* op, const Tensor& X, const Tensor& Y, const OptionalTensor& w,
+                                      int64_t D, int64_t min_points = 0) {
   check_on_device_of(op, "X", X, X);
-  if (!(X.dim() == 3 && X.size(2) == 3)) fail(op, "X must have shape (B, P, 3); got ", shape_string(X));
+  if (!(X.dim() == 3 && X.size(2) == D)) fail(op, "X must have shape (B, P, ", D, "); got ", shape_string(X));
   const PointSetSizes n{X.size(0), X.size(1)};
+  if (n.P < min_points)
+    fail(op, "X needs at least ", min_points, " points (shape (B, P, ", D, ") with P >= ", min_points, "); got ",
+         shape_string(X));
   check_on_device_of(op, "Y", Y, X);
-  check_sizes(op, "Y", Y, {n.B, n.P, 3});
+  check_sizes(op, "Y", Y, {n.B, n.P, D});
   check_dtype_of(op, "Y", Y, X, "X");
   if (has_value(w)) {
     check_on_device_of(op, "weights", *w, X);
@@ -85,17 +91,27 @@ inline PointSetSizes check_kabsch(const char* op, const Tensor& X, const Tensor&
   return n;
 }
 
+// The cotangents (grad_R (B, D, D), grad_t (B, D), grad_s (B)) of a Kabsch op's outputs.
+inline void check_pose_cotangents(const char* op, const Tensor& grad_R, const Tensor& grad_t, const Tensor& grad_s,
+                                  const Tensor& X, PointSetSizes n, int64_t D) {
+  check_on_device_of(op, "grad_R", grad_R, X);
+  check_sizes(op, "grad_R", grad_R, {n.B, D, D});
+  check_on_device_of(op, "grad_t", grad_t, X);
+  check_sizes(op, "grad_t", grad_t, {n.B, D});
+  check_on_device_of(op, "grad_s", grad_s, X);
+  check_sizes(op, "grad_s", grad_s, {n.B});
+}
+
+inline PointSetSizes check_kabsch(const char* op, const Tensor& X, const Tensor& Y, const OptionalTensor& w) {
+  return check_point_sets(op, X, Y, w, 3);
+}
+
 inline PointSetSizes check_kabsch_backward(const char* op, const Tensor& grad_R, const Tensor& grad_t,
                                            const Tensor& grad_s, const Tensor& X, const Tensor& Y,
                                            const OptionalTensor& w, const Tensor& R, const Tensor& s,
                                            const Tensor& factors) {
   const PointSetSizes n = check_kabsch(op, X, Y, w);
-  check_on_device_of(op, "grad_R", grad_R, X);
-  check_sizes(op, "grad_R", grad_R, {n.B, 3, 3});
-  check_on_device_of(op, "grad_t", grad_t, X);
-  check_sizes(op, "grad_t", grad_t, {n.B, 3});
-  check_on_device_of(op, "grad_s", grad_s, X);
-  check_sizes(op, "grad_s", grad_s, {n.B});
+  check_pose_cotangents(op, grad_R, grad_t, grad_s, X, n, 3);
   check_on_device_of(op, "R", R, X);
   check_sizes(op, "R", R, {n.B, 3, 3});
   check_on_device_of(op, "s", s, X);

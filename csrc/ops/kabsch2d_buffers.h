@@ -9,36 +9,15 @@
 namespace procrustes {
 namespace ops {
 
-struct Kabsch2dSizes {
-  int64_t B, P;
-};
-
-inline Kabsch2dSizes check_kabsch2d(const char* op, const Tensor& X, const Tensor& Y, const OptionalTensor& w) {
-  check_on_device_of(op, "X", X, X);
-  if (!(X.dim() == 3 && X.size(2) == 2)) fail(op, "X must have shape (B, P, 2); got ", shape_string(X));
-  const Kabsch2dSizes n{X.size(0), X.size(1)};
-  if (n.P < 2) fail(op, "X needs at least 2 points (shape (B, P, 2) with P >= 2); got ", shape_string(X));
-  check_on_device_of(op, "Y", Y, X);
-  check_sizes(op, "Y", Y, {n.B, n.P, 2});
-  check_dtype_of(op, "Y", Y, X, "X");
-  if (has_value(w)) {
-    check_on_device_of(op, "weights", *w, X);
-    check_sizes(op, "weights", *w, {n.B, n.P});
-    check_dtype_of(op, "weights", *w, X, "X");
-  }
-  return n;
+inline PointSetSizes check_kabsch2d(const char* op, const Tensor& X, const Tensor& Y, const OptionalTensor& w) {
+  return check_point_sets(op, X, Y, w, 2, 2);
 }
 
-inline Kabsch2dSizes check_kabsch2d_backward(const char* op, const Tensor& grad_R, const Tensor& grad_t,
+inline PointSetSizes check_kabsch2d_backward(const char* op, const Tensor& grad_R, const Tensor& grad_t,
                                              const Tensor& grad_s, const Tensor& X, const Tensor& Y,
                                              const OptionalTensor& w, const Tensor& state) {
-  const Kabsch2dSizes n = check_kabsch2d(op, X, Y, w);
-  check_on_device_of(op, "grad_R", grad_R, X);
-  check_sizes(op, "grad_R", grad_R, {n.B, 2, 2});
-  check_on_device_of(op, "grad_t", grad_t, X);
-  check_sizes(op, "grad_t", grad_t, {n.B, 2});
-  check_on_device_of(op, "grad_s", grad_s, X);
-  check_sizes(op, "grad_s", grad_s, {n.B});
+  const PointSetSizes n = check_kabsch2d(op, X, Y, w);
+  check_pose_cotangents(op, grad_R, grad_t, grad_s, X, n, 2);
   check_on_device_of(op, "factors", state, X);
   check_sizes(op, "factors", state, {n.B, core::Kabsch2dState::kSize});
   return n;
