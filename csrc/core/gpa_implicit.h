@@ -73,14 +73,9 @@ PROCRUSTES_HD int implicit_direct_solve(int64_t F, int64_t P) {
 // the cheapest solve at every shape tried, P = 3 to 100 and F = 3 to 128 (docs/gpa.md), so
 // "auto" picks it wherever there is a system to solve; where it stalls, the direct solve takes
 // over.
-PROCRUSTES_HD bool implicit_iterative_is_cheaper(int64_t F, int64_t P) {
-  (void)P;
-  return F > 1;
-}
-
 PROCRUSTES_HD int implicit_pick_solve(int solve, int64_t F, int64_t P) {
   if (solve != kImplicitAuto) return solve;
-  return implicit_iterative_is_cheaper(F, P) ? kImplicitIterative : implicit_direct_solve(F, P);
+  return F > 1 ? kImplicitIterative : implicit_direct_solve(F, P);
 }
 
 // The matrix scratch of a solve, in doubles: the structured one's Q x Q capacitance (Q = 3P),
