@@ -111,10 +111,15 @@ def _refuse_unsupported_autograd(mode, S, weights):
         )
 
 
+# Dimensions the fused ``gpa`` op serves (csrc/core/gpa.h is a template on D); any other D runs
+# the same algorithm as a torch loop.
+FUSED_DIMENSIONS = (2, 3)
+
+
 def _fixed_point(S, w, options):
-    """The converged GPA of the flattened (B, F, P, D) inputs: the fused kernel for D = 3, the
-    torch loop (in float64, like the kernel, and returned in S's dtype) for any other D."""
-    if S.shape[-1] == 3:
+    """The converged GPA of the flattened (B, F, P, D) inputs: the fused kernel for D = 2 and 3,
+    the torch loop (in float64, like the kernel, and returned in S's dtype) for any other D."""
+    if S.shape[-1] in FUSED_DIMENSIONS:
         return torch.ops.procrustes.gpa(S, w, *options)
     from . import reference_gpa
     from .polar_nd import solve_dtype
@@ -141,9 +146,10 @@ def gpa(
 
     Args:
         S: (..., F, P, D) sequences of F frames of P >= D points (rows), any D >= 2; any
-            leading batch dims. D = 3 runs the fused C++ kernel; any other D (2-D landmarks
-            among them) runs the same algorithm in torch (procrustes.reference_gpa, with the
-            polar factor of procrustes.polar_nd) with the backward modes one_step and unroll.
+            leading batch dims. D = 2 (landmarks, keypoints) and D = 3 run the fused C++
+            kernel (2-D with a closed-form rotation per frame); any other D runs the same
+            algorithm in torch (procrustes.reference_gpa, with the polar factor of
+            procrustes.polar_nd). For D != 3 the backward modes are one_step and unroll.
         weights: optional (..., F, P), non-negative. A zero weight is a mask (a point absent
             from a frame): it influences no output and gets exactly zero gradient (coordinates
             and weight), even where its coordinates are NaN or Inf; only its own ``aligned``
@@ -188,7 +194,7 @@ def gpa(
     if needs_grad:
         _refuse_unsupported_autograd(mode, S, weights)
     F, P, D = S.shape[-3], S.shape[-2], S.shape[-1]
-    if D != 3 and "vmap" in _active_transforms():
+    if D not in FUSED_DIMENSIONS and "vmap" in _active_transforms():
         raise NotImplementedError(
             f"gpa: points of dimension D={D} do not run under torch.func.vmap (their torch loop stops on "
             f"data-dependent tests); gpa is batched already: pass the vmapped dim as a leading batch dim")

@@ -4,11 +4,12 @@ the detached converged reference (the paper's one-step gradient; docs/gpa.md).
 Only the reference is detached: centring, rotations, scales and weights are differentiated.
 The step runs on one of three code paths, picked by the options (same math on each):
 
-* ``center=True, scale=False`` (the paper's setting): the fused ``gpa_step`` op (C++ forward
-  and backward);
-* ``center=True, scale=True``: the fused ``kabsch`` op plus Gower's rescaling in torch;
-* ``center=False``, or points of any dimension other than 3: torch ops and the differentiable
-  polar factor (the op for D = 3, procrustes.polar_nd otherwise).
+* ``center=True, scale=False`` with 3-D points (the paper's setting): the fused ``gpa_step``
+  op (C++ forward and backward);
+* ``center=True`` with 2-D points, or with ``scale=True``: the fused Kabsch op of that
+  dimension (``kabsch`` or ``kabsch2d``), plus Gower's rescaling in torch with scale;
+* ``center=False``, or points of any other dimension: torch ops and the differentiable polar
+  factor (the op for D = 3, procrustes.polar_nd otherwise).
 
 Zero weights are masks on every path (docs/api.md): see ``procrustes.reference_gpa``.
 """
@@ -27,15 +28,16 @@ def _fused_step(S, w, mean):
     return aligned, R, t, torch.ones_like(t[..., 0])
 
 
-def _kabsch_step(S, w, mean):
+def _kabsch_step(S, w, mean, scale: bool):
     # With centred frames, sum_p w_ip m_p x~_ip^T is exactly the weighted Kabsch covariance
-    # of frame i onto the mean, so the fused kabsch op (C++ forward and backward) does the step.
+    # of frame i onto the mean, so the fused Kabsch op (C++ forward and backward) does the step.
     weights, keep = zero_weight_masks(w)
     weights = torch.ones_like(S[..., 0]) if weights is None else weights
     c, X = reference_gpa.centre_frames(S, weights, True)
-    norm2 = (weights * masked(keep, X).square().sum(-1)).sum(-1)
-    R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=True)  # the kabsch op masks by itself
-    s = reference_gpa.gower_rescale(s, norm2)
+    R, _, s = kabsch(S, mean[:, None].expand_as(S), w, scale=scale)  # the kabsch op masks by itself
+    if scale:
+        norm2 = (weights * masked(keep, X).square().sum(-1)).sum(-1)
+        s = reference_gpa.gower_rescale(s, norm2)
     aligned, t = reference_gpa.pose_outputs(X, c, R, s, keep)
     return aligned, R, t, s
 
@@ -54,10 +56,11 @@ def _torch_step(S, w, mean, scale: bool, center: bool):
 def one_step(S, w, fixed_point, options):
     """(aligned, R, t, s, mean, n_iter, converged): one step against ``fixed_point``'s detached mean."""
     mean = fixed_point[4].detach()
-    if not options.center or S.shape[-1] != 3:
+    D = S.shape[-1]
+    if not options.center or D not in (2, 3):
         step = _torch_step(S, w, mean, options.scale, options.center)
-    elif options.scale:
-        step = _kabsch_step(S, w, mean)
+    elif options.scale or D == 2:
+        step = _kabsch_step(S, w, mean, options.scale)
     else:
         step = _fused_step(S, w, mean)
     return (*step, mean, fixed_point[5], fixed_point[6])

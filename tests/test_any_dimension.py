@@ -325,8 +325,11 @@ class TestGPA:
         torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=1e-12)
         assert torch.isfinite(a.rotations).all()
 
-    def test_torch_func_grad_and_a_clear_error_under_vmap(self):
-        S = torch.randn(2, 4, 6, 2, dtype=F64, generator=torch.Generator().manual_seed(11))
+    @pytest.mark.parametrize("D", [2, 4])
+    def test_torch_func_grad_and_vmap(self, D):
+        """grad works in every D; vmap runs the fused op's batching rule for D = 2 and 3, and
+        says clearly that the torch loop of any other D cannot run under it."""
+        S = torch.randn(2, 4, 6, D, dtype=F64, generator=torch.Generator().manual_seed(11))
 
         def loss(s):
             return procrustes.gpa(s, backward="unroll", tol=0.0, max_iter=4).aligned.square().sum()
@@ -334,7 +337,10 @@ class TestGPA:
         x = S[0].clone().requires_grad_()
         (expected,) = torch.autograd.grad(loss(x), x)
         torch.testing.assert_close(tf.grad(loss)(S[0]), expected)
-        with pytest.raises(NotImplementedError, match="D=2 do not run under torch.func.vmap"):
+        if D == 2:
+            torch.testing.assert_close(tf.vmap(loss)(S), torch.stack([loss(s) for s in S]))
+            return
+        with pytest.raises(NotImplementedError, match=f"D={D} do not run under torch.func.vmap"):
             tf.vmap(loss)(S)
 
     def test_gpa_layer_in_2d(self):

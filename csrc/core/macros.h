@@ -13,6 +13,18 @@
 #define PROCRUSTES_HD inline __attribute__((always_inline))
 #endif
 
+// Full unrolling of a loop over a compile-time dimension (D = 2 or 3), so that the small arrays
+// it indexes stay in registers. gcc -O3 usually does so by itself; the pragma makes it a rule.
+#if defined(__CUDACC__) || defined(__HIPCC__)
+#define PROCRUSTES_UNROLL _Pragma("unroll")
+#elif defined(__GNUC__) && !defined(__clang__)
+#define PROCRUSTES_UNROLL _Pragma("GCC unroll 16")
+#elif defined(__clang__)
+#define PROCRUSTES_UNROLL _Pragma("unroll")
+#else
+#define PROCRUSTES_UNROLL
+#endif
+
 // Eigen's fixed-size types are usable in device code; tell it not to emit host-only asserts.
 #ifndef EIGEN_NO_DEBUG
 #define EIGEN_NO_DEBUG

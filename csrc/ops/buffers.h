@@ -83,7 +83,7 @@ inline KabschBackwardBuffers prepare_kabsch_backward(const char* op, const Tenso
 }
 
 struct GpaBuffers {
-  int64_t B, F, P;
+  int64_t B, F, P, D;
   Tensor S;
   OptionalTensor w;
   Tensor aligned, rotations, translations, scales, mean, n_iter, converged;
@@ -93,11 +93,11 @@ struct GpaBuffers {
 };
 
 inline GpaBuffers prepare_gpa(const char* op, const Tensor& S_in, const OptionalTensor& w, int64_t max_iter) {
-  const auto [B, F, P] = check_gpa(op, S_in, w, max_iter);
+  const auto [B, F, P, D] = check_gpa(op, S_in, w, max_iter);
   const Tensor S = torch::stable::contiguous(S_in);
-  return {B, F, P, S, contiguous_optional(w),
-          empty_like_device(S, {B, F, P, 3}), empty_like_device(S, {B, F, 3, 3}), empty_like_device(S, {B, F, 3}),
-          empty_like_device(S, {B, F}), empty_like_device(S, {B, P, 3}),
+  return {B, F, P, D, S, contiguous_optional(w),
+          empty_like_device(S, {B, F, P, D}), empty_like_device(S, {B, F, D, D}), empty_like_device(S, {B, F, D}),
+          empty_like_device(S, {B, F}), empty_like_device(S, {B, P, D}),
           empty_like_device(S, {B}, ScalarType::Long), empty_like_device(S, {B}, ScalarType::Bool)};
 }
 

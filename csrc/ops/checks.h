@@ -128,9 +128,13 @@ struct SequenceSizes {
   int64_t B, F, P;
 };
 
-inline SequenceSizes check_sequences(const char* op, const Tensor& S, const OptionalTensor& w) {
+// planar: 2-D sequences (B, F, P, 2) are accepted beside 3-D ones (the ops templated on D).
+inline SequenceSizes check_sequences(const char* op, const Tensor& S, const OptionalTensor& w, bool planar = false) {
   check_on_device_of(op, "S", S, S);
-  if (!(S.dim() == 4 && S.size(3) == 3)) fail(op, "S must have shape (B, F, P, 3); got ", shape_string(S));
+  const bool dims_ok = S.dim() == 4 && (S.size(3) == 3 || (planar && S.size(3) == 2));
+  if (!dims_ok)
+    fail(op, planar ? "S must have shape (B, F, P, D) with D = 2 or 3; got " : "S must have shape (B, F, P, 3); got ",
+         shape_string(S));
   const SequenceSizes n{S.size(0), S.size(1), S.size(2)};
   if (has_value(w)) {
     check_on_device_of(op, "weights", *w, S);
@@ -140,11 +144,15 @@ inline SequenceSizes check_sequences(const char* op, const Tensor& S, const Opti
   return n;
 }
 
-inline SequenceSizes check_gpa(const char* op, const Tensor& S, const OptionalTensor& w, int64_t max_iter) {
-  const SequenceSizes n = check_sequences(op, S, w);
+struct GpaSizes {
+  int64_t B, F, P, D;
+};
+
+inline GpaSizes check_gpa(const char* op, const Tensor& S, const OptionalTensor& w, int64_t max_iter) {
+  const SequenceSizes n = check_sequences(op, S, w, true);
   if (max_iter < 1) fail(op, "max_iter must be >= 1; got ", max_iter);
   if (n.F < 1 || n.P < 1) fail(op, "S needs at least one frame and one point; got ", shape_string(S));
-  return n;
+  return {n.B, n.F, n.P, S.size(3)};
 }
 
 inline SequenceSizes check_gpa_step(const char* op, const Tensor& S, const OptionalTensor& w, const Tensor& mean) {

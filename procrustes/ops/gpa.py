@@ -1,4 +1,4 @@
-"""The fused ``gpa`` op: the whole GPA iteration of each sequence in one call. It has no
+"""The fused ``gpa`` op: the whole GPA iteration of each sequence of 2-D or 3-D points in one call. It has no
 autograd formula of its own: ``procrustes.gpa`` builds the backward modes around it.
 
 Kernels: csrc/ops/cpu/gpa.cpp and csrc/ops/cuda/gpa.cu over csrc/core/gpa.h; the reference
@@ -15,6 +15,8 @@ from ._autograd import contiguous_outputs, register_batching_rule
 
 
 def reference_kernel(S, weights, tol, max_iter, scale, center, init_mean):
+    if S.dim() != 4 or S.shape[3] not in (2, 3):
+        raise ValueError(f"gpa: S must have shape (B, F, P, D) with D = 2 or 3; got {tuple(S.shape)}")
     if weights is not None and bool((weights < 0).any()):
         raise ValueError("gpa: weights must be non-negative; got a negative weight")
     if max_iter < 1:
@@ -32,11 +34,11 @@ FORWARD = _library.define(
 
 @torch.library.register_fake(f"procrustes::{FORWARD}")
 def _fake(S, weights, tol, max_iter, scale, center, init_mean):
-    torch._check(S.dim() == 4 and S.shape[3] == 3)
-    B, F, P = S.shape[0], S.shape[1], S.shape[2]
+    torch._check(S.dim() == 4 and S.shape[3] in (2, 3))
+    B, F, P, D = S.shape
     return (
-        S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), S.new_empty(B, F),
-        S.new_empty(B, P, 3), S.new_empty(B, dtype=torch.long), S.new_empty(B, dtype=torch.bool),
+        S.new_empty(B, F, P, D), S.new_empty(B, F, D, D), S.new_empty(B, F, D), S.new_empty(B, F),
+        S.new_empty(B, P, D), S.new_empty(B, dtype=torch.long), S.new_empty(B, dtype=torch.bool),
     )  # fmt: skip
 
 
@@ -66,8 +68,11 @@ def samples(device="cpu", dtype=torch.float64):
     g = torch.Generator().manual_seed(3)
     S = torch.randn(2, 4, 6, 3, generator=g, dtype=dtype).to(device)
     w = torch.rand(2, 4, 6, generator=g, dtype=dtype).add(0.5).to(device)
+    planar = torch.randn(2, 4, 6, 2, generator=g, dtype=dtype).to(device)
     return [
         (FORWARD, (S, None, 1e-10, 50, False, True, False)),
         (FORWARD, (S, w, 1e-10, 50, True, True, True)),
         (FORWARD, (S, w, 1e-10, 50, False, False, False)),
+        (FORWARD, (planar, None, 1e-10, 50, False, True, False)),
+        (FORWARD, (planar, w, 1e-10, 50, True, True, True)),
     ]
