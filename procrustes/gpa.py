@@ -21,7 +21,7 @@ from ._validation import (broadcast_batch_shapes, check_floating_tensor, check_n
 
 REFERENCES = ("first", "mean")
 # Backward modes with a derivation for every dimension; the others are derived for D = 3 only.
-ANY_DIMENSION_MODES = ("one_step", "unroll")
+ANY_DIMENSION_MODES = ("one_step", "unroll", "implicit")
 
 
 class GPAResult(NamedTuple):

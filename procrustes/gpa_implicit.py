@@ -481,5 +481,11 @@ class _ImplicitGPA(torch.autograd.Function):
 def implicit(S, w, fixed_point, options):
     """The fused forward's outputs ``fixed_point`` with the implicit backward attached (exact
     derivative of the converged fixed point; scale=False). Weights receive no gradient in this
-    mode: gpa() refuses weights that require grad (the registry's ``weight_grad=False``)."""
+    mode: gpa() refuses weights that require grad (the registry's ``weight_grad=False``).
+    Points of any other dimension than 3 go to procrustes/gpa_implicit_nd.py (so(D) in place of
+    the cross products, a dense solve)."""
+    if S.shape[-1] != 3:
+        from . import gpa_implicit_nd  # lazy: it imports this module
+
+        return gpa_implicit_nd.implicit(S, w, fixed_point, options)
     return _ImplicitGPA.apply(S, w, bool(options.center), *fixed_point)
