@@ -345,7 +345,7 @@ class TestGPA:
 
     def test_3d_only_modes_say_so(self):
         S = torch.randn(1, 4, 5, 2, dtype=F64)
-        for backward in ("implicit", "prn", "prn_vjp"):
+        for backward in ("prn", "prn_vjp"):  # PRN is a published 3-D method; implicit serves any D
             with pytest.raises(NotImplementedError, match="derived for 3-D points only"):
                 procrustes.gpa(S, backward=backward)
 

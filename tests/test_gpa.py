@@ -161,8 +161,9 @@ class TestWeightsAndBadValues:
             procrustes.gpa(S[..., :1])
         with pytest.raises(ValueError, match=r"P >= D points \(D=4\)"):
             procrustes.gpa(torch.randn(2, 5, 3, 4, dtype=torch.float64))
-        with pytest.raises(NotImplementedError, match="derived for 3-D points only; for D=2 use one of one_step, unroll"):
-            procrustes.gpa(S[..., :2], backward="implicit")
+        with pytest.raises(NotImplementedError,
+                           match="derived for 3-D points only; for D=2 use one of one_step, unroll, implicit"):
+            procrustes.gpa(S[..., :2], backward="prn")
         with pytest.raises(TypeError, match="weights must be a floating-point tensor or a boolean mask"):
             procrustes.gpa(S, torch.ones(2, 6, 8, dtype=torch.int64))
         with pytest.raises(ValueError, match="backward must be one of"):
