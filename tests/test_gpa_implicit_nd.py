@@ -212,11 +212,22 @@ def test_unconverged_sequences_are_differentiated_where_they_stopped(D):
 
 
 @pytest.mark.parametrize("D", [2, 4])
-def test_an_all_zero_frame_has_a_finite_damped_gradient(D):
+@pytest.mark.parametrize("frame", ["zero", "collinear"])
+def test_degenerate_frames_have_finite_gradients(D, frame):
+    """An all-zero frame (any D) or a collinear one (D >= 3) leaves rotations undetermined: the
+    shift gives the damped, finite gradient. A collinear frame in 2-D still fixes its rotation,
+    so there the gradient is the exact one."""
     S, _ = sequences(1, 5, 6, D, seed=60 + D)
-    S[0, 2] = 0.0
-    grad = implicit_grad(S, None, linear_loss(cotangents(S.shape, seed=6)))
+    direction = torch.zeros(D, dtype=F64)
+    direction[:2] = torch.tensor([0.6, 0.8])
+    S[0, 2] = 0.0 if frame == "zero" else torch.linspace(-1, 1, 6, dtype=F64)[:, None] * direction + 0.3
+    loss = linear_loss(cotangents(S.shape, seed=6))
+    grad = implicit_grad(S, None, loss)
     assert torch.isfinite(grad).all()
+    if D == 2 and frame == "collinear":
+        indices = list(range(0, grad.numel(), 3))
+        fd = central_differences(S, None, loss, indices)
+        assert (grad.reshape(-1)[indices] - fd).abs().max() <= 1e-6 * grad.norm()
 
 
 def test_float32_and_magnitudes():
