@@ -149,7 +149,8 @@ def gpa(
             leading batch dims. D = 2 (landmarks, keypoints) and D = 3 run the fused C++
             kernel (2-D with a closed-form rotation per frame); any other D runs the same
             algorithm in torch (procrustes.reference_gpa, with the polar factor of
-            procrustes.polar_nd). For D != 3 the backward modes are one_step and unroll.
+            procrustes.polar_nd). For D != 3 the backward modes are one_step, unroll and
+            implicit (prn and prn_vjp are a published 3-D method).
         weights: optional (..., F, P), non-negative. A zero weight is a mask (a point absent
             from a frame): it influences no output and gets exactly zero gradient (coordinates
             and weight), even where its coordinates are NaN or Inf; only its own ``aligned``
@@ -219,7 +220,7 @@ def gpa(
 
 class GPALayer(nn.Module):
     """Parameter-free GPA layer: ``forward(S, weights=None)`` returns the aligned shapes
-    (..., F, P, 3); :meth:`result` returns the full :class:`GPAResult`. Options as :func:`gpa`."""
+    (..., F, P, D); :meth:`result` returns the full :class:`GPAResult`. Options as :func:`gpa`."""
 
     def __init__(self, *, tol: float = 1e-8, max_iter: int = 100, scale: bool = False, center: bool = True,
                  reference: str = "first", backward: str = gpa_modes.DEFAULT):
