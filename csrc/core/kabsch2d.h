@@ -166,6 +166,24 @@ PROCRUSTES_HD Kabsch2dRotation kabsch2d_rotation(const Kabsch2dState& m, bool al
   return rot;
 }
 
+// dL/dM (row-major) of R(M) alone, for a cotangent G of R: the damped derivative of the angle.
+// Shared with special_procrustes2d (csrc/core/special_procrustes2d.h), whose R is this one.
+PROCRUSTES_HD void kabsch2d_rotation_vjp(const Kabsch2dRotation& rot, double G00, double G01, double G10,
+                                         double G11, double (&gM)[4]) {
+  // The angle's derivative: dR = dR/dtheta d theta, d theta = (u0 du1 - u1 du0) / (r^2 + eps^2),
+  // with (u0, u1) = (a, b), dR/dtheta = R J for a rotation; (p, q), dR/dphi for a reflection.
+  // In unit scale: (u0 du1 - u1 du0) / den is down times that of M itself.
+  const double c = rot.c, s = rot.s;
+  const double g = rot.reflection ? -s * G00 + c * G01 + c * G10 + s * G11 : -s * G00 - c * G01 + c * G10 - s * G11;
+  const double g0 = rot.den > 0.0 ? -(g * rot.u1 / rot.den) * rot.down : 0.0;  // dL/du0
+  const double g1 = rot.den > 0.0 ? (g * rot.u0 / rot.den) * rot.down : 0.0;   // dL/du1
+  if (rot.reflection) {  // u0 = M00 - M11, u1 = M10 + M01
+    gM[0] = g0, gM[1] = g1, gM[2] = g1, gM[3] = -g0;
+  } else {  // u0 = M00 + M11, u1 = M10 - M01
+    gM[0] = g0, gM[1] = -g1, gM[2] = g1, gM[3] = g0;
+  }
+}
+
 PROCRUSTES_HD double kabsch2d_scale(const Kabsch2dState& m, const Kabsch2dRotation& rot, bool with_scale) {
   // Umeyama: s = tr(R^T M) / var(X); a collapsed X leaves s free: use 1.
   return (with_scale && m.var > 0.0) ? rot.trace / m.var : 1.0;
@@ -217,19 +235,10 @@ PROCRUSTES_HD Kabsch2dPointGradients kabsch2d_point_gradients(const double (&gR)
   const double G10 = gR[2] - sc * gt[1] * m.mx0, G11 = gR[3] - sc * gt[1] * m.mx1;
   const double gxm0 = -sc * (R[0][0] * gt[0] + R[1][0] * gt[1]);
   const double gxm1 = -sc * (R[0][1] * gt[0] + R[1][1] * gt[1]);
-  // The angle's derivative: dR = dR/dtheta d theta, d theta = (u0 du1 - u1 du0) / (r^2 + eps^2),
-  // with (u0, u1) = (a, b), dR/dtheta = R J for a rotation; (p, q), dR/dphi for a reflection.
-  // In unit scale: (u0 du1 - u1 du0) / den is down times that of M itself.
-  const double c = rot.c, s = rot.s;
-  const double g = rot.reflection ? -s * G00 + c * G01 + c * G10 + s * G11 : -s * G00 - c * G01 + c * G10 - s * G11;
-  const double g0 = rot.den > 0.0 ? -(g * rot.u1 / rot.den) * rot.down : 0.0;  // dL/du0
-  const double g1 = rot.den > 0.0 ? (g * rot.u0 / rot.den) * rot.down : 0.0;   // dL/du1
+  double gM[4];
+  kabsch2d_rotation_vjp(rot, G00, G01, G10, G11, gM);
   Kabsch2dPointGradients k;
-  if (rot.reflection) {  // u0 = M00 - M11, u1 = M10 + M01
-    k.g00 = g0, k.g01 = g1, k.g10 = g1, k.g11 = -g0;
-  } else {  // u0 = M00 + M11, u1 = M10 - M01
-    k.g00 = g0, k.g01 = -g1, k.g10 = g1, k.g11 = g0;
-  }
+  k.g00 = gM[0], k.g01 = gM[1], k.g10 = gM[2], k.g11 = gM[3];
   double grad_var = 0.0;
   if (with_scale && m.var > 0.0) {
     // s = tr(R^T M) / var, and d tr(R^T M) / dM = R (R is stationary).

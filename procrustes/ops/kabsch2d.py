@@ -60,6 +60,25 @@ def _rotation_of(M, allow_reflection: bool):
     return R, reflection, c, s, u0, u1, den, r / unit, unit
 
 
+def _angle_derivative(reflection, c, sn):
+    """dR/dtheta: R J for a rotation, dR/dphi for a reflection."""
+    return torch.stack((torch.stack((-sn, torch.where(reflection, c, -c)), -1),
+                        torch.stack((c, torch.where(reflection, sn, -sn)), -1)), -2)
+
+
+def rotation_vjp(GR, reflection, c, sn, u0, u1, den, unit):
+    """dL/dM of R(M) alone for a cotangent GR of R, from ``_rotation_of``'s pieces: the damped
+    d angle = (u0 du1 - u1 du0) / den, twin of csrc/core/kabsch2d.h's kabsch2d_rotation_vjp
+    (special_procrustes2d shares it)."""
+    g = (GR * _angle_derivative(reflection, c, sn)).sum((-2, -1))
+    positive = den > 0
+    safe_den = torch.where(positive, den, torch.ones_like(den))
+    g0 = torch.where(positive, -(g * u1 / safe_den) * unit, torch.zeros_like(g))
+    g1 = torch.where(positive, (g * u0 / safe_den) * unit, torch.zeros_like(g))
+    return torch.stack((torch.stack((g0, torch.where(reflection, g1, -g1)), -1),
+                        torch.stack((g1, torch.where(reflection, -g0, g0)), -1)), -2)
+
+
 def kabsch2d_vjp_from_state(grad_R, grad_t, grad_s, X, Y, weights, state, scale: bool, allow_reflection: bool):
     """Gradients (X, Y, weights) of kabsch2d from its saved state, in float64 (the state's dtype,
     as the kernels compute), returned in X's dtype; weights' gradient is empty when weights is
@@ -79,16 +98,7 @@ def kabsch2d_vjp_from_state(grad_R, grad_t, grad_s, X, Y, weights, state, scale:
     s = torch.where(use_scale, trace * inv_var, torch.ones_like(x_var))
     GR = grad_R - s[..., None, None] * grad_t[..., :, None] * x_mean[..., None, :]
     grad_x_mean = -s[..., None] * (R.mT @ grad_t[..., None])[..., 0]
-    # dR/dtheta = R J (rotation), dR/dphi (reflection); d angle = (u0 du1 - u1 du0) / den, damped.
-    dR = torch.stack((torch.stack((-sn, torch.where(reflection, c, -c)), -1),
-                      torch.stack((c, torch.where(reflection, sn, -sn)), -1)), -2)
-    g = (GR * dR).sum((-2, -1))
-    positive = den > 0
-    safe_den = torch.where(positive, den, torch.ones_like(den))
-    g0 = torch.where(positive, -(g * u1 / safe_den) * unit, torch.zeros_like(g))
-    g1 = torch.where(positive, (g * u0 / safe_den) * unit, torch.zeros_like(g))
-    G = torch.stack((torch.stack((g0, torch.where(reflection, g1, -g1)), -1),
-                     torch.stack((g1, torch.where(reflection, -g0, g0)), -1)), -2)
+    G = rotation_vjp(GR, reflection, c, sn, u0, u1, den, unit)
     grad_s_total = grad_s - (grad_t * (R @ x_mean[..., None])[..., 0]).sum(-1)
     G = G + (grad_s_total * inv_var)[..., None, None] * R
     grad_var = -grad_s_total * s * inv_var
