@@ -5,8 +5,8 @@ registration, reference kernel and sample inputs live together (extension-cpp's 
 so a new op module added here is tested without further edits.
 """
 from .. import _library
-from . import gpa, gpa_implicit, gpa_step, kabsch, kabsch2d, special_procrustes
+from . import gpa, gpa_implicit, gpa_step, kabsch, kabsch2d, special_procrustes, special_procrustes2d
 
-OP_MODULES = (special_procrustes, kabsch, kabsch2d, gpa_step, gpa, gpa_implicit)
+OP_MODULES = (special_procrustes, special_procrustes2d, kabsch, kabsch2d, gpa_step, gpa, gpa_implicit)
 
 _library.install_fallbacks()
