@@ -1,6 +1,8 @@
 r"""The special polar factor in any dimension D >= 2: the rotation R in SO(D) (or O(D)) that
-maximises tr(R^T M). D = 3 runs the compiled op (procrustes.polar); this module serves every
-other D, in torch, with the same contract (docs/derivations.md, section 6).
+maximises tr(R^T M). D = 3 and D = 2 run compiled ops (procrustes.polar); this module serves
+every other D, in torch, with the same contract (docs/derivations.md, section 6). Its 2-D closed
+form stays the reference kernel of the 2-D op (procrustes/ops/special_procrustes2d.py) and serves
+devices without the op (MPS).
 
 Forward: D = 2 in closed form, R = rot(atan2(M10 - M01, M00 + M11)) (exact, and no SVD);
 other D by LAPACK's SVD, R = U diag(1, ..., 1, d) V^T with d = sign(det(U V^T)). Everything
