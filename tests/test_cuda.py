@@ -36,6 +36,27 @@ def test_special_procrustes_parity_including_degenerate_families(allow_reflectio
     torch.testing.assert_close(R.mT @ R, torch.eye(3, dtype=torch.float64, device=cuda).expand_as(R), atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("allow_reflection", [False, True])
+def test_special_procrustes2d_parity(allow_reflection):
+    """The 2-D op: R, factors and gradient as on the CPU (the same core), M = 0 and NaN included."""
+    g = torch.Generator().manual_seed(5)
+    M = torch.randn(300, 2, 2, dtype=torch.float64, generator=g)
+    M[7] = 0.0
+    M[11, 0, 1] = float("nan")
+    G = torch.randn(300, 2, 2, dtype=torch.float64, generator=g)
+    for dtype in (torch.float32, torch.float64):
+        op, backward = torch.ops.procrustes.special_procrustes2d, torch.ops.procrustes.special_procrustes2d_backward
+        R, factors = op(M.to(dtype), allow_reflection)
+        R_gpu, factors_gpu = op(M.to(dtype).to(cuda), allow_reflection)
+        torch.testing.assert_close(R_gpu.cpu(), R, atol=1e-6, rtol=0, equal_nan=True)
+        torch.testing.assert_close(factors_gpu.cpu(), factors, atol=1e-12, rtol=1e-12, equal_nan=True)
+        g = backward(G.to(dtype), M.to(dtype), factors, allow_reflection)
+        g_gpu = backward(G.to(dtype).to(cuda), M.to(dtype).to(cuda), factors_gpu, allow_reflection)
+        torch.testing.assert_close(g_gpu.cpu(), g, atol=1e-5, rtol=1e-5, equal_nan=True)
+    x = M[:4].to(cuda).requires_grad_()
+    assert check_gradients(lambda m: procrustes.special_procrustes(m, allow_reflection=allow_reflection), (x,))
+
+
 @pytest.mark.parametrize("scale", [False, True])
 def test_kabsch_parity_including_degenerate_families(scale):
     for name in UNIQUE_POINT_SETS:
