@@ -26,13 +26,8 @@ inline int64_t check_special_procrustes2d_backward(const char* op, const Tensor&
   return B;
 }
 
-struct Rotation2dBuffers {
-  int64_t B;
-  Tensor M, R, factors;
-  std::tuple<Tensor, Tensor> outputs() const { return {R, factors}; }
-};
-
-inline Rotation2dBuffers prepare_special_procrustes2d(const char* op, const Tensor& M_in) {
+// The 3x3 op's buffer set (M, R, factors), with the 2-D shapes.
+inline PolarBuffers prepare_special_procrustes2d(const char* op, const Tensor& M_in) {
   const int64_t B = check_special_procrustes2d(op, M_in);
   const Tensor M = torch::stable::contiguous(M_in);
   return {B, M, empty_like_device(M, {B, 2, 2}),

@@ -15,7 +15,7 @@ constexpr int64_t kItemsPerRotationTask = 16 * kItemsPerTask;
 
 std::tuple<Tensor, Tensor> special_procrustes2d(const Tensor& M_in, bool allow_reflection) {
   constexpr const char* op = "special_procrustes2d";
-  const Rotation2dBuffers io = prepare_special_procrustes2d(op, M_in);
+  const PolarBuffers io = prepare_special_procrustes2d(op, M_in);
   dispatch_floating(io.M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
     const T* m = const_data<T>(io.M);

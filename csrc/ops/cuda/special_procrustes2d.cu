@@ -26,7 +26,7 @@ __global__ void special_procrustes2d_backward_kernel(const T* G, const double* f
 std::tuple<Tensor, Tensor> special_procrustes2d(const Tensor& M_in, bool allow_reflection) {
   constexpr const char* op = "special_procrustes2d";
   const DeviceScope scope(M_in);
-  const Rotation2dBuffers io = prepare_special_procrustes2d(op, M_in);
+  const PolarBuffers io = prepare_special_procrustes2d(op, M_in);
   if (io.B == 0) return io.outputs();
   dispatch_floating(io.M.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
