@@ -459,7 +459,7 @@ def backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: bo
 
 
 class _ImplicitGPA(torch.autograd.Function):
-    """Returns the fused forward's outputs unchanged and attaches the implicit backward."""
+    """Returns the forward's outputs unchanged and attaches the implicit backward (any D)."""
 
     @staticmethod
     def forward(ctx, S, w, center, aligned, R, t, s, mean, n_iter, converged):
@@ -472,9 +472,13 @@ class _ImplicitGPA(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
         S, w, aligned, R, t, mean = ctx.saved_tensors
+        if S.shape[-1] == 3:
+            vjp = backward_vjp
+        else:  # so(D) in place of the cross products, a dense solve
+            from .gpa_implicit_nd import torch_backward as vjp  # lazy: it imports this module
         with torch.no_grad():  # first order only: a second derivative is refused, not approximated
-            g_S = backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
-        g_S = refuse_double_backward(g_S, "implicit", S, g_aligned, g_R, g_t, g_mean)
+            g_S = vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
+        g_S = refuse_double_backward(g_S.to(S.dtype), "implicit", S, g_aligned, g_R, g_t, g_mean)
         return (g_S,) + (None,) * 9
 
 
@@ -482,10 +486,6 @@ def implicit(S, w, fixed_point, options):
     """The fused forward's outputs ``fixed_point`` with the implicit backward attached (exact
     derivative of the converged fixed point; scale=False). Weights receive no gradient in this
     mode: gpa() refuses weights that require grad (the registry's ``weight_grad=False``).
-    Points of any other dimension than 3 go to procrustes/gpa_implicit_nd.py (so(D) in place of
-    the cross products, a dense solve)."""
-    if S.shape[-1] != 3:
-        from . import gpa_implicit_nd  # lazy: it imports this module
-
-        return gpa_implicit_nd.implicit(S, w, fixed_point, options)
+    Points of any other dimension than 3 get the VJP of procrustes/gpa_implicit_nd.py (so(D) in
+    place of the cross products, a dense solve)."""
     return _ImplicitGPA.apply(S, w, bool(options.center), *fixed_point)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import torch
 
 from . import gpa_implicit
-from ._double_backward import refuse_double_backward
 from .polar_nd import skew_basis, solve_dtype
 from .reference import _safe_reciprocal, masked, zero_weight_masks
 from .reference_gpa import exact_unit
@@ -158,29 +157,3 @@ def torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: 
     g_S = implicit_vjp(w, aligned * d, R, t * d[:, 0], mean * d[:, 0], g_aligned,
                        None if g_R is None else g_R * d, g_t, g_mean, center)
     return g_S.to(out_dtype)
-
-
-class _ImplicitGPAND(torch.autograd.Function):
-    """Returns the forward's outputs unchanged and attaches the implicit backward (any D)."""
-
-    @staticmethod
-    def forward(ctx, S, w, center, aligned, R, t, s, mean, n_iter, converged):
-        ctx.center = center
-        ctx.save_for_backward(S, w, aligned, R, t, mean)
-        ctx.mark_non_differentiable(s, n_iter, converged)
-        ctx.set_materialize_grads(False)  # unused outputs' cotangents stay None
-        return aligned, R, t, s, mean, n_iter, converged
-
-    @staticmethod
-    def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
-        S, w, aligned, R, t, mean = ctx.saved_tensors
-        with torch.no_grad():  # first order only: a second derivative is refused, not approximated
-            g_S = torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, ctx.center)
-        g_S = refuse_double_backward(g_S.to(S.dtype), "implicit", S, g_aligned, g_R, g_t, g_mean)
-        return (g_S,) + (None,) * 9
-
-
-def implicit(S, w, fixed_point, options):
-    """gpa_implicit.implicit for any D: ``fixed_point`` unchanged, the implicit backward attached
-    (scale=False; weights get no gradient, as gpa() enforces)."""
-    return _ImplicitGPAND.apply(S, w, bool(options.center), *fixed_point)
