@@ -56,12 +56,12 @@ def test_step_factors_hold_the_named_quantities():
 
 @pytest.mark.parametrize("layout", _layout.LAYOUTS, ids=lambda layout: layout.name)
 def test_pack_and_get_round_trip(layout):
-    factors = torch.randn(5, layout.rows, 3, dtype=torch.float64)
+    factors = torch.randn(5, layout.rows, layout.width, dtype=torch.float64)
     for row in range(layout.rows):  # columns no field names are zero by definition
         if not any(isinstance(w, (int, slice)) and (w == row if isinstance(w, int) else w.start <= row < w.stop)
                    for w in layout.fields.values()):
             named = {w[1] for w in layout.fields.values() if isinstance(w, tuple) and w[0] == row}
-            for col in set(range(3)) - named:
+            for col in set(range(layout.width)) - named:
                 factors[:, row, col] = 0
     fields = {name: layout.get(factors, name) for name in layout.fields}
     assert torch.equal(layout.pack(**fields), factors)
@@ -74,3 +74,19 @@ def test_fakes_promise_the_kernels_shapes():
     real = torch.ops.procrustes.kabsch(X, Y, w, False, False)
     assert [tuple(f.shape) for f in fake] == [tuple(r.shape) for r in real]
     assert procrustes.backend() in ("cpp", "reference")
+
+
+def test_step2d_factors_hold_the_named_quantities():
+    X, _, w = _data(2)
+    S = X[..., :2].reshape(2, 3, 8, 2)
+    w = w.reshape(2, 3, 8)
+    mean = S.mean(1) + 0.1
+    *_, factors = torch.ops.procrustes.gpa_step(S, w, mean)
+    L = _layout.STEP2D
+    assert factors.shape == (2, 3, L.rows, L.width)
+    c = (w[..., None] * S).sum(-2) / w.sum(-1)[..., None]
+    C = torch.einsum("bfp,bpi,bfpj->bfij", w, mean, S - c[..., None, :])
+    torch.testing.assert_close(L.get(factors, "centroid"), c)
+    torch.testing.assert_close(L.get(factors, "weight_sum"), w.sum(-1))
+    torch.testing.assert_close(L.get(factors, "C"), C)
+    assert torch.equal(L.get(factors, "masked"), torch.zeros_like(w[..., 0]))

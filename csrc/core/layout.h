@@ -3,7 +3,8 @@
 // kernels and the pure-PyTorch fallback; tests/test_layout.py checks the two agree on real
 // kernel output.
 //
-// Every layout is (rows, 3) per item, in the op's dtype.
+// Every layout is (rows, 3) per item, but gpa_step's for D = 2 (Step2dFactors, (rows, 2));
+// float64 whatever the op's dtype (csrc/ops/buffers.h).
 #pragma once
 
 #include "io.h"
@@ -117,6 +118,34 @@ struct StepFactors {
     f.centroid = load_vec3(p + 3 * kCentroid);
     f.weight_sum = static_cast<double>(p[3 * kStats + 0]);
     f.masked = static_cast<double>(p[3 * kStats + 1]) != 0.0;
+    return f;
+  }
+};
+
+// gpa_step for D = 2, per frame, (kRows, 2): rows 0-1 the covariance C (row-major; the backward
+// recomputes kabsch2d_rotation from it, bit for bit the forward's R), row 2 the centroid c, row 3
+// (W, masked), masked as in StepFactors.
+struct Step2dFactors {
+  static constexpr int kRows = 4;
+  static constexpr int kCols = 2;
+  static constexpr int kCovariance = 0, kCentroid = 2, kStats = 3;
+  double C[2][2] = {{0.0, 0.0}, {0.0, 0.0}};
+  double centroid[2] = {0.0, 0.0};
+  double weight_sum = 0.0;
+  bool masked = false;
+
+  PROCRUSTES_HD void store(double* p) const {
+    p[0] = C[0][0], p[1] = C[0][1], p[2] = C[1][0], p[3] = C[1][1];
+    p[kCols * kCentroid] = centroid[0], p[kCols * kCentroid + 1] = centroid[1];
+    p[kCols * kStats] = weight_sum;
+    p[kCols * kStats + 1] = masked ? 1.0 : 0.0;
+  }
+  PROCRUSTES_HD static Step2dFactors load(const double* p) {
+    Step2dFactors f;
+    f.C[0][0] = p[0], f.C[0][1] = p[1], f.C[1][0] = p[2], f.C[1][1] = p[3];
+    f.centroid[0] = p[kCols * kCentroid], f.centroid[1] = p[kCols * kCentroid + 1];
+    f.weight_sum = p[kCols * kStats];
+    f.masked = p[kCols * kStats + 1] != 0.0;  // NaN (a non-finite frame's) reads as masked: the safe loop
     return f;
   }
 };

@@ -102,7 +102,7 @@ inline GpaBuffers prepare_gpa(const char* op, const Tensor& S_in, const Optional
 }
 
 struct StepBuffers {
-  int64_t B, F, P;
+  int64_t B, F, P, D;
   Tensor S, mean;
   OptionalTensor w;
   Tensor aligned, R, t, factors;
@@ -110,15 +110,16 @@ struct StepBuffers {
 };
 
 inline StepBuffers prepare_gpa_step(const char* op, const Tensor& S_in, const OptionalTensor& w, const Tensor& mean) {
-  const auto [B, F, P] = check_gpa_step(op, S_in, w, mean);
+  const auto [B, F, P, D] = check_gpa_step(op, S_in, w, mean);
   const Tensor S = torch::stable::contiguous(S_in);
-  return {B, F, P, S, torch::stable::contiguous(mean), contiguous_optional(w),
-          empty_like_device(S, {B, F, P, 3}), empty_like_device(S, {B, F, 3, 3}), empty_like_device(S, {B, F, 3}),
-          empty_like_device(S, {B, F, core::StepFactors::kRows, 3}, kFactorDtype)};
+  const auto [rows, cols] = step_factor_shape(D);
+  return {B, F, P, D, S, torch::stable::contiguous(mean), contiguous_optional(w),
+          empty_like_device(S, {B, F, P, D}), empty_like_device(S, {B, F, D, D}), empty_like_device(S, {B, F, D}),
+          empty_like_device(S, {B, F, rows, cols}, kFactorDtype)};
 }
 
 struct StepBackwardBuffers {
-  int64_t B, F, P;
+  int64_t B, F, P, D;
   Tensor S, mean;
   OptionalTensor w;
   Tensor grad_aligned, grad_R, grad_t, R, factors;
@@ -129,13 +130,13 @@ struct StepBackwardBuffers {
 inline StepBackwardBuffers prepare_gpa_step_backward(const char* op, const Tensor& grad_aligned, const Tensor& grad_R,
                                                      const Tensor& grad_t, const Tensor& S_in, const OptionalTensor& w,
                                                      const Tensor& mean, const Tensor& R, const Tensor& factors) {
-  const auto [B, F, P] = check_gpa_step_backward(op, grad_aligned, grad_R, grad_t, S_in, w, mean, R, factors);
+  const auto [B, F, P, D] = check_gpa_step_backward(op, grad_aligned, grad_R, grad_t, S_in, w, mean, R, factors);
   const ScalarType dtype = S_in.scalar_type();
   const Tensor S = torch::stable::contiguous(S_in);
-  return {B, F, P, S, torch::stable::contiguous(mean), contiguous_optional(w),
+  return {B, F, P, D, S, torch::stable::contiguous(mean), contiguous_optional(w),
           contiguous_as(grad_aligned, dtype), contiguous_as(grad_R, dtype), contiguous_as(grad_t, dtype),
           contiguous_as(R, dtype), contiguous_as(factors, kFactorDtype),
-          empty_like_device(S, {B, F, P, 3}), has_value(w) ? empty_like_device(S, {B, F, P}) : empty_like_device(S, {0})};
+          empty_like_device(S, {B, F, P, D}), has_value(w) ? empty_like_device(S, {B, F, P}) : empty_like_device(S, {0})};
 }
 
 }  // namespace ops

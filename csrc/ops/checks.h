@@ -5,6 +5,7 @@
 #pragma once
 
 #include <initializer_list>
+#include <utility>
 
 #include "../core/layout.h"
 #include "stable.h"
@@ -155,28 +156,41 @@ inline GpaSizes check_gpa(const char* op, const Tensor& S, const OptionalTensor&
   return {n.B, n.F, n.P, S.size(3)};
 }
 
-inline SequenceSizes check_gpa_step(const char* op, const Tensor& S, const OptionalTensor& w, const Tensor& mean) {
-  const SequenceSizes n = check_sequences(op, S, w);
+struct StepSizes {
+  int64_t B, F, P, D;
+};
+
+// S (B, F, P, D) with D = 2 or 3, and mean (B, P, D).
+inline StepSizes check_gpa_step(const char* op, const Tensor& S, const OptionalTensor& w, const Tensor& mean) {
+  const SequenceSizes n = check_sequences(op, S, w, true);
+  const int64_t D = S.size(3);
   check_on_device_of(op, "mean", mean, S);
-  check_sizes(op, "mean", mean, {n.B, n.P, 3});
+  check_sizes(op, "mean", mean, {n.B, n.P, D});
   check_dtype_of(op, "mean", mean, S, "S");
-  return n;
+  return {n.B, n.F, n.P, D};
 }
 
-inline SequenceSizes check_gpa_step_backward(const char* op, const Tensor& grad_aligned, const Tensor& grad_R,
-                                             const Tensor& grad_t, const Tensor& S, const OptionalTensor& w,
-                                             const Tensor& mean, const Tensor& R, const Tensor& factors) {
-  const SequenceSizes n = check_gpa_step(op, S, w, mean);
+// The factors of gpa_step for points of dimension D: (rows, 3), or (rows, 2) for D = 2.
+inline std::pair<int64_t, int64_t> step_factor_shape(int64_t D) {
+  if (D == 2) return {core::Step2dFactors::kRows, core::Step2dFactors::kCols};
+  return {core::StepFactors::kRows, 3};
+}
+
+inline StepSizes check_gpa_step_backward(const char* op, const Tensor& grad_aligned, const Tensor& grad_R,
+                                         const Tensor& grad_t, const Tensor& S, const OptionalTensor& w,
+                                         const Tensor& mean, const Tensor& R, const Tensor& factors) {
+  const StepSizes n = check_gpa_step(op, S, w, mean);
   check_on_device_of(op, "grad_aligned", grad_aligned, S);
-  check_sizes(op, "grad_aligned", grad_aligned, {n.B, n.F, n.P, 3});
+  check_sizes(op, "grad_aligned", grad_aligned, {n.B, n.F, n.P, n.D});
   check_on_device_of(op, "grad_R", grad_R, S);
-  check_sizes(op, "grad_R", grad_R, {n.B, n.F, 3, 3});
+  check_sizes(op, "grad_R", grad_R, {n.B, n.F, n.D, n.D});
   check_on_device_of(op, "grad_t", grad_t, S);
-  check_sizes(op, "grad_t", grad_t, {n.B, n.F, 3});
+  check_sizes(op, "grad_t", grad_t, {n.B, n.F, n.D});
   check_on_device_of(op, "R", R, S);
-  check_sizes(op, "R", R, {n.B, n.F, 3, 3});
+  check_sizes(op, "R", R, {n.B, n.F, n.D, n.D});
   check_on_device_of(op, "factors", factors, S);
-  check_sizes(op, "factors", factors, {n.B, n.F, core::StepFactors::kRows, 3});
+  const auto [rows, cols] = step_factor_shape(n.D);
+  check_sizes(op, "factors", factors, {n.B, n.F, rows, cols});
   return n;
 }
 

@@ -1,8 +1,11 @@
 """The ``gpa_step`` op (one Procrustes step of every frame against a fixed, detached reference:
-the differentiable part of the GPA layer's one_step mode) and its backward.
+the differentiable part of the GPA layer's one_step mode) and its backward, for points in
+D = 2 or 3 dimensions: S (B, F, P, D), mean (B, P, D).
 
 Kernels: csrc/ops/cpu/gpa_step.cpp and csrc/ops/cuda/gpa_step.cu over csrc/core/gpa_step.h.
-Saved state: ``_layout.STEP``. Derivation: the header of csrc/core/gpa_step.h and docs/gpa.md.
+Saved state: ``_layout.STEP`` (D = 3) or ``_layout.STEP2D`` (D = 2). Derivation: the header of
+csrc/core/gpa_step.h and docs/gpa.md. The 2-D rotation is kabsch2d's closed form, with its
+damped derivative (``kabsch2d.rotation_vjp``).
 
 Zero weights are masks (docs/api.md): a point of weight 0 in frame i reaches neither the
 frame's centroid nor its covariance, whatever it or the reference there holds, and gets no
@@ -19,6 +22,7 @@ from ..reference import masked, zero_weight_masks
 from ..reference_gpa import centre_frames, pose_outputs, special_polar
 from ._autograd import contiguous_outputs, differentiate, first_order_grads, or_zeros, register_op_pair
 from ._functional import _OpSpec, differentiable_op
+from .kabsch2d import _rotation_of, rotation_vjp
 from .special_procrustes import polar_vjp_from_factors
 
 
@@ -48,13 +52,16 @@ def reference_kernel(S, weights, mean):
     w, keep = zero_weight_masks(None if weights is None else weights.to(wide))
     w = torch.ones_like(S[..., 0]) if w is None else w
     c, X = centre_frames(S, w, True)
-    R, polar_factors = oracle.special_procrustes_svd(_covariance(w, keep, mean, X))
+    C = _covariance(w, keep, mean, X)
+    stats = dict(centroid=c, weight_sum=w.sum(-1), masked=(w == 0).any(-1).to(w.dtype))
+    if S.shape[-1] == 2:
+        R = _rotation_of(C, False)[0]
+        factors = _layout.STEP2D.pack(C=C, **stats)
+    else:
+        R, polar_factors = oracle.special_procrustes_svd(C)
+        P = _layout.POLAR
+        factors = _layout.STEP.pack(V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), **stats)
     aligned, t = pose_outputs(X, c, R, torch.ones_like(c[..., 0]), keep)
-    P = _layout.POLAR
-    factors = _layout.STEP.pack(
-        V=P.get(polar_factors, "V"), sigma_p=P.get(polar_factors, "sigma_p"), centroid=c, weight_sum=w.sum(-1),
-        masked=(w == 0).any(-1).to(w.dtype),
-    )
     return contiguous_outputs((aligned.to(dtype), R.to(dtype), t.to(dtype), factors))
 
 
@@ -65,7 +72,8 @@ def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R,
         a.to(wide) for a in (grad_aligned, grad_R, grad_t, S, mean, R, factors))
     w, keep = zero_weight_masks(None if weights is None else weights.to(wide))
     w = torch.ones_like(S[..., 0]) if w is None else w
-    c, W = _layout.STEP.get(factors, "centroid"), _layout.STEP.get(factors, "weight_sum")
+    layout = _layout.step_layout(S.shape[-1])
+    c, W = layout.get(factors, "centroid"), layout.get(factors, "weight_sum")
     X = S - c[..., None, :]
     frame_mean = mean[:, None].expand_as(X)
     X_used = X
@@ -73,7 +81,11 @@ def reference_backward_kernel(grad_aligned, grad_R, grad_t, S, weights, mean, R,
         X_used = masked(keep | (grad_aligned != 0).any(-1), X)
         X, frame_mean = masked(keep, X), masked(keep, frame_mean)
     G_R = grad_R + grad_aligned.mT @ X_used - grad_t[..., :, None] * c[..., None, :]
-    G_C = polar_vjp_from_factors(G_R, R, _layout.polar_part(factors))
+    if S.shape[-1] == 2:  # the closed form's damped derivative, recomputed from the saved C
+        _, reflection, cos, sin, u0, u1, den, _, unit = _rotation_of(layout.get(factors, "C"), False)
+        G_C = rotation_vjp(G_R, reflection, cos, sin, u0, u1, den, unit)
+    else:
+        G_C = polar_vjp_from_factors(G_R, R, _layout.polar_part(factors))
     g_X = grad_aligned @ R + w[..., None] * torch.einsum("bfji,bfpj->bfpi", G_C, frame_mean)
     h = -(R.mT @ grad_t[..., None])[..., 0] - g_X.sum(-2)
     inv_W = oracle._safe_reciprocal(W)
@@ -97,10 +109,11 @@ BACKWARD = _library.define(
 
 @torch.library.register_fake(f"procrustes::{FORWARD}")
 def _fake(S, weights, mean):
-    torch._check(S.dim() == 4 and S.shape[3] == 3)
-    B, F, P = S.shape[0], S.shape[1], S.shape[2]
-    factors = S.new_empty(B, F, _layout.STEP.rows, 3, dtype=_layout.FACTOR_DTYPE)
-    return S.new_empty(B, F, P, 3), S.new_empty(B, F, 3, 3), S.new_empty(B, F, 3), factors
+    torch._check(S.dim() == 4 and S.shape[3] in (2, 3))
+    B, F, P, D = S.shape
+    layout = _layout.step_layout(D)
+    factors = S.new_empty(B, F, layout.rows, layout.width, dtype=_layout.FACTOR_DTYPE)
+    return S.new_empty(B, F, P, D), S.new_empty(B, F, D, D), S.new_empty(B, F, D), factors
 
 
 @torch.library.register_fake(f"procrustes::{BACKWARD}")
@@ -162,14 +175,17 @@ DETACHED_ARGUMENTS = {FORWARD: (2,)}
 
 
 def samples(device="cpu", dtype=torch.float64):
-    g = torch.Generator().manual_seed(2)
-    S = torch.randn(2, 3, 5, 3, generator=g, dtype=dtype).to(device)
-    w = torch.rand(2, 3, 5, generator=g, dtype=dtype).add(0.5).to(device)
-    mean = S.mean(1) + 0.1
-    aligned, R, t, factors = torch.ops.procrustes.gpa_step(S, w, mean)
-    grads = [torch.randn(x.shape, generator=g, dtype=dtype).to(device) for x in (aligned, R, t)]
-    return [
-        (FORWARD, (S, None, mean)),
-        (FORWARD, (S, w, mean)),
-        (BACKWARD, (*grads, S, w, mean, R, factors)),
-    ]
+    out = []
+    for D in (3, 2):
+        g = torch.Generator().manual_seed(2)
+        S = torch.randn(2, 3, 5, D, generator=g, dtype=dtype).to(device)
+        w = torch.rand(2, 3, 5, generator=g, dtype=dtype).add(0.5).to(device)
+        mean = S.mean(1) + 0.1
+        aligned, R, t, factors = torch.ops.procrustes.gpa_step(S, w, mean)
+        grads = [torch.randn(x.shape, generator=g, dtype=dtype).to(device) for x in (aligned, R, t)]
+        out += [
+            (FORWARD, (S, None, mean)),
+            (FORWARD, (S, w, mean)),
+            (BACKWARD, (*grads, S, w, mean, R, factors)),
+        ]
+    return out

@@ -1,4 +1,4 @@
-// CUDA kernels of gpa_step and its backward: one thread per frame, the math of
+// CUDA kernels of gpa_step and its backward (D = 2 or 3): one thread per frame, the math of
 // csrc/core/gpa_step.h (the same code the CPU tests exercise).
 #include "../../core/gpa_step.h"
 #include "../../core/layout.h"
@@ -9,46 +9,21 @@ namespace ops {
 namespace cuda {
 namespace {
 
-using core::Mat3;
-using core::StepFactors;
-using core::Vec3;
-
-template <typename T>
+template <int D, typename T>
 __global__ void gpa_step_kernel(const T* S, const T* w, const T* mean, int64_t N, int64_t F, int64_t P, T* aligned,
                                 T* R, T* t, double* factors, int* negative_weight) {
   const int64_t n = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (n >= N) return;
-  const T* wn = w == nullptr ? nullptr : w + P * n;
-  flag_if_negative(wn, P, negative_weight);
-  Vec3 c;
-  double W;
-  bool masked, finite;
-  const Mat3 C = core::gpa_step_covariance(S + 3 * P * n, wn, mean + 3 * P * (n / F), P, c, W, masked, finite);
-  constexpr int64_t kF = 3 * StepFactors::kRows;
-  double* f = factors + kF * n;
-  if (!finite) {
-    core::fill_nan(R + 9 * n, 9);
-    core::fill_nan(aligned + 3 * P * n, 3 * P);
-    core::fill_nan(t + 3 * n, 3);
-    core::fill_nan(f, kF);
-    return;
-  }
-  const core::Polar3 polar = core::polar3(C, false);
-  core::store_mat3(polar.R, R + 9 * n);
-  core::gpa_step_write(S + 3 * P * n, c, polar.R, P, aligned + 3 * P * n, t + 3 * n);
-  StepFactors{{polar.V, polar.sigma_p}, c, W, masked}.store(f);
+  flag_if_negative(w == nullptr ? nullptr : w + P * n, P, negative_weight);
+  core::gpa_step_forward_item<D>(S, w, mean, n, F, P, aligned, R, t, factors);
 }
 
-template <typename T>
+template <int D, typename T>
 __global__ void gpa_step_backward_kernel(const T* ga, const T* gR, const T* gt, const T* S, const T* w, const T* mean,
                                          const T* R, const double* factors, int64_t N, int64_t F, int64_t P, T* gS, T* gw) {
   const int64_t n = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (n >= N) return;
-  const StepFactors f = StepFactors::load(factors + 3 * StepFactors::kRows * n);
-  core::gpa_step_backward_frame(S + 3 * P * n, w == nullptr ? nullptr : w + P * n, mean + 3 * P * (n / F), P,
-                                ga + 3 * P * n, core::load_mat3(gR + 9 * n), core::load_vec3(gt + 3 * n),
-                                core::load_mat3(R + 9 * n), f.polar.V, f.polar.sigma_p, f.centroid, f.weight_sum,
-                                f.masked, gS + 3 * P * n, gw == nullptr ? nullptr : gw + P * n);
+  core::gpa_step_backward_item<D>(ga, gR, gt, S, w, mean, R, factors, n, F, P, gS, gw);
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const OptionalTensor& w_in,
@@ -61,7 +36,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gpa_step(const Tensor& S_in, const Op
   const NegativeWeightFlag negative_weight(io.S, has_value(io.w));
   dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    gpa_step_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
+    auto kernel = io.D == 2 ? gpa_step_kernel<2, T> : gpa_step_kernel<3, T>;
+    kernel<<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
         const_data<T>(io.S), const_data<T>(io.w), const_data<T>(io.mean), N, io.F, io.P, mutable_data<T>(io.aligned),
         mutable_data<T>(io.R), mutable_data<T>(io.t), mutable_data<double>(io.factors), negative_weight.device_ptr());
   });
@@ -81,7 +57,8 @@ std::tuple<Tensor, Tensor> gpa_step_backward(const Tensor& grad_aligned_in, cons
   if (N == 0) return io.outputs();
   dispatch_floating(io.S.scalar_type(), op, [&](auto tag) {
     using T = decltype(tag);
-    gpa_step_backward_kernel<T><<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
+    auto kernel = io.D == 2 ? gpa_step_backward_kernel<2, T> : gpa_step_backward_kernel<3, T>;
+    kernel<<<blocks_for(N), kThreads, 0, current_stream(io.S)>>>(
         const_data<T>(io.grad_aligned), const_data<T>(io.grad_R), const_data<T>(io.grad_t), const_data<T>(io.S),
         const_data<T>(io.w), const_data<T>(io.mean), const_data<T>(io.R), const_data<double>(io.factors), N, io.F, io.P,
         mutable_data<T>(io.grad_S), has_value(io.w) ? mutable_data<T>(io.grad_w) : nullptr);
