@@ -4,10 +4,10 @@ the detached converged reference (the paper's one-step gradient; docs/gpa.md).
 Only the reference is detached: centring, rotations, scales and weights are differentiated.
 The step runs on one of three code paths, picked by the options (same math on each):
 
-* ``center=True, scale=False`` with 3-D points (the paper's setting): the fused ``gpa_step``
-  op (C++ forward and backward);
-* ``center=True`` with 2-D points, or with ``scale=True``: the fused Kabsch op of that
-  dimension (``kabsch`` or ``kabsch2d``), plus Gower's rescaling in torch with scale;
+* ``center=True, scale=False`` with 2-D or 3-D points (3-D is the paper's setting): the fused
+  ``gpa_step`` op (C++ forward and backward; the 2-D rotation in closed form);
+* ``center=True, scale=True`` with 2-D or 3-D points: the fused Kabsch op of that dimension
+  (``kabsch`` or ``kabsch2d``), plus Gower's rescaling in torch;
 * ``center=False``, or points of any other dimension: torch ops and the differentiable polar
   factor (the op for D = 3, procrustes.polar_nd otherwise).
 
@@ -59,7 +59,7 @@ def one_step(S, w, fixed_point, options):
     D = S.shape[-1]
     if not options.center or D not in (2, 3):
         step = _torch_step(S, w, mean, options.scale, options.center)
-    elif options.scale or D == 2:
+    elif options.scale:
         step = _kabsch_step(S, w, mean, options.scale)
     else:
         step = _fused_step(S, w, mean)

@@ -1,6 +1,7 @@
 """The fused ``gpa`` op on 2-D points (csrc/core/gpa.h instantiated at D = 2): parity with the
 torch loop it shares its algorithm with, exactness on rigid sequences, masks, NaN isolation,
-magnitudes, and the one_step backward that runs on the compiled 2-D Kabsch op."""
+magnitudes, and the one_step backward (the compiled gpa_step op without scale, the 2-D Kabsch
+op with it; tests/test_gpa_step_2d.py has the op itself)."""
 import math
 
 import pytest
