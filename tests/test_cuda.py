@@ -82,6 +82,33 @@ def test_gpa_parity(scale):
     assert torch.equal(b.n_iter.cpu(), a.n_iter) and torch.equal(b.converged.cpu(), a.converged)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_gpa_step_2d_parity_with_masks_and_nan(dtype):
+    """The 2-D gpa_step (kabsch2d.h's closed form per frame): outputs, factors and gradients
+    as the CPU kernels, a masked NaN point and a NaN frame included."""
+    g = torch.Generator().manual_seed(21)
+    S = torch.randn(4, 6, 9, 2, dtype=torch.float64, generator=g)
+    w = torch.rand(4, 6, 9, dtype=torch.float64, generator=g) + 0.2
+    w[0, 1, 2] = 0.0
+    S[0, 1, 2] = float("nan")  # masked: reaches nothing
+    S[3, 4, 5, 1] = float("nan")  # unmasked: frame (3, 4) alone is NaN
+    mean = torch.randn(4, 9, 2, dtype=torch.float64, generator=g)
+    S, w, mean = S.to(dtype), w.to(dtype), mean.to(dtype)
+    tol = dict(atol=1e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=1e-12, rtol=1e-12)
+    cpu = torch.ops.procrustes.gpa_step(S, w, mean)
+    gpu = torch.ops.procrustes.gpa_step(S.to(cuda), w.to(cuda), mean.to(cuda))
+    for a, b in zip(cpu, gpu):
+        torch.testing.assert_close(b.cpu(), a, equal_nan=True, **tol)
+    grads = [torch.randn(x.shape, dtype=dtype, generator=g) for x in cpu[:3]]
+    grads[0][0, 1, 2] = 0.0
+    gc = torch.ops.procrustes.gpa_step_backward(*grads, S, w, mean, cpu[1], cpu[3])
+    gg = torch.ops.procrustes.gpa_step_backward(*(x.to(cuda) for x in grads), S.to(cuda), w.to(cuda), mean.to(cuda),
+                                                gpu[1], gpu[3])
+    for a, b in zip(gc, gg):
+        torch.testing.assert_close(b.cpu(), a, equal_nan=True, **tol)
+    assert gg[0][0, 1, 2].eq(0).all() and gg[1][0, 1, 2].eq(0)
+
+
 def test_gradcheck_on_cuda_float64():
     M = well_conditioned(3).to(cuda).requires_grad_()
     assert check_gradients(procrustes.special_procrustes, (M,))
@@ -91,6 +118,9 @@ def test_gradcheck_on_cuda_float64():
     S = gpa_sequences(1, 3, 5, seed=4).S.to(cuda).requires_grad_()
     mean = procrustes.gpa(S.detach()).mean
     assert check_gradients(lambda s: torch.ops.procrustes.gpa_step(s, None, mean)[:3], (S,), gradgrad=False)
+    S2 = torch.randn(1, 3, 5, 2, dtype=torch.float64, device=cuda, requires_grad=True)
+    mean2 = S2.detach().mean(1) + 0.1
+    assert check_gradients(lambda s: torch.ops.procrustes.gpa_step(s, None, mean2)[:3], (S2,), gradgrad=False)
     assert check_gradients(lambda s: procrustes.gpa(s, tol=0.0, max_iter=3, backward="unroll").aligned, (S,),
                            gradgrad=False)
 
