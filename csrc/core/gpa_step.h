@@ -249,16 +249,17 @@ PROCRUSTES_HD void gpa_step_backward_points(const scalar_t* X, const scalar_t* w
       double xt[D];
       PROCRUSTES_UNROLL
       for (int k = 0; k < D; ++k) xt[k] = masked_if<kMask>(wp, static_cast<double>(X[D * p + k]) - c[k]);
-      // m_p . (G_C x~_p), 0 where masked
-      double dot = 0.0;
+      double gx[D];
       PROCRUSTES_UNROLL
       for (int i = 0; i < D; ++i) {
-        double gx = GC.a[i][0] * xt[0];
+        gx[i] = GC.a[i][0] * xt[0];
         PROCRUSTES_UNROLL
-        for (int j = 1; j < D; ++j) gx += GC.a[i][j] * xt[j];
-        dot = i == 0 ? mp[0] * gx : dot + mp[i] * gx;
+        for (int j = 1; j < D; ++j) gx[i] += GC.a[i][j] * xt[j];
       }
-      grad_w[p] = static_cast<scalar_t>(dot);
+      double dot = mp[0] * gx[0];
+      PROCRUSTES_UNROLL
+      for (int i = 1; i < D; ++i) dot += mp[i] * gx[i];
+      grad_w[p] = static_cast<scalar_t>(dot);  // m_p . (G_C x~_p): 0 where masked
     }
   }
   double h[D];
