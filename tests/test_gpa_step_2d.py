@@ -295,17 +295,21 @@ def test_an_all_masked_frame_is_the_identity_with_zero_gradients():
 @pytest.mark.skipif(not COMPILED, reason="the messages are the compiled kernels' (csrc/ops/checks.h)")
 def test_errors_name_the_argument_and_the_expected_shape():
     S, w, mean = inputs(seed=49, B=2, F=3, P=6)
-    with pytest.raises(Exception, match=r"gpa_step: mean must have shape \(2, 6, 2\); got \(2, 6, 3\)"):
+
+    def raises(message):
+        return pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)"))
+
+    with raises("gpa_step: mean must have shape (2, 6, 2); got (2, 6, 3)"):
         OP(S, w, torch.zeros(2, 6, 3, dtype=F64))
-    with pytest.raises(Exception, match=r"gpa_step: S must have shape \(B, F, P, D\) with D = 2 or 3; got \(2, 3, 6, 4\)"):
+    with raises("gpa_step: S must have shape (B, F, P, D) with D = 2 or 3; got (2, 3, 6, 4)"):
         OP(torch.zeros(2, 3, 6, 4, dtype=F64), w, mean)
-    with pytest.raises(Exception, match=r"gpa_step: weights must have shape \(2, 3, 6\); got \(2, 3, 5\)"):
+    with raises("gpa_step: weights must have shape (2, 3, 6); got (2, 3, 5)"):
         OP(S, w[..., :5], mean)
     aligned, R, t, factors = OP(S, w, mean)
     G = cotangents((aligned, R, t))
-    with pytest.raises(Exception, match=r"gpa_step_backward: factors must have shape \(2, 3, 4, 2\); got \(2, 3, 6, 3\)"):
+    with raises("gpa_step_backward: factors must have shape (2, 3, 4, 2); got (2, 3, 6, 3)"):
         BACKWARD(*G, S, w, mean, R, torch.zeros(2, 3, 6, 3, dtype=F64))
-    with pytest.raises(Exception, match=r"gpa_step_backward: grad_R must have shape \(2, 3, 2, 2\); got \(2, 3, 3, 3\)"):
+    with raises("gpa_step_backward: grad_R must have shape (2, 3, 2, 2); got (2, 3, 3, 3)"):
         BACKWARD(G[0], torch.zeros(2, 3, 3, 3, dtype=F64), G[2], S, w, mean, R, factors)
-    with pytest.raises(Exception, match="gpa_step: weights must be non-negative"):
+    with raises("gpa_step: weights must be non-negative"):
         OP(S, -w, mean)
