@@ -4,6 +4,7 @@ torch paths the 2-D one_step ran on before (``_kabsch_step``, ``_torch_step``), 
 gradients; every autodiff mode the one_step registry entry claims; masks, NaN isolation and the
 argument checks."""
 import math
+import re
 
 import pytest
 import torch
@@ -297,7 +298,7 @@ def test_errors_name_the_argument_and_the_expected_shape():
     S, w, mean = inputs(seed=49, B=2, F=3, P=6)
 
     def raises(message):
-        return pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)"))
+        return pytest.raises(ValueError, match=re.escape(message))
 
     with raises("gpa_step: mean must have shape (2, 6, 2); got (2, 6, 3)"):
         OP(S, w, torch.zeros(2, 6, 3, dtype=F64))
