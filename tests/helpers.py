@@ -1,5 +1,10 @@
 """The tests' builders and measures live in the library, in ``procrustes.testing``; this module
-re-exports them for the test files that import ``helpers``."""
+re-exports them for the test files that import ``helpers``, beside the 2-D sequence builder the
+2-D kernel tests share."""
+import math
+
+import torch
+
 from procrustes.testing import (  # noqa: F401
     MATRIX_FAMILIES,
     POINT_FAMILIES,
@@ -14,3 +19,20 @@ from procrustes.testing import (  # noqa: F401
     rotation_angle,
     well_conditioned,
 )
+
+
+def rotations_2d(n, gen):
+    """n uniform random 2-D rotations (n, 2, 2), float64, drawn from the torch.Generator gen."""
+    theta = 2 * math.pi * torch.rand(n, dtype=torch.float64, generator=gen)
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)
+
+
+def planar_sequences(seed, B, F, P, deformation=0.2):
+    """B sequences (B, F, P, 2) of F frames: a random shape, deformed per frame, under its own
+    rotation and translation (float64)."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.randn(B, 1, P, 2, dtype=torch.float64, generator=g)
+    S = base + deformation * torch.randn(B, F, P, 2, dtype=torch.float64, generator=g)
+    R = rotations_2d(B * F, g).reshape(B, F, 2, 2)
+    return S @ R.mT + torch.randn(B, F, 1, 2, dtype=torch.float64, generator=g)

@@ -2,8 +2,6 @@
 torch loop it shares its algorithm with, exactness on rigid sequences, masks, NaN isolation,
 magnitudes, and the one_step backward (the compiled gpa_step op without scale, the 2-D Kabsch
 op with it; tests/test_gpa_step_2d.py has the op itself)."""
-import math
-
 import pytest
 import torch
 from hypothesis import given, settings
@@ -11,6 +9,7 @@ from hypothesis import strategies as st
 from torch.autograd import gradcheck, gradgradcheck
 
 import procrustes
+from helpers import planar_sequences, rotations_2d
 from procrustes import _library, reference_gpa
 
 F64 = torch.float64
@@ -18,18 +17,8 @@ OP = torch.ops.procrustes.gpa
 COMPILED = _library.kernel_sources()[("gpa", "CPU")] == "cpp"
 
 
-def rotations_2d(n, generator):
-    theta = 2 * math.pi * torch.rand(n, dtype=F64, generator=generator)
-    c, s = torch.cos(theta), torch.sin(theta)
-    return torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)
-
-
 def sequences(seed, B=3, F=6, P=8, deformation=0.2):
-    g = torch.Generator().manual_seed(seed)
-    base = torch.randn(B, 1, P, 2, dtype=F64, generator=g)
-    S = base + deformation * torch.randn(B, F, P, 2, dtype=F64, generator=g)
-    R = rotations_2d(B * F, g).reshape(B, F, 2, 2)
-    return S @ R.mT + torch.randn(B, F, 1, 2, dtype=F64, generator=g)
+    return planar_sequences(seed, B, F, P, deformation)
 
 
 def test_the_op_serves_2d_compiled():

@@ -3,7 +3,6 @@ rotation in kabsch2d.h's closed form): parity with its torch twin, its composite
 torch paths the 2-D one_step ran on before (``_kabsch_step``, ``_torch_step``), in values and
 gradients; every autodiff mode the one_step registry entry claims; masks, NaN isolation and the
 argument checks."""
-import math
 import re
 
 import pytest
@@ -13,6 +12,7 @@ from hypothesis import strategies as st
 from torch.autograd import gradcheck, gradgradcheck
 
 import procrustes
+from helpers import planar_sequences
 from procrustes import _layout, _library, gpa_one_step
 from procrustes.ops import gpa_step as gpa_step_op
 
@@ -22,18 +22,8 @@ BACKWARD = torch.ops.procrustes.gpa_step_backward
 COMPILED = _library.kernel_sources()[("gpa_step", "CPU")] == "cpp"
 
 
-def rotations_2d(n, generator):
-    theta = 2 * math.pi * torch.rand(n, dtype=F64, generator=generator)
-    c, s = torch.cos(theta), torch.sin(theta)
-    return torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)
-
-
 def sequences(seed, B=2, F=5, P=7, deformation=0.2):
-    g = torch.Generator().manual_seed(seed)
-    base = torch.randn(B, 1, P, 2, dtype=F64, generator=g)
-    S = base + deformation * torch.randn(B, F, P, 2, dtype=F64, generator=g)
-    R = rotations_2d(B * F, g).reshape(B, F, 2, 2)
-    return S @ R.mT + torch.randn(B, F, 1, 2, dtype=F64, generator=g)
+    return planar_sequences(seed, B, F, P, deformation)
 
 
 def inputs(seed=40, B=2, F=5, P=7, weighted=True, zeros=False):
