@@ -13,7 +13,8 @@ two cannot vouch for. Derivation: docs/gpa.md, section "implicit".
 This torch code is the reference. Where the compiled extension serves the device, the backward
 runs the op ``gpa_implicit_backward`` instead (procrustes/ops/gpa_implicit.py, over
 csrc/core/gpa_implicit.h: the same solves and rules, in double, one call for the whole VJP),
-and this code redoes only the sequences the op leaves unsolved.
+and this code redoes only the sequences the op leaves unsolved. The op has a 2-D instance too
+(csrc/core/gpa_implicit2d.h), whose unsolved sequences procrustes/gpa_implicit_nd.py redoes.
 
 Zero weights are masks: a masked point's aligned output enters the system through its weight
 only (so not at all), and its own cotangent as usual, except that a zero one adds nothing (not
@@ -441,20 +442,28 @@ COMPILED_OP = "gpa_implicit_backward"
 
 
 def backward_vjp(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center: bool):
-    """dL/dS as SOLVE_METHOD says: the compiled op where it serves the device (and this torch
-    code, with the dense solve, for the sequences it leaves unsolved), else the torch code."""
+    """dL/dS as SOLVE_METHOD says: the compiled op where it serves the device (and the torch
+    code, with the dense solve, for the sequences it leaves unsolved), else the torch code.
+    For 2-D points (the op's 2-D core, csrc/core/gpa_implicit2d.h) the torch code is
+    gpa_implicit_nd's, whatever SOLVE_METHOD names but "auto"."""
     if SOLVE_METHOD not in SOLVE_METHODS:
         raise ValueError(f"SOLVE_METHOD must be one of {SOLVE_METHODS}; got {SOLVE_METHOD!r}")
+    if aligned.shape[-1] == 2:
+        from .gpa_implicit_nd import torch_backward as nd_backward  # lazy: it imports this module
+        fallback = lambda *args: nd_backward(*args, center)  # noqa: E731
+    else:
+        fallback = lambda *args: torch_backward(*args, center, "dense")  # noqa: E731
     if SOLVE_METHOD != "auto" or not _library.serves_compiled(COMPILED_OP, aligned.device):
+        if aligned.shape[-1] == 2:
+            return fallback(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean)
         method = "auto" if SOLVE_METHOD in ("auto", "torch") else SOLVE_METHOD
         return torch_backward(w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean, center, method)
     g_S, solved = torch.ops.procrustes.gpa_implicit_backward(aligned, w, R, t, mean, g_aligned, g_R, g_t, g_mean,
                                                             center, _COMPILED_SOLVES[COMPILED_SOLVE])
-    if not bool(solved.all()):  # neither compiled solve could vouch for them (or their input is not finite)
+    if not bool(solved.all()):  # no compiled solve could vouch for them (or their input is not finite)
         bad = (solved == 0).nonzero()[:, 0]
         pick = lambda x: None if x is None else x[bad]  # noqa: E731
-        g_S[bad] = torch_backward(*(pick(x) for x in (w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean)),
-                                  center, "dense")
+        g_S[bad] = fallback(*(pick(x) for x in (w, aligned, R, t, mean, g_aligned, g_R, g_t, g_mean)))
     return g_S
 
 
@@ -472,7 +481,7 @@ class _ImplicitGPA(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_aligned, g_R, g_t, g_s, g_mean, g_n, g_c):
         S, w, aligned, R, t, mean = ctx.saved_tensors
-        if S.shape[-1] == 3:
+        if S.shape[-1] in (2, 3):  # the compiled op where it serves the device
             vjp = backward_vjp
         else:  # so(D) in place of the cross products, a dense solve
             from .gpa_implicit_nd import torch_backward as vjp  # lazy: it imports this module
@@ -486,6 +495,7 @@ def implicit(S, w, fixed_point, options):
     """The fused forward's outputs ``fixed_point`` with the implicit backward attached (exact
     derivative of the converged fixed point; scale=False). Weights receive no gradient in this
     mode: gpa() refuses weights that require grad (the registry's ``weight_grad=False``).
-    Points of any other dimension than 3 get the VJP of procrustes/gpa_implicit_nd.py (so(D) in
-    place of the cross products, a dense solve)."""
+    2-D points get the compiled op's 2-D instance (backward_vjp); points of any other dimension
+    than 2 and 3 the VJP of procrustes/gpa_implicit_nd.py (so(D) in place of the cross products,
+    a dense solve)."""
     return _ImplicitGPA.apply(S, w, bool(options.center), *fixed_point)

@@ -93,7 +93,7 @@ PROCRUSTES_HD int64_t implicit_matrix_doubles(int64_t F, int64_t P, int solve) {
 // One sequence's inputs, in the storage dtype: the fused forward's outputs and the cotangents
 // (null where absent).
 template <typename T>
-struct ImplicitInputs {
+struct ImplicitInputs {  // shapes for 3-D; 2-D's (gpa_implicit2d.h) have 2 for 3
   const T* aligned;  // (F, P, 3)
   const T* w;        // (F, P) or null (all ones)
   const T* R;        // (F, 3, 3)
@@ -383,12 +383,15 @@ PROCRUSTES_HD Mat3 implicit_mat(const double* p) {
   return M;
 }
 
-// |x|^2 over the n solved frames' 3-vectors.
-PROCRUSTES_HD double implicit_sq(const double* x, int64_t n) {
+// |x|^2 over n entries, in order.
+PROCRUSTES_HD double implicit_sq_n(const double* x, int64_t n) {
   double s = 0.0;
-  for (int64_t k = 0; k < 3 * n; ++k) s += x[k] * x[k];
+  for (int64_t k = 0; k < n; ++k) s += x[k] * x[k];
   return s;
 }
+
+// |x|^2 over the n solved frames' 3-vectors.
+PROCRUSTES_HD double implicit_sq(const double* x, int64_t n) { return implicit_sq_n(x, 3 * n); }
 
 // out = V V^T lam, the coupling through the mean.
 PROCRUSTES_HD void implicit_coupled(const ImplicitScratch& s, int64_t n, int64_t P, const double* lam, double* out) {
@@ -590,13 +593,44 @@ PROCRUSTES_HD void implicit_apply_shifted(const ImplicitScratch& s, int64_t n, i
   }
 }
 
+// H lambda = -u on frames 2..F in 3-D, as the iterative solve sees it: kDof unknowns per
+// frame, the shifted system (implicit_apply_shifted), its 3x3 diagonal blocks as the
+// preconditioner and the true residuals that vouch for a solution. The 2-D core
+// (gpa_implicit2d.h) supplies its own with kDof = 1, so that both run one implicit_cg and one
+// implicit_iterative_solve.
+struct ImplicitSystem3 {
+  static constexpr int kDof = 3;
+  const ImplicitScratch& s;
+  int64_t n, P;
+  double eps;
+  // The preconditioner's factors into s.Linv; false where a block is not positive definite.
+  PROCRUSTES_HD bool factor() const {
+    for (int64_t i = 0; i < n; ++i) {
+      const double* D = s.H_diag + 9 * i;
+      Mat3 Ds;
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) Ds(r, c) = 0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0);
+      if (!implicit_cholesky3(Ds, s.Linv + 6 * i)) return false;
+    }
+    return true;
+  }
+  PROCRUSTES_HD void precondition(const double* r, double* z) const {
+    for (int64_t i = 0; i < n; ++i) implicit_put(implicit_apply_N(s.Linv + 6 * i, implicit_vec(r + 3 * i)), z + 3 * i);
+  }
+  PROCRUSTES_HD void apply(const double* x, double* out) const { implicit_apply_shifted(s, n, P, eps, x, out); }
+  PROCRUSTES_HD double true_residuals(const double* lam0, double* unshifted) const {
+    return implicit_true_residuals(s, n, P, eps, lam0, unshifted);
+  }
+};
+
 // x = (sym(Delta) + eps I - V V^T)^{-1} rhs by conjugate gradients from x = 0, preconditioned by
-// the system's 3x3 diagonal blocks (their inverse factors in s.Linv). Stops once the updated
-// residual |rhs - A x| is at most stop + stop_x |x|; false where it is not within
-// kIterativeMaxSteps steps, or where a step finds the system not positive definite.
-PROCRUSTES_HD bool implicit_cg(const ImplicitScratch& s, int64_t n, int64_t P, double eps, const double* rhs,
-                               double* x, double stop, double stop_x) {
-  const int64_t N = 3 * n;
+// the system's diagonal blocks (System::precondition). Stops once the updated residual
+// |rhs - A x| is at most stop + stop_x |x|; false where it is not within kIterativeMaxSteps
+// steps, or where a step finds the system not positive definite.
+template <typename System>
+PROCRUSTES_HD bool implicit_cg(const System& sys, const ImplicitScratch& s, const double* rhs, double* x, double stop,
+                               double stop_x) {
+  const int64_t N = System::kDof * sys.n;
   double* __restrict__ r = s.r;
   double* __restrict__ z = s.y;
   double* __restrict__ d = s.step;
@@ -604,10 +638,10 @@ PROCRUSTES_HD bool implicit_cg(const ImplicitScratch& s, int64_t n, int64_t P, d
   double rz = 0.0, rr = 0.0;
   for (int64_t k = 0; k < N; ++k) x[k] = 0.0, r[k] = rhs[k], rr += rhs[k] * rhs[k];
   if (std::sqrt(rr) <= stop) return true;
-  for (int64_t i = 0; i < n; ++i) implicit_put(implicit_apply_N(s.Linv + 6 * i, implicit_vec(r + 3 * i)), z + 3 * i);
+  sys.precondition(r, z);
   for (int64_t k = 0; k < N; ++k) d[k] = z[k], rz += r[k] * z[k];
   for (int step = 0; step < kIterativeMaxSteps; ++step) {
-    implicit_apply_shifted(s, n, P, eps, d, q);
+    sys.apply(d, q);
     const double curvature = implicit_dot(d, q, N);
     if (!(curvature > 0.0) || !(rz > 0.0)) return false;
     const double alpha = rz / curvature;
@@ -621,7 +655,7 @@ PROCRUSTES_HD bool implicit_cg(const ImplicitScratch& s, int64_t n, int64_t P, d
     }
     if (!std::isfinite(rr)) return false;
     if (std::sqrt(rr) <= stop + stop_x * std::sqrt(xx)) return true;
-    for (int64_t i = 0; i < n; ++i) implicit_put(implicit_apply_N(s.Linv + 6 * i, implicit_vec(r + 3 * i)), z + 3 * i);
+    sys.precondition(r, z);
     const double rz_next = implicit_dot(r, z, N), beta = rz_next / rz;
     rz = rz_next;
     for (int64_t k = 0; k < N; ++k) d[k] = z[k] + beta * d[k];
@@ -629,38 +663,38 @@ PROCRUSTES_HD bool implicit_cg(const ImplicitScratch& s, int64_t n, int64_t P, d
   return false;
 }
 
-// lambda from the iterative solve (procrustes/gpa_implicit.py, iterative_solve): conjugate
-// gradients on the system the structured solve factors, then the same refinement against the
-// unshifted system; false where it cannot vouch for lambda (a diagonal block not positive
-// definite, no convergence, the first solve's true backward error above kImplicitBackwardError,
-// a non-finite value). The caller then solves the sequence directly.
-PROCRUSTES_HD bool implicit_iterative(const ImplicitScratch& s, int64_t n, int64_t P, double norm_H) {
-  const int64_t N = 3 * n;
-  const double eps = implicit_shift(norm_H);
-  if (!std::isfinite(eps)) return false;
-  for (int64_t i = 0; i < n; ++i) {
-    const double* D = s.H_diag + 9 * i;
-    Mat3 Ds;
-    for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) Ds(r, c) = 0.5 * (D[3 * r + c] + D[3 * c + r]) + (r == c ? eps : 0.0);
-    if (!implicit_cholesky3(Ds, s.Linv + 6 * i)) return false;
-  }
-  const double* u = s.u + 3;  // frames 2..F
-  const double norm_u = std::sqrt(implicit_sq(u, n));
+// lambda (frames 2..F, into s.lam + kDof) from the iterative solve (procrustes/gpa_implicit.py,
+// iterative_solve): conjugate gradients on the system the structured solve factors, then the
+// same refinement against the unshifted system; false where it cannot vouch for lambda (a
+// diagonal block not positive definite, no convergence, the first solve's true backward error
+// above kImplicitBackwardError, a non-finite value). `norm_H` is |blockdiag(H)|_F.
+template <typename System>
+PROCRUSTES_HD bool implicit_iterative_solve(const System& sys, const ImplicitScratch& s, double norm_H) {
+  const int64_t N = System::kDof * sys.n;
+  if (!sys.factor()) return false;
+  const double* u = s.u + System::kDof;  // frames 2..F
+  const double norm_u = std::sqrt(implicit_sq_n(u, N));
   if (!std::isfinite(norm_u)) return false;  // else its infinite stopping bound would accept x = 0
   for (int64_t k = 0; k < N; ++k) s.x[k] = -u[k];
-  if (!implicit_cg(s, n, P, eps, s.x, s.lam0, kIterativeTolerance * norm_u, kIterativeTolerance * norm_H)) return false;
-  const double factored2 = implicit_true_residuals(s, n, P, eps, s.lam0, s.x);
-  const double scale = norm_H * std::sqrt(implicit_sq(s.lam0, n)) + norm_u;
+  if (!implicit_cg(sys, s, s.x, s.lam0, kIterativeTolerance * norm_u, kIterativeTolerance * norm_H)) return false;
+  const double factored2 = sys.true_residuals(s.lam0, s.x);
+  const double scale = norm_H * std::sqrt(implicit_sq_n(s.lam0, N)) + norm_u;
   if (!std::isfinite(scale) || !(std::sqrt(factored2) <= kImplicitBackwardError * scale)) return false;
-  double* lam = s.lam + 3;
-  if (!implicit_cg(s, n, P, eps, s.x, lam, kIterativeTolerance * scale, 0.0)) return false;
+  double* lam = s.lam + System::kDof;
+  if (!implicit_cg(sys, s, s.x, lam, kIterativeTolerance * scale, 0.0)) return false;
   bool finite = true;
   for (int64_t k = 0; k < N; ++k) {
     lam[k] = s.lam0[k] - lam[k];
     finite = finite && std::isfinite(lam[k]);
   }
   return finite;
+}
+
+// The 3-D iterative solve; false sends the caller to a direct solve.
+PROCRUSTES_HD bool implicit_iterative(const ImplicitScratch& s, int64_t n, int64_t P, double norm_H) {
+  const double eps = implicit_shift(norm_H);
+  if (!std::isfinite(eps)) return false;
+  return implicit_iterative_solve(ImplicitSystem3{s, n, P, eps}, s, norm_H);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -678,10 +712,10 @@ PROCRUSTES_HD double implicit_reciprocal(double x) { return x > 0.0 ? 1.0 / x : 
 // 1 where one is not finite (the sequence's gradient is not finite then anyway). Branch-free,
 // in kImplicitPad lanes (one chain of dependent max and add was its bottleneck): a - a is 0 for
 // a finite a and NaN otherwise, and their sum says whether all were finite.
-template <typename T>
+template <int D, typename T>
 PROCRUSTES_HD double implicit_down(const T* aligned, const T* w, int64_t F, int64_t P) {
   double largest[kImplicitPad] = {0.0, 0.0, 0.0, 0.0}, finite[kImplicitPad] = {0.0, 0.0, 0.0, 0.0};
-  const int64_t count = 3 * F * P;
+  const int64_t count = D * F * P;
   int64_t k = 0;
   if (w == nullptr) {
     for (; k + kImplicitPad <= count; k += kImplicitPad)
@@ -692,7 +726,7 @@ PROCRUSTES_HD double implicit_down(const T* aligned, const T* w, int64_t F, int6
       }
   }
   for (int l = 0; k < count; ++k, l = (l + 1) % kImplicitPad) {
-    const double a = (w == nullptr || w[k / 3] != T(0)) ? std::fabs(static_cast<double>(aligned[k])) : 0.0;
+    const double a = (w == nullptr || w[k / D] != T(0)) ? std::fabs(static_cast<double>(aligned[k])) : 0.0;
     finite[l] += a - a;
     largest[l] = a > largest[l] ? a : largest[l];
   }
@@ -704,8 +738,8 @@ PROCRUSTES_HD double implicit_down(const T* aligned, const T* w, int64_t F, int6
   return all == 0.0 ? exact_scale(top).down : 1.0;
 }
 
-// W_p, W_i, the mean (scaled) and m_p sqrt(W_p).
-template <typename T>
+// W_p, W_i, the mean (scaled) and m_p sqrt(W_p), for points of D coordinates.
+template <int D, typename T>
 PROCRUSTES_HD void implicit_weights(const ImplicitInputs<T>& in, int64_t F, int64_t P, double down,
                                     const ImplicitScratch& s) {
   for (int64_t p = 0; p < P; ++p) s.inv_W[p] = in.w == nullptr ? static_cast<double>(F) : 0.0;  // W_p, for now
@@ -724,9 +758,9 @@ PROCRUSTES_HD void implicit_weights(const ImplicitInputs<T>& in, int64_t F, int6
     const double sqrt_W = W > 0.0 ? std::sqrt(W) : 0.0;
     s.inv_W[p] = implicit_reciprocal(W);
     s.inv_sqrt_W[p] = implicit_reciprocal(sqrt_W);
-    for (int k = 0; k < 3; ++k) {
-      s.m[3 * p + k] = static_cast<double>(in.mean[3 * p + k]) * down;
-      s.mw[k * P + p] = s.m[3 * p + k] * sqrt_W;
+    for (int k = 0; k < D; ++k) {
+      s.m[D * p + k] = static_cast<double>(in.mean[D * p + k]) * down;
+      s.mw[k * P + p] = s.m[D * p + k] * sqrt_W;
     }
   }
 }
@@ -879,8 +913,8 @@ PROCRUSTES_HD int gpa_implicit_sequence(const ImplicitInputs<T>& in, int64_t F, 
                                         const ImplicitScratch& s, T* grad_S) {
   const int64_t n = F - 1;
   const int picked = n > 0 ? implicit_pick_solve(solve, F, P) : kImplicitDense;
-  const double down = implicit_down(in.aligned, in.w, F, P);
-  implicit_weights(in, F, P, down, s);
+  const double down = implicit_down<3>(in.aligned, in.w, F, P);
+  implicit_weights<3>(in, F, P, down, s);
   double* V = (in.g_aligned != nullptr || in.g_mean != nullptr) ? s.V : nullptr;
   const double norm_H = std::sqrt(implicit_frame_pass(in, F, P, down, center, s, V, s.v_sum));
   for (int k = 0; k < 3; ++k) s.lam[k] = 0.0;

@@ -211,9 +211,10 @@ inline SequenceSizes check_gpa_implicit_backward(const char* op, const Tensor& a
                                                  const OptionalTensor& grad_t, const OptionalTensor& grad_mean,
                                                  int64_t solve) {
   check_on_device_of(op, "aligned", aligned, aligned);
-  if (!(aligned.dim() == 4 && aligned.size(3) == 3))
-    fail(op, "aligned must have shape (B, F, P, 3); got ", shape_string(aligned));
+  if (!(aligned.dim() == 4 && (aligned.size(3) == 3 || aligned.size(3) == 2)))
+    fail(op, "aligned must have shape (B, F, P, 3) or (B, F, P, 2); got ", shape_string(aligned));
   const SequenceSizes n{aligned.size(0), aligned.size(1), aligned.size(2)};
+  const int64_t D = aligned.size(3);
   if (n.F < 1 || n.P < 1) fail(op, "aligned needs at least one frame and one point; got ", shape_string(aligned));
   if (has_value(w)) {
     check_on_device_of(op, "weights", *w, aligned);
@@ -221,15 +222,15 @@ inline SequenceSizes check_gpa_implicit_backward(const char* op, const Tensor& a
     check_dtype_of(op, "weights", *w, aligned, "aligned");
   }
   check_on_device_of(op, "R", R, aligned);
-  check_sizes(op, "R", R, {n.B, n.F, 3, 3});
+  check_sizes(op, "R", R, {n.B, n.F, D, D});
   check_on_device_of(op, "t", t, aligned);
-  check_sizes(op, "t", t, {n.B, n.F, 3});
+  check_sizes(op, "t", t, {n.B, n.F, D});
   check_on_device_of(op, "mean", mean, aligned);
-  check_sizes(op, "mean", mean, {n.B, n.P, 3});
-  check_optional_sizes(op, "grad_aligned", grad_aligned, aligned, {n.B, n.F, n.P, 3});
-  check_optional_sizes(op, "grad_R", grad_R, aligned, {n.B, n.F, 3, 3});
-  check_optional_sizes(op, "grad_t", grad_t, aligned, {n.B, n.F, 3});
-  check_optional_sizes(op, "grad_mean", grad_mean, aligned, {n.B, n.P, 3});
+  check_sizes(op, "mean", mean, {n.B, n.P, D});
+  check_optional_sizes(op, "grad_aligned", grad_aligned, aligned, {n.B, n.F, n.P, D});
+  check_optional_sizes(op, "grad_R", grad_R, aligned, {n.B, n.F, D, D});
+  check_optional_sizes(op, "grad_t", grad_t, aligned, {n.B, n.F, D});
+  check_optional_sizes(op, "grad_mean", grad_mean, aligned, {n.B, n.P, D});
   if (solve < 0 || solve > 3)
     fail(op, "solve must be 0 (auto), 1 (dense), 2 (structured) or 3 (iterative); got ", solve);
   return n;

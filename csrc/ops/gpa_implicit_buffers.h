@@ -9,7 +9,7 @@ namespace procrustes {
 namespace ops {
 
 struct ImplicitBackwardBuffers {
-  int64_t B, F, P;
+  int64_t B, F, P, D;  // D: 3, or 2 (csrc/core/gpa_implicit2d.h)
   Tensor aligned, R, t, mean;
   OptionalTensor w, grad_aligned, grad_R, grad_t, grad_mean;
   Tensor grad_S, solved;  // solved: (B,) int8, the core's ImplicitStatus per sequence
@@ -29,10 +29,11 @@ inline ImplicitBackwardBuffers prepare_gpa_implicit_backward(const char* op, con
       check_gpa_implicit_backward(op, aligned, w, R, t, mean, grad_aligned, grad_R, grad_t, grad_mean, solve);
   const ScalarType dtype = aligned.scalar_type();
   const Tensor a = torch::stable::contiguous(aligned);
-  return {B, F, P, a, contiguous_as(R, dtype), contiguous_as(t, dtype), contiguous_as(mean, dtype),
+  const int64_t D = a.size(3);
+  return {B, F, P, D, a, contiguous_as(R, dtype), contiguous_as(t, dtype), contiguous_as(mean, dtype),
           contiguous_optional_as(w, dtype), contiguous_optional_as(grad_aligned, dtype),
           contiguous_optional_as(grad_R, dtype), contiguous_optional_as(grad_t, dtype),
-          contiguous_optional_as(grad_mean, dtype), empty_like_device(a, {B, F, P, 3}),
+          contiguous_optional_as(grad_mean, dtype), empty_like_device(a, {B, F, P, D}),
           empty_like_device(a, {B}, ScalarType::Char)};
 }
 

@@ -4,9 +4,12 @@
 // comes first) is solved densely here; one the dense
 // solve cannot factor either is reported unsolved (status 0) for the Python code to redo. The
 // core runs as compiled for AVX2 where gpa_implicit_avx2.cpp registered it (same results).
+// 2-D points (aligned (B, F, P, 2)) run csrc/core/gpa_implicit2d.h: the iterative solve only,
+// whatever `solve` asks; what it cannot vouch for is left unsolved for the Python code.
 #include <vector>
 
 #include "../../core/gpa_implicit.h"
+#include "../../core/gpa_implicit2d.h"
 #include "../gpa_implicit_buffers.h"
 #include "gpa_implicit_kernels.h"
 #include "launch.h"
@@ -23,6 +26,12 @@ template <typename T>
 int implicit_sequence_baseline(const ImplicitInputs<T>& in, int64_t F, int64_t P, bool center, int solve,
                                const ImplicitScratch& s, T* grad_S) {
   return core::gpa_implicit_sequence(in, F, P, center, solve, s, grad_S);
+}
+
+template <typename T>
+int implicit2d_sequence_baseline(const ImplicitInputs<T>& in, int64_t F, int64_t P, bool center,
+                                 const ImplicitScratch& s, T* grad_S) {
+  return core::gpa_implicit2d_sequence(in, F, P, center, s, grad_S);
 }
 
 std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const OptionalTensor& w_in,
@@ -51,18 +60,34 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
     const T* gt_ptr = const_data<T>(io.grad_t);
     const T* gm_ptr = const_data<T>(io.grad_mean);
     T* gs_ptr = mutable_data<T>(io.grad_S);
+    const int64_t D = io.D;
+    const auto at = [](const T* p, int64_t stride, int64_t b) { return p == nullptr ? nullptr : p + stride * b; };
+    const auto inputs = [&](int64_t b) {
+      return ImplicitInputs<T>{at(a_ptr, D * F * P, b),  at(w_ptr, F * P, b), at(r_ptr, D * D * F, b),
+                               at(t_ptr, D * F, b),      at(m_ptr, D * P, b), at(ga_ptr, D * F * P, b),
+                               at(gr_ptr, D * D * F, b), at(gt_ptr, D * F, b), at(gm_ptr, D * P, b)};
+    };
+    if (D == 2) {
+      const Implicit2dSequenceFn<T> avx2 = implicit2d_avx2_kernel<T>();
+      const Implicit2dSequenceFn<T> sequence = avx2 != nullptr ? avx2 : &implicit2d_sequence_baseline<T>;
+      torch::stable::parallel_for(0, io.B, 1, [&](int64_t begin, int64_t end) {
+        std::vector<double> scratch(core::implicit2d_doubles(F, P));
+        ImplicitScratch s;
+        core::implicit2d_scratch_at(scratch.data(), F, P, s);
+        for (int64_t b = begin; b < end; ++b)
+          solved[b] = static_cast<int8_t>(sequence(inputs(b), F, P, center, s, gs_ptr + 2 * F * P * b));
+      });
+      return;
+    }
     const ImplicitSequenceFn<T> avx2 = implicit_avx2_kernel<T>();
     const ImplicitSequenceFn<T> sequence = avx2 != nullptr ? avx2 : &implicit_sequence_baseline<T>;
-    const auto at = [](const T* p, int64_t stride, int64_t b) { return p == nullptr ? nullptr : p + stride * b; };
     torch::stable::parallel_for(0, io.B, 1, [&](int64_t begin, int64_t end) {
       std::vector<double> common(core::implicit_common_doubles(F, P));
       std::vector<double> matrix(core::implicit_matrix_doubles(F, P, picked));
       std::vector<double> dense;  // the structured solve's fallback, allocated where first needed
       ImplicitScratch s;
       for (int64_t b = begin; b < end; ++b) {
-        const ImplicitInputs<T> in{at(a_ptr, 3 * F * P, b), at(w_ptr, F * P, b),  at(r_ptr, 9 * F, b),
-                                   at(t_ptr, 3 * F, b),     at(m_ptr, 3 * P, b),   at(ga_ptr, 3 * F * P, b),
-                                   at(gr_ptr, 9 * F, b),    at(gt_ptr, 3 * F, b),  at(gm_ptr, 3 * P, b)};
+        const ImplicitInputs<T> in = inputs(b);
         core::implicit_scratch_at(common.data(), matrix.data(), F, P, s);
         int status = sequence(in, F, P, center, picked, s, gs_ptr + 3 * F * P * b);
         if (status == core::kImplicitUnsolved && direct == core::kImplicitStructured) {

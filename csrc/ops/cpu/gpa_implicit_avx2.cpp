@@ -21,6 +21,7 @@
 #pragma GCC push_options
 #pragma GCC target("avx2")
 #include "../../core/gpa_implicit.h"
+#include "../../core/gpa_implicit2d.h"
 
 namespace procrustes {
 namespace ops {
@@ -31,6 +32,12 @@ template <typename T>
 int implicit_sequence_avx2(const core::ImplicitInputs<T>& in, int64_t F, int64_t P, bool center, int solve,
                            const core::ImplicitScratch& s, T* grad_S) {
   return core::gpa_implicit_sequence(in, F, P, center, solve, s, grad_S);
+}
+
+template <typename T>
+int implicit2d_sequence_avx2(const core::ImplicitInputs<T>& in, int64_t F, int64_t P, bool center,
+                             const core::ImplicitScratch& s, T* grad_S) {
+  return core::gpa_implicit2d_sequence(in, F, P, center, s, grad_S);
 }
 
 }  // namespace
@@ -51,6 +58,8 @@ bool register_implicit_avx2() {
   if (!__builtin_cpu_supports("avx2")) return false;
   implicit_avx2_kernels.f32 = &implicit_sequence_avx2<float>;
   implicit_avx2_kernels.f64 = &implicit_sequence_avx2<double>;
+  implicit_avx2_kernels.f32_2d = &implicit2d_sequence_avx2<float>;
+  implicit_avx2_kernels.f64_2d = &implicit2d_sequence_avx2<double>;
   return true;
 }
 

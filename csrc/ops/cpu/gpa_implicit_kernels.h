@@ -20,9 +20,16 @@ template <typename T>
 using ImplicitSequenceFn = int (*)(const core::ImplicitInputs<T>&, int64_t, int64_t, bool, int,
                                    const core::ImplicitScratch&, T*);
 
+// core::gpa_implicit2d_sequence (csrc/core/gpa_implicit2d.h), which has no `solve`.
+template <typename T>
+using Implicit2dSequenceFn = int (*)(const core::ImplicitInputs<T>&, int64_t, int64_t, bool,
+                                     const core::ImplicitScratch&, T*);
+
 struct ImplicitSequenceKernels {
   ImplicitSequenceFn<float> f32 = nullptr;
   ImplicitSequenceFn<double> f64 = nullptr;
+  Implicit2dSequenceFn<float> f32_2d = nullptr;
+  Implicit2dSequenceFn<double> f64_2d = nullptr;
 };
 
 inline ImplicitSequenceKernels implicit_avx2_kernels;
@@ -31,6 +38,12 @@ template <typename T>
 ImplicitSequenceFn<T> implicit_avx2_kernel() {
   if constexpr (sizeof(T) == sizeof(float)) return implicit_avx2_kernels.f32;
   else return implicit_avx2_kernels.f64;
+}
+
+template <typename T>
+Implicit2dSequenceFn<T> implicit2d_avx2_kernel() {
+  if constexpr (sizeof(T) == sizeof(float)) return implicit_avx2_kernels.f32_2d;
+  else return implicit_avx2_kernels.f64_2d;
 }
 
 }  // namespace cpu

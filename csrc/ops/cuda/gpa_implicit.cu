@@ -2,8 +2,10 @@
 // (the math the CPU tests exercise), each with its scratch in one workspace tensor. A sequence
 // the chosen solve cannot vouch for comes back unsolved (0) without a dense retry here (the
 // dense solve's 3F x 3F scratch for every sequence would dwarf the rest); the Python code
-// redoes those, as it does the CPU kernel's.
+// redoes those, as it does the CPU kernel's. 2-D points run csrc/core/gpa_implicit2d.h (the
+// iterative solve only), as on the CPU.
 #include "../../core/gpa_implicit.h"
+#include "../../core/gpa_implicit2d.h"
 #include "../gpa_implicit_buffers.h"
 #include "launch.cuh"
 
@@ -36,6 +38,21 @@ __global__ void gpa_implicit_kernel(ImplicitInputs<T> batch, int64_t B, int64_t 
   solved[b] = static_cast<int8_t>(core::gpa_implicit_sequence(in, F, P, center, solve, s, grad_S + 3 * F * P * b));
 }
 
+template <typename T>
+__global__ void gpa_implicit2d_kernel(ImplicitInputs<T> batch, int64_t B, int64_t F, int64_t P, bool center,
+                                      double* workspace, int64_t doubles, T* grad_S, int8_t* solved) {
+  const int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (b >= B) return;
+  ImplicitScratch s;
+  core::implicit2d_scratch_at(workspace + doubles * b, F, P, s);
+  const ImplicitInputs<T> in{sequence_at(batch.aligned, 2 * F * P, b), sequence_at(batch.w, F * P, b),
+                             sequence_at(batch.R, 4 * F, b),           sequence_at(batch.t, 2 * F, b),
+                             sequence_at(batch.mean, 2 * P, b),        sequence_at(batch.g_aligned, 2 * F * P, b),
+                             sequence_at(batch.g_R, 4 * F, b),         sequence_at(batch.g_t, 2 * F, b),
+                             sequence_at(batch.g_mean, 2 * P, b)};
+  solved[b] = static_cast<int8_t>(core::gpa_implicit2d_sequence(in, F, P, center, s, grad_S + 2 * F * P * b));
+}
+
 std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const OptionalTensor& w_in,
                                                  const Tensor& R_in, const Tensor& t_in, const Tensor& mean_in,
                                                  const OptionalTensor& grad_aligned_in,
@@ -48,6 +65,21 @@ std::tuple<Tensor, Tensor> gpa_implicit_backward(const Tensor& aligned_in, const
                                                                    grad_mean_in, solve);
   const int64_t B = io.B, F = io.F, P = io.P;
   if (B == 0) return io.outputs();
+  if (io.D == 2) {
+    const int64_t doubles = core::implicit2d_doubles(F, P);
+    Tensor workspace = empty_like_device(io.aligned, {B, doubles}, ScalarType::Double);
+    dispatch_floating(io.aligned.scalar_type(), op, [&](auto tag) {
+      using T = decltype(tag);
+      const ImplicitInputs<T> batch{const_data<T>(io.aligned), const_data<T>(io.w),         const_data<T>(io.R),
+                                    const_data<T>(io.t),       const_data<T>(io.mean),      const_data<T>(io.grad_aligned),
+                                    const_data<T>(io.grad_R),  const_data<T>(io.grad_t),    const_data<T>(io.grad_mean)};
+      gpa_implicit2d_kernel<T><<<blocks_for(B), kThreads, 0, current_stream(io.aligned)>>>(
+          batch, B, F, P, center, mutable_data<double>(workspace), doubles, mutable_data<T>(io.grad_S),
+          mutable_data<int8_t>(io.solved));
+    });
+    check_launch(op);
+    return io.outputs();
+  }
   const int picked = core::implicit_pick_solve(static_cast<int>(solve), F, P);
   const int64_t common = core::implicit_common_doubles(F, P), matrix = core::implicit_matrix_doubles(F, P, picked);
   Tensor workspace = empty_like_device(io.aligned, {B, common + matrix}, ScalarType::Double);
