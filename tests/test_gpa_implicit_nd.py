@@ -206,7 +206,10 @@ def test_unconverged_sequences_are_differentiated_where_they_stopped(D):
     (grad,) = torch.autograd.grad(linear_loss(G)(r), x)
     assert torch.isfinite(grad).all()
     fixed = (None, r.aligned.detach(), r.rotations.detach(), r.translations.detach(), r.mean.detach(), *G)
-    torch.testing.assert_close(grad, nd.torch_backward(*fixed, True), rtol=0, atol=0)
+    if D == 2:  # the backward runs the compiled op there (csrc/core/gpa_implicit2d.h), where it is built
+        torch.testing.assert_close(grad, gi.backward_vjp(*fixed, True), rtol=0, atol=0)
+    torch.testing.assert_close(grad, nd.torch_backward(*fixed, True), rtol=0 if D != 2 else 1e-12,
+                               atol=0 if D != 2 else 1e-14)
     alone = nd.torch_backward(None, *(t[:1] for t in fixed[1:5]), *(g[:1] for g in G), True)
     torch.testing.assert_close(grad[:1], alone, rtol=1e-13, atol=1e-13)
 
