@@ -62,7 +62,7 @@ cp -r docs "$work/run/docs"    # test_gpa_modes.py checks docs/gpa.md's table ag
 LIBRARY_TESTS=(test_special_procrustes.py test_kabsch.py test_gpa.py test_prn.py test_degenerate.py
                test_ops_generic.py test_layout.py test_backend.py test_op_registration.py test_abi.py
                test_precision.py test_gpa_modes.py test_any_dimension.py test_kabsch2d_op.py
-               test_special_procrustes2d_op.py test_gpa_step_2d.py
+               test_special_procrustes2d_op.py test_gpa_step_2d.py test_gpa_implicit_2d_op.py
                test_align_vectors.py test_quaternion.py)
 
 check_venv() {  # name, then the commands that put torch into the venv
