@@ -1,4 +1,6 @@
-"""The ``implicit`` backward of GPA for points of any dimension D (serves every D != 3).
+"""The ``implicit`` backward of GPA for points of any dimension D (serves every D != 3; in 2-D
+only where the compiled op gpa_implicit_backward does not, or leaves a sequence unsolved:
+csrc/core/gpa_implicit2d.h, gpa_implicit.backward_vjp).
 
 The same implicit-function-theorem derivative as procrustes/gpa_implicit.py, with so(D) in
 place of the cross products: the stationarity conditions are that the skew part of

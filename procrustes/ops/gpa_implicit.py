@@ -36,6 +36,9 @@ def reference_kernel(aligned, weights, R, t, mean, grad_aligned, grad_R, grad_t,
     if solve not in _METHODS:
         raise ValueError(
             f"gpa_implicit_backward: solve must be 0 (auto), 1 (dense), 2 (structured) or 3 (iterative); got {solve}")
+    if aligned.dim() != 4 or aligned.shape[3] not in (2, 3):
+        raise ValueError("gpa_implicit_backward: aligned must have shape (B, F, P, 3) or (B, F, P, 2); got "
+                         f"{tuple(aligned.shape)}")
     B, F, P, D = aligned.shape
     method = _METHODS[solve]
     with torch.no_grad():
