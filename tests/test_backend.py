@@ -62,6 +62,15 @@ def test_every_op_has_a_kernel_for_every_key():
             assert torch._C._dispatch_has_kernel_for_dispatch_key(f"procrustes::{name}", key), (name, key)
 
 
+def test_a_loaded_extension_serves_every_op_on_the_cpu():
+    """With the extension loaded, no op may fall back to its reference kernel on the CPU: a stale
+    build missing one op's kernels would otherwise only make that op's compiled-kernel tests skip."""
+    if procrustes.backend() != "cpp":
+        pytest.skip("the extension is not loaded (PROCRUSTES_REQUIRE_EXT=1 makes that an error in CI)")
+    sources = _library.kernel_sources()
+    assert [name for name in _library.SCHEMAS if sources[(name, "CPU")] != "cpp"] == []
+
+
 def test_missing_extension_warns_once_with_the_reason_and_falls_back(tmp_path):
     result = _run(_package_copy(tmp_path), IMPORT_AND_REPORT)
     assert result.returncode == 0, result.stderr
