@@ -354,44 +354,51 @@ PROCRUSTES_HD double gpa_update_point(const scalar_t* w, int64_t F, int64_t P, i
   return change;
 }
 
-// Outputs of frame i in the gauge Q = R_1^T: R_i' = Q R_i, aligned = s_i R_i' (x_i - c_i),
-// t_i = -s_i R_i' c_i, in the data's units. aligned is computed from the given points, masked
-// ones included (so it is NaN there if they are). `R1` is frame 1's rotation.
+// The posed points of one frame, a_p = s R (x_p - c) for every given point (masked ones
+// included, so NaN where they are NaN), and t = -s R c: shared by the GPA outputs and the
+// one-step op (gpa_step.h, with s = 1).
 template <int D, typename scalar_t>
-PROCRUSTES_HD void gpa_write_frame(const SmallMat<D>& R1, const scalar_t* S, int64_t P, int64_t i,
-                                   const GpaScratch& sc, scalar_t* aligned, scalar_t* rotations,
-                                   scalar_t* translations, scalar_t* scales) {
+PROCRUSTES_HD void gpa_write_pose(const scalar_t* x, const double* c_in, const SmallMat<D>& R, double s, int64_t P,
+                                  scalar_t* aligned, scalar_t* t) {
   // Plain scalars throughout: an Eigen Vec3 here went through the stack, and the failed store
-  // forwarding made this loop 11 % of a one-iteration GPA (perf).
-  const SmallMat<D> Ri = mul_tn<D>(R1, load_rotation<D>(sc.R + D * D * i));
-  const double si = sc.s[i];
-  PROCRUSTES_UNROLL
-  for (int k = 0; k < D * D; ++k) rotations[D * D * i + k] = static_cast<scalar_t>(Ri.a[k / D][k % D]);
-  scales[i] = static_cast<scalar_t>(si);
+  // forwarding made this loop 11 % of a one-iteration GPA (perf). c is copied so that the
+  // stores to aligned (which may alias it for double) do not force a reload per point.
   double c[D];
   PROCRUSTES_UNROLL
-  for (int k = 0; k < D; ++k) c[k] = sc.c[D * i + k];
+  for (int k = 0; k < D; ++k) c[k] = c_in[k];
   PROCRUSTES_UNROLL
   for (int k = 0; k < D; ++k) {
-    double v = Ri.a[k][0] * c[0];
+    double v = R.a[k][0] * c[0];
     PROCRUSTES_UNROLL
-    for (int j = 1; j < D; ++j) v += Ri.a[k][j] * c[j];
-    translations[D * i + k] = static_cast<scalar_t>(-si * v);
+    for (int j = 1; j < D; ++j) v += R.a[k][j] * c[j];
+    t[k] = static_cast<scalar_t>(-s * v);
   }
-  const scalar_t* x = S + D * P * i;
-  scalar_t* a = aligned + D * P * i;
   for (int64_t p = 0; p < P; ++p) {
     double xc[D];
     PROCRUSTES_UNROLL
     for (int j = 0; j < D; ++j) xc[j] = static_cast<double>(x[D * p + j]) - c[j];
     PROCRUSTES_UNROLL
     for (int k = 0; k < D; ++k) {
-      double v = Ri.a[k][0] * xc[0];
+      double v = R.a[k][0] * xc[0];
       PROCRUSTES_UNROLL
-      for (int j = 1; j < D; ++j) v += Ri.a[k][j] * xc[j];
-      a[D * p + k] = static_cast<scalar_t>(si * v);
+      for (int j = 1; j < D; ++j) v += R.a[k][j] * xc[j];
+      aligned[D * p + k] = static_cast<scalar_t>(s * v);
     }
   }
+}
+
+// Outputs of frame i in the gauge Q = R_1^T: R_i' = Q R_i, aligned = s_i R_i' (x_i - c_i),
+// t_i = -s_i R_i' c_i, in the data's units. `R1` is frame 1's rotation.
+template <int D, typename scalar_t>
+PROCRUSTES_HD void gpa_write_frame(const SmallMat<D>& R1, const scalar_t* S, int64_t P, int64_t i,
+                                   const GpaScratch& sc, scalar_t* aligned, scalar_t* rotations,
+                                   scalar_t* translations, scalar_t* scales) {
+  const SmallMat<D> Ri = mul_tn<D>(R1, load_rotation<D>(sc.R + D * D * i));
+  const double si = sc.s[i];
+  PROCRUSTES_UNROLL
+  for (int k = 0; k < D * D; ++k) rotations[D * D * i + k] = static_cast<scalar_t>(Ri.a[k / D][k % D]);
+  scales[i] = static_cast<scalar_t>(si);
+  gpa_write_pose<D>(S + D * P * i, sc.c + D * i, Ri, si, P, aligned + D * P * i, translations + D * i);
 }
 
 // The reference at point p in the gauge Q = R_1^T, back in the data's units (`up` undoes the

@@ -169,31 +169,6 @@ PROCRUSTES_HD SmallMat<D> gpa_step_covariance(const scalar_t* X, const scalar_t*
   return C;
 }
 
-// a_p = R (x_p - c) for every point, masked ones included, and t = -R c.
-template <int D, typename scalar_t>
-PROCRUSTES_HD void gpa_step_write(const scalar_t* X, const double (&c)[D], const SmallMat<D>& R, int64_t P,
-                                  scalar_t* aligned, scalar_t* t) {
-  for (int64_t p = 0; p < P; ++p) {
-    double x[D];
-    PROCRUSTES_UNROLL
-    for (int j = 0; j < D; ++j) x[j] = static_cast<double>(X[D * p + j]) - c[j];
-    PROCRUSTES_UNROLL
-    for (int k = 0; k < D; ++k) {
-      double v = R.a[k][0] * x[0];
-      PROCRUSTES_UNROLL
-      for (int j = 1; j < D; ++j) v += R.a[k][j] * x[j];
-      aligned[D * p + k] = static_cast<scalar_t>(v);
-    }
-  }
-  PROCRUSTES_UNROLL
-  for (int k = 0; k < D; ++k) {
-    double v = R.a[k][0] * c[0];
-    PROCRUSTES_UNROLL
-    for (int j = 1; j < D; ++j) v += R.a[k][j] * c[j];
-    t[k] = static_cast<scalar_t>(-v);
-  }
-}
-
 template <int D, bool kMask, typename scalar_t>
 PROCRUSTES_HD void gpa_step_backward_points(const scalar_t* X, const scalar_t* w, const scalar_t* m, int64_t P,
                                             const scalar_t* grad_aligned, const SmallMat<D>& grad_R,
@@ -372,7 +347,7 @@ PROCRUSTES_HD void gpa_step_forward_item(const T* S, const T* w, const T* mean, 
   const SmallMat<D> Rn = gpa_step_fit<D>(C, c, W, masked, factors + kF * n);
   PROCRUSTES_UNROLL
   for (int k = 0; k < D * D; ++k) R[D * D * n + k] = static_cast<T>(Rn.a[k / D][k % D]);
-  gpa_step_write<D>(S + D * P * n, c, Rn, P, aligned + D * P * n, t + D * n);
+  gpa_write_pose<D>(S + D * P * n, c, Rn, 1.0, P, aligned + D * P * n, t + D * n);
 }
 
 template <int D, typename T>
