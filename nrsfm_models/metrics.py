@@ -86,10 +86,21 @@ def akhter_error(pred, gt) -> float:
     g = (rows - rows.mean(dim=-1, keepdim=True)) / s
     p = pred.permute(0, 2, 1) / s
     G, Pm = g.permute(1, 0, 2).reshape(3, -1), p.permute(1, 0, 2).reshape(3, -1)
-    Y = torch.linalg.lstsq(Pm.T, G.T).solution.T  # G ~ Y Pm
+    Y = _least_squares_3x3(Pm, G)  # G ~ Y Pm
     U, _, Vh = torch.linalg.svd(Y)
     aligned = (U @ Vh) @ p  # (F, 3, P)
     return (aligned - g).norm(dim=1).mean().item()
+
+
+def _least_squares_3x3(Pm: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """The minimum-norm Y (3 x 3) minimising |G - Y Pm|_F, Pm and G (3, N), through the 3 x 3
+    normal equations and an eigen-decomposition cut at 1e-12 of the largest eigenvalue.
+    ``torch.linalg.lstsq`` is not usable here: on a rank-deficient Pm (a flat reconstruction,
+    zero depth) its result varied from call to call (0.546 or 2.78 on the same input)."""
+    vals, vecs = torch.linalg.eigh(Pm @ Pm.T)
+    keep = vals > 1e-12 * vals.max().clamp_min(torch.finfo(vals.dtype).tiny)
+    inverse = (vecs * torch.where(keep, 1 / vals.clamp_min(torch.finfo(vals.dtype).tiny), 0.0)) @ vecs.T
+    return (G @ Pm.T) @ inverse
 
 
 def mirrored_frames(pred, gt, mask: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -75,3 +75,24 @@ def test_mirrored_frames_finds_a_mirrored_segment():
     pred[3:6] = pred[3:6] * metrics.FLIP_Z
     assert metrics.mirrored_frames(pred, gt).nonzero().flatten().tolist() == [3, 4, 5]
     assert not metrics.mirrored_frames(gt * metrics.FLIP_Z, gt).any()  # a mirrored sequence is one alignment away
+
+
+def test_akhter_error_of_a_flat_reconstruction_is_one_number():
+    # A flat prediction (depth 0) makes the 3 x 3 least-squares fit rank-deficient; the metric
+    # must still give the same answer every call (torch.linalg.lstsq did not: 0.546 or 2.78).
+    gen = torch.Generator().manual_seed(0)
+    gt = torch.randn(60, 20, 3, generator=gen, dtype=torch.float64)
+    flat = gt.clone()
+    flat[..., 2] = 0
+    values = {metrics.akhter_error(flat, gt) for _ in range(20)}
+    assert len(values) == 1
+    # and it equals the fit restricted to the two observed axes, done by hand
+    rows = gt.permute(0, 2, 1)
+    s = rows.std(dim=-1, unbiased=False).mean()
+    g = ((rows - rows.mean(-1, keepdim=True)) / s).permute(1, 0, 2).reshape(3, -1)
+    p = (flat.permute(0, 2, 1) / s).permute(1, 0, 2).reshape(3, -1)
+    Y2 = torch.linalg.lstsq(p[:2].T, g.T).solution.T  # (3, 2): the full-rank part
+    U, _, Vh = torch.linalg.svd(torch.cat([Y2, torch.zeros(3, 1, dtype=torch.float64)], 1))
+    aligned = ((U @ Vh) @ p).reshape(3, 60, 20).permute(1, 0, 2)
+    expected = (aligned - g.reshape(3, 60, 20).permute(1, 0, 2)).norm(dim=1).mean().item()
+    assert values.pop() == pytest.approx(expected, rel=1e-10)
