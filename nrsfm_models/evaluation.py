@@ -4,7 +4,9 @@ Protocol (C3DPO's): the reconstruction lives in the camera frame, R_f S~_f, with
 of visible points in place of the reprojected ones; the model runs without the GPA layer. A
 sequence is cut into windows that overlap by half and are given one depth sign, chained over
 their shared frames without ground truth (stitching.py); each frame is taken from the window
-where it is most central, so every frame is scored exactly once.
+where it is most central, so every frame is scored exactly once. Then each frame whose mirror
+image fits the sequence's GPA mean shape clearly better than itself is mirrored
+(frame_signs.py), again without ground truth.
 
 Units: MPJPE and Stress in the normalised units of each frame's window (RMS of the visible 2-D
 points 1), comparable across sequences; e3D and the Akhter/Dai metric are scale-free and are
@@ -16,6 +18,7 @@ import numpy as np
 import torch
 
 from . import metrics, stitching
+from .frame_signs import consistent_frame_signs
 from .data import Sequence, windows_at
 
 
@@ -41,7 +44,8 @@ def _observed_xy(camera_shape, W, mask):
     return recon
 
 
-def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True) -> dict:
+def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True,
+                         frame_signs: bool = True) -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
     ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
     observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
@@ -51,7 +55,10 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
 
     With ``overlap`` (the default) windows overlap by half and share one depth sign
     (stitching.py); without it they tile the sequence, plus one last window ending at the final
-    frame, each with the sign the model gave it."""
+    frame, each with the sign the model gave it. With ``frame_signs`` (the default) every frame
+    then gets the depth sign that makes it fit the sequence's GPA mean shape
+    (frame_signs.consistent_frame_signs); ``frame_signs`` (F,) in the result holds them (all +1
+    when off)."""
     F = sequence.n_frames
     stride = max(1, window // 2) if overlap else window
     starts = stitching.window_starts(F, window, stride)
@@ -66,8 +73,15 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
         windowed["gt"] = S
     signs = stitching.chained_signs(out["camera_shape"], mask, starts) if overlap else torch.ones(len(starts))
     result = stitching.stitch(stitching.mirror_windows(windowed, signs), F, starts)
+    per_frame = torch.ones(F, dtype=torch.float64)
+    if frame_signs:
+        # in the data's units: frames owned by different windows carry different window scales
+        in_units = result["pred"].double() * result["scale"].double()[:, None, None]
+        per_frame = consistent_frame_signs(in_units, result["mask"]).signs
+        result = stitching.mirror_where(result, per_frame < 0)
     result.setdefault("gt", None)
     result["window_signs"] = signs
+    result["frame_signs"] = per_frame
     return result
 
 
@@ -103,23 +117,39 @@ def score(recon: dict, sequence: Sequence) -> dict:
     return result
 
 
+def zero_depth_error(sequence: Sequence) -> float:
+    """The Akhter/Dai error of the trivial reconstruction that keeps the observed x, y and sets
+    every depth to 0 (camera frame): a floor any method must beat to have recovered depth at
+    all. NaN without complete ground truth."""
+    if sequence.S is None or not bool(sequence.mask.all()):
+        return float("nan")
+    flat = np.concatenate([sequence.W, np.zeros(sequence.W.shape[:2] + (1,))], -1)
+    return metrics.akhter_error(flat, sequence.S)
+
+
 def reference_scores(sequence: Sequence) -> dict:
-    """The same metrics for Akhter et al.'s own reconstruction (``Shat``) where the file has one;
-    Shat lives in the world frame, so it is scored against the world-frame ground truth."""
+    """The same metrics for Akhter et al.'s own reconstruction (``Shat``) where the file has one
+    (Shat lives in the world frame, so it is scored against the world-frame ground truth), and
+    the zero-depth floor (``zero_depth_akhter_error``) wherever the ground truth is complete."""
+    scores = {}
+    zero = zero_depth_error(sequence)
+    if np.isfinite(zero):
+        scores["zero_depth_akhter_error"] = zero
     shat, world = sequence.extras.get("S_akhter_recon"), sequence.extras.get("S_world")
     if shat is None or world is None:
-        return {}
-    return {"akhter_recon_e3d_none": metrics.e3d(shat, world, "none"),
+        return scores
+    return {**scores, "akhter_recon_e3d_none": metrics.e3d(shat, world, "none"),
             "akhter_recon_e3d_rotation": metrics.e3d(shat, world, "rotation"),
             "akhter_recon_e3d_orthogonal": metrics.e3d(shat, world, "orthogonal"),
             "akhter_recon_akhter_error": metrics.akhter_error(shat, world)}
 
 
-def evaluate(model, sequences, window: int, device="cpu") -> dict:
-    """{sequence name: metrics}, plus "mean" over sequences when there are several."""
+def evaluate(model, sequences, window: int, device="cpu", frame_signs: bool = True) -> dict:
+    """{sequence name: metrics}, plus "mean" over sequences when there are several.
+    ``frame_signs``: see reconstruct_sequence (off: to measure what the repair changes)."""
     results = {}
     for seq in sequences:
-        results[seq.name] = score(reconstruct_sequence(model, seq, window, device), seq)
+        results[seq.name] = score(reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs), seq)
     if len(results) > 1:
         keys = set.intersection(*(set(r) for r in results.values()))
         results["mean"] = {k: float(np.mean([r[k] for r in results.values()])) for k in sorted(keys)}

@@ -77,19 +77,28 @@ def owners(n_frames: int, window: int, starts: List[int]):
     return best_window, frame - torch.as_tensor(starts)[best_window]
 
 
-def mirror_windows(windowed: dict, signs: torch.Tensor) -> dict:
-    """``windowed`` with the windows of sign -1 mirrored (module docstring)."""
-    out = dict(windowed)
-    flip = signs < 0
+def mirror_where(tensors: dict, flip: torch.Tensor) -> dict:
+    """``tensors`` with the items (along the leading dims of ``flip``) where ``flip`` is True
+    mirrored: ``camera_shape`` and ``pred`` get z -> -z, ``rotation`` R -> D R D (module
+    docstring); every other entry is passed through. Serves whole windows (flip (N,) over
+    (N, window, ...)) and single frames (flip (F,) over (F, ...))."""
+    out = dict(tensors)
     if not bool(flip.any()):
         return out
-    D = MIRROR.to(windowed["camera_shape"].dtype)
-    for key in ("camera_shape", "pred"):
-        out[key] = torch.where(flip[:, None, None, None], windowed[key] * D, windowed[key])
-    if "rotation" in windowed:
-        R = windowed["rotation"]
-        out["rotation"] = torch.where(flip[:, None, None, None], D[:, None] * R * D, R)
+    for key in ("camera_shape", "pred", "rotation"):
+        if key not in tensors:
+            continue
+        x = tensors[key]
+        D = MIRROR.to(x.dtype)
+        mirrored = D[:, None] * x * D if key == "rotation" else x * D
+        where = flip.reshape(flip.shape + (1,) * (x.ndim - flip.ndim))
+        out[key] = torch.where(where, mirrored, x)
     return out
+
+
+def mirror_windows(windowed: dict, signs: torch.Tensor) -> dict:
+    """``windowed`` with the windows of sign -1 mirrored (module docstring)."""
+    return mirror_where(windowed, signs < 0)
 
 
 def stitch(windowed: dict, n_frames: int, starts: List[int]) -> dict:

@@ -73,12 +73,13 @@ def test_chained_signs_undo_any_pattern_of_mirrored_windows(flipped):
 
 
 def test_without_overlap_mirrored_windows_stay_mirrored():
-    # The failure the chaining fixes: tiled windows give no shared frames to compare.
+    # The failure the chaining fixes: tiled windows give no shared frames to compare (with the
+    # per-frame signs off, which would repair this too: test_nrsfm_frame_signs.py).
     seq = _sequence()
     model = MirroringOracle(seq, 16, 16, {1})
-    recon = reconstruct_sequence(model, seq, 16, overlap=False)
+    recon = reconstruct_sequence(model, seq, 16, overlap=False, frame_signs=False)
     assert score(recon, seq)["mirrored_fraction"] > 0.2
-    fixed = reconstruct_sequence(MirroringOracle(seq, 16, 8, {1, 2}), seq, 16)
+    fixed = reconstruct_sequence(MirroringOracle(seq, 16, 8, {1, 2}), seq, 16, frame_signs=False)
     assert score(fixed, seq)["mirrored_fraction"] == 0.0
 
 

@@ -1,0 +1,134 @@
+"""One depth sign per frame, chosen without ground truth (nrsfm_models/frame_signs.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nrsfm_models import metrics
+from nrsfm_models.data import Sequence
+from nrsfm_models.evaluation import reconstruct_sequence, score
+from nrsfm_models.frame_signs import MIRROR, consistent_frame_signs
+from test_nrsfm_stitching import MirroringOracle
+
+
+def _body(F=60, P=12, deformation=0.15, seed=0):
+    """(F, P, 3) camera-frame shapes of one asymmetric, slowly deforming body seen by a camera
+    that turns about two axes."""
+    rng = np.random.default_rng(seed)
+    base, bend = rng.normal(size=(P, 3)), rng.normal(size=(P, 3))
+    t = np.linspace(0, 2 * np.pi, F)
+    shapes = base[None] + deformation * np.sin(t)[:, None, None] * bend[None]
+    a, b = 0.03 * np.arange(F), 0.3 * np.sin(t)
+    Ry = np.stack([[[np.cos(x), 0, np.sin(x)], [0, 1, 0], [-np.sin(x), 0, np.cos(x)]] for x in a])
+    Rx = np.stack([[[1, 0, 0], [0, np.cos(x), -np.sin(x)], [0, np.sin(x), np.cos(x)]] for x in b])
+    S = np.einsum("fij,fpj->fpi", Rx @ Ry, shapes)
+    return torch.as_tensor(S - S.mean(1, keepdims=True))
+
+
+def _mirror(S, flip):
+    return torch.where(torch.as_tensor(flip)[:, None, None], S * MIRROR, S)
+
+
+def _flip_pattern(F, blocks):
+    flip = np.zeros(F, bool)
+    for start, length in blocks:
+        flip[start:start + length] = True
+    return flip
+
+
+@settings(max_examples=25, deadline=None)
+@given(blocks=st.lists(st.tuples(st.integers(0, 59), st.integers(1, 12)), max_size=3))
+def test_mirrored_frames_are_found_for_any_pattern(blocks):
+    S = _body()
+    flip = _flip_pattern(len(S), blocks)
+    result = consistent_frame_signs(_mirror(S, flip))
+    assert result.converged
+    fixed = _mirror(_mirror(S, flip), (result.signs < 0).numpy())
+    # one body again, up to the global sign nothing can tell
+    assert min(float((fixed * torch.tensor([1.0, 1.0, s], dtype=S.dtype) - S).abs().max()) for s in (1, -1)) < 1e-12
+    # the global sign stays the model's: the minority is flipped
+    assert int((result.signs < 0).sum()) * 2 <= len(S)
+
+
+def test_a_consistent_reconstruction_is_left_alone():
+    S = _body(deformation=0.4, seed=3)
+    result = consistent_frame_signs(S)
+    assert (result.signs > 0).all() and result.iterations == 1
+    assert (result.residual[:, 1] > result.residual[:, 0]).all()
+
+
+def test_planar_frames_keep_the_models_sign():
+    # A flat frame fits the mean equally well either way: no evidence, no flip.
+    S = _body(F=30)
+    S[10:14, :, 2] = 0.0
+    flip = _flip_pattern(30, [(10, 2), (20, 3)])
+    result = consistent_frame_signs(_mirror(S, flip))
+    assert (result.signs[10:14] > 0).all()
+    assert (result.signs[20:23] < 0).all() and (result.signs[23:] > 0).all()
+
+
+def test_unseen_points_take_no_part_even_as_nan():
+    S = _body()
+    mask = torch.ones(S.shape[:2])
+    mask[::3, 2] = 0
+    mask[5, :4] = 0
+    X = _mirror(S, _flip_pattern(len(S), [(30, 8)])).clone()
+    X[mask == 0] = float("nan")
+    result = consistent_frame_signs(X, mask)
+    assert torch.equal(result.signs < 0, torch.as_tensor(_flip_pattern(len(S), [(30, 8)])))
+    assert torch.isfinite(result.residual).all()
+
+
+def test_float32_input_and_scale_do_not_matter():
+    S = _body() * 1e3
+    flip = _flip_pattern(len(S), [(7, 9)])
+    a = consistent_frame_signs(_mirror(S, flip).float())
+    b = consistent_frame_signs(_mirror(S, flip) * 1e-6)
+    assert torch.equal(a.signs, b.signs) and torch.equal(a.signs < 0, torch.as_tensor(flip))
+
+
+@pytest.mark.parametrize("args, message", [
+    ((torch.zeros(5, 4, 2),), "camera_shape must have shape"),
+    ((torch.zeros(5, 4, 3), torch.ones(5, 3)), "mask must have shape"),
+])
+def test_bad_input_names_the_argument(args, message):
+    with pytest.raises(ValueError, match=message):
+        consistent_frame_signs(*args)
+    with pytest.raises(ValueError, match="margin"):
+        consistent_frame_signs(torch.zeros(5, 4, 3), margin=1.0)
+
+
+def _sequence(S):
+    S = S.numpy()
+    return Sequence("body", S[..., :2].copy(), np.ones(S.shape[:2], bool), S)
+
+
+class FrameMirroringOracle(MirroringOracle):
+    """The ground truth of each window with some frames of the sequence mirrored: what a model
+    that drifts into the mirror solution inside a window returns."""
+
+    def __init__(self, sequence, window, stride, frames):
+        super().__init__(sequence, window, stride, ())
+        from nrsfm_models import stitching
+
+        starts = stitching.window_starts(sequence.n_frames, window, stride)
+        for i, start in enumerate(starts):
+            for f in frames:
+                if start <= f < start + window:
+                    self.truth[i, f - start, :, 2] *= -1
+
+
+def test_reconstruction_repairs_frames_mirrored_inside_windows():
+    seq = _sequence(_body())
+    model = FrameMirroringOracle(seq, 16, 8, set(range(20, 29)))
+    before = reconstruct_sequence(model, seq, 16, frame_signs=False)
+    after = reconstruct_sequence(model, seq, 16)
+    assert score(before, seq)["mirrored_fraction"] > 0.1
+    assert score(after, seq)["mirrored_fraction"] == 0.0
+    assert metrics.akhter_error(after["pred"], after["gt"]) < 1e-5
+    assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
+    # the mirrored frames' cameras stay proper rotations
+    assert torch.allclose(torch.linalg.det(after["rotation"]), torch.ones(60))
