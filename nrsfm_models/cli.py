@@ -12,9 +12,13 @@
   demo     the main job: the full model against the C3DPO baseline and "without GPA" on a
            bundled real sequence, a metrics table and the plots
   ablate   the paper's ablation rows (Table 3) on bundled sequences
-  accuracy the full model and the C3DPO baseline on the five Akhter sequences against BMM
+  accuracy the full model and the C3DPO baseline on the five Akhter sequences against BMM, with
+           the 64-frame windows once tuned on them (docs/results.md keeps it, labelled tuned)
   unseen   the paper's "all" and "unseen" rows (Table 2): Akhter leave-one-out, CMU 131_01 -> 131_02
-  results  accuracy + ablate, written to docs/results.md (the one command behind that file)
+  results  the accuracy protocol (protocol.py: the default configuration chosen on development
+           data, then three seeds on the Akhter sequences against BMM and zero depth), the
+           unseen setting and the seeded ablation, written to docs/results.md (about 2 hours
+           on 2 cores; finished runs in --out-dir are reused)
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
 (the copies in bundled/npz), ``akhter2008/drink.mat``, ``cmu_mocap_bvh/scaled_131_01.bvh``.
@@ -289,7 +293,7 @@ def parser() -> argparse.ArgumentParser:
     for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
                                   ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
                                   ("unseen", "the paper's all / unseen rows (Table 2)", experiments.ACCURACY_STEPS),
-                                  ("results", "accuracy + ablate into docs/results.md", None)):
+                                  ("results", "the protocol, unseen and seeded ablation into docs/results.md", None)):
         a = sub.add_parser(name, help=helptext)
         if steps is not None:
             a.add_argument("--steps", type=int, default=steps)
@@ -298,7 +302,8 @@ def parser() -> argparse.ArgumentParser:
         if name == "results":
             a.add_argument("--results", default=str(ROOT / "docs" / "results.md"), help="the file to update")
         if name in ("accuracy", "unseen"):
-            for key, value in experiments.ACCURACY_WINDOWS.items():
+            windows = experiments.ACCURACY_WINDOWS if name == "accuracy" else experiments.DEFAULT_WINDOWS
+            for key, value in windows.items():
                 a.add_argument(f"--{key}", type=int, default=value, help=f"training {key} (default {value})")
     for p in sub.choices.values():
         p.add_argument("--debug", action="store_true", help="show the traceback of an error")

@@ -23,9 +23,11 @@ GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
 
 @dataclass
 class TrainConfig:
-    # Defaults: the best documented configuration (configs/akhter.json, docs/results.md): the
-    # scale-free nuclear term with beta = 1 and a x0.1 lr step at 80 %. The paper's printed loss
-    # (|S^|_* / F, beta = 0.1) flattens depth; it stays available as configs/paper.json.
+    # Defaults: the configuration the accuracy protocol chose on development data only
+    # (protocol.py, protocol.CHOSEN; docs/results.md reports it on the Akhter sequences with
+    # three seeds): 3000 steps of 16 windows of 32 frames, K = 5, the scale-free nuclear term
+    # with beta = 1 and a x0.1 lr step at 80 %. The paper's printed loss (|S^|_* / F,
+    # beta = 0.1) flattens depth; it stays available as configs/paper.json.
     # data: one sequence or a list with the same number of points; each a file (.mat, .npz, .bvh)
     # or a bundled name (resources.py: "akhter_drink", "cmu_mocap_bvh/scaled_131_01.bvh")
     sequence: Union[str, list] = "akhter_drink"
@@ -33,7 +35,7 @@ class TrainConfig:
     stride: int = 8
     augment_inplane: float = 0.0  # C3DPO's in-plane rotation augmentation: max angle, radians
     # optimisation
-    steps: int = 300
+    steps: int = 3000
     batch: int = 16  # windows per step, over all processes together
     lr: float = 1e-3
     lr_milestones: list = field(default_factory=lambda: [0.8])  # fractions of `steps` where lr *= lr_gamma
@@ -53,7 +55,7 @@ class TrainConfig:
     use_context: bool = True
     all_one_series: bool = False
     gpa_backward: str = "one_step"
-    n_basis: int = 10
+    n_basis: int = 5
     width: int = 256
     # outputs
     out_dir: str = "runs/demo"

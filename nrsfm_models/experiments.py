@@ -21,6 +21,7 @@ DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 # paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
 # docs/results.md; its row is in the ablation table). the bundled config akhter.json is the same run.
 BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)  # = the TrainConfig defaults
+DEFAULT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch}
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
 DEMO_RUNS = {
@@ -109,28 +110,69 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in text.split(" (")[0]).strip("_").lower()
 
 
-def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: bool = True) -> dict:
+def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: bool = True, reuse: bool = False) -> dict:
+    """Trains one fixed-experiment run into ``out_dir`` (replacing what is there). With
+    ``reuse``, a folder that already holds the finished run of exactly this configuration is
+    read back instead (its metrics.json): an interrupted experiment continues where it stopped."""
     from .training import train
 
     cfg = replace(BASE, sequence=sequence, steps=steps, out_dir=str(out_dir), **overrides)
+    if reuse:
+        finished = finished_run(cfg)
+        if finished is not None:
+            return finished
     return train(cfg, progress=progress, overwrite=True)  # a fixed experiment: rerunning it replaces its runs
+
+
+def finished_run(cfg: TrainConfig):
+    """The metrics of the finished run of ``cfg`` in ``cfg.out_dir``, or None when the folder
+    holds no finished run or one of another configuration (output-only keys aside)."""
+    from dataclasses import asdict
+
+    from .training import RESUME_FREE
+
+    folder = Path(cfg.out_dir)
+    try:
+        saved = json.loads((folder / "config.json").read_text())
+        metrics = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    wanted = asdict(cfg)
+    same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE)
+    if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):
+        return None
+    return rescore(folder, metrics)
+
+
+def rescore(folder: Path, metrics: dict) -> dict:
+    """A finished run's metrics recomputed with the evaluation code of now (it may have changed
+    since the run trained: a stitching or sign rule, a new metric); the training facts
+    (train_seconds, steps) are kept."""
+    from .evaluation import report
+    from .training import _summary, load_run, load_sequence
+
+    cfg, model = load_run(folder)
+    sequences = [load_sequence(p) for p in cfg.sequence_paths()]
+    scores = report(model, sequences, cfg.window)
+    return {**_summary(scores["per_sequence"]), "train_seconds": metrics.get("train_seconds"), "steps": cfg.steps,
+            **scores}
 
 
 def _run_job(job: tuple) -> dict:
     torch.set_num_threads(1)  # one core per worker: the workers share the machine
-    return run(*job, progress=False)
+    return run(*job[:4], progress=False, reuse=job[4])
 
 
-def run_all(jobs: list, workers: int) -> list:
+def run_all(jobs: list, workers: int, reuse: bool = False) -> list:
     """Runs (overrides, sequence, steps, out_dir) jobs, ``workers`` at a time, each on one thread
     (deterministic per job whatever the pool size: CPU training here is thread-count
-    sensitive only through float rounding)."""
+    sensitive only through float rounding). ``reuse``: see ``run``."""
     if workers <= 1:
-        return [run(*job, progress=False) for job in jobs]
+        return [run(*job, progress=False, reuse=reuse) for job in jobs]
     import multiprocessing
 
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        return pool.map(_run_job, jobs, chunksize=1)
+        return pool.map(_run_job, [(*job, reuse) for job in jobs], chunksize=1)
 
 
 def metrics_table(per_sequence: dict) -> str:
@@ -213,7 +255,7 @@ def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> 
     """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings, for
     each group of UNSEEN_GROUPS: "all" is one model trained on the whole group and scored on each
     member; "unseen" is a model trained on the group without that member, scored on it."""
-    windows = windows or ACCURACY_WINDOWS
+    windows = DEFAULT_WINDOWS if windows is None else windows
     root = Path(out_dir)
     jobs, rows = [], []
     for group in UNSEEN_GROUPS:
@@ -223,7 +265,7 @@ def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> 
             rest = [s for s in group if s != held]
             jobs.append((windows, rest if len(rest) > 1 else rest[0], steps, root / tag / f"without_{_slug(Path(held).stem)}"))
     print(f"unseen: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
-    run_all(jobs, workers)
+    run_all(jobs, workers, reuse=True)
     for group in UNSEEN_GROUPS:
         tag = _slug(Path(group[0]).stem)
         for held in group:
@@ -312,24 +354,34 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-SHORT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch}
-
-
-def results_block(accuracy_long: str, accuracy_short: str, ablation: str) -> str:
+def results_block(development: dict, report: dict, unseen_table: str, ablation: dict, minutes: float,
+                  workers: int) -> str:
     return "\n".join([
-        f"## Accuracy against BMM (Akhter sequences), {ACCURACY_WINDOWS['window']}-frame windows", "", accuracy_long, "",
-        f"## The same with {SHORT_WINDOWS['window']}-frame windows", "", accuracy_short, "",
-        "## Ablations (paper Table 3 rows)", "", ablation])
+        "## How the default configuration was chosen (development data only)", "", development["table"], "",
+        "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
+        "## The unseen setting (paper Table 2), default configuration", "", unseen_table, "",
+        "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
+        f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
+        f"{os.cpu_count()} cores ({platform.machine()}), one thread per run."])
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Reruns every table and replaces the generated block of ``results_md``; the analysis around
-    it is kept."""
+    """Runs the protocol (protocol.py: development, the seeded report), the unseen setting and
+    the seeded ablation, and replaces the generated block of ``results_md``; the analysis
+    around it is kept. Finished runs in ``out_dir`` are reused (experiments.run)."""
+    from . import protocol
+
     started = time.perf_counter()
     out = Path(out_dir)
-    block = results_block(accuracy(ACCURACY_STEPS, str(out / "accuracy"), workers, ACCURACY_WINDOWS),
-                          accuracy(ACCURACY_STEPS, str(out / "accuracy_short"), workers, SHORT_WINDOWS),
-                          ablate(ABLATION_STEPS, str(out / "ablate"), workers))
+    development = protocol.development(str(out / "development"), workers)
+    if not development["defaults_match"]:
+        print(f"warning: the development rule chose {development['chosen']!r}, which the TrainConfig defaults do not "
+              "match: the report below trains the defaults", flush=True)
+    report = protocol.report(str(out / "report"), workers)
+    unseen_table = unseen(ACCURACY_STEPS, str(out / "unseen"), workers, DEFAULT_WINDOWS)
+    ablation = protocol.seeded_ablation(str(out / "ablation"), workers)
+    minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, block))
-    print(json.dumps({"written": str(results_md), "minutes": (time.perf_counter() - started) / 60}))
+    results_md.write_text(replace_generated_block(text, results_block(development, report, unseen_table, ablation,
+                                                                      minutes, workers)))
+    print(json.dumps({"written": str(results_md), "minutes": minutes}))

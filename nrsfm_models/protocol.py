@@ -1,0 +1,234 @@
+"""The accuracy protocol: the default configuration is chosen on development data only, then
+reported unchanged, with three seeds, on sequences that played no part in choosing it.
+
+1. **Development data** (``DEV_TAKES``): CMU subject 131's two bundled BVH takes, each seen by
+   a seeded synthetic orthographic camera that circles the subject (data/cameras.py), one
+   of them three times faster than the loader's default. They are a stand-in for the failure
+   the Akhter sequences do not show (a walking body, a moving camera, frames wrong one by
+   one) and they are never reported as results.
+2. **Candidates** (``DEV_CANDIDATES``): fixed before any of them ran; each is a set of
+   TrainConfig overrides on top of the defaults of the previous protocol.
+3. **Rule**: the candidate with the lowest mean Akhter/Dai error over the development takes
+   (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
+   ``nrsfm train`` and ``nrsfm reconstruct`` use it with no flags. ``development`` names the
+   winner and says whether the defaults still match it.
+4. **Report** (``report``): the defaults, with no per-sequence change, on each of the five
+   Akhter sequences with seeds 0, 1, 2: mean ± std, beside Dai et al.'s published BMM, our
+   BMM measured on the same tracks in the same run, and the zero-depth floor.
+
+Every run folder is kept; a run whose folder already holds the finished run of the same
+configuration is read back instead of retrained (``experiments.run``, ``reuse``), so an
+interrupted ``nrsfm results`` continues where it stopped.
+"""
+from __future__ import annotations
+
+import statistics
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from . import atomic
+from .config import TrainConfig
+
+# name: (bundled BVH take, camera degrees per frame, camera seed)
+DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
+             "cmu131_02_3deg": ("cmu_mocap_bvh/scaled_131_02.bvh", 3.0, 1)}
+# The previous protocol's defaults were chosen by looking at the Akhter sequences' ground
+# truth; each candidate changes one thing that the failure analysis of issue 13 named.
+DEV_CANDIDATES = {
+    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10},
+    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5},
+    "nuclear weight beta = 3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "beta": 3.0},
+    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4},
+}
+# The candidate the last `nrsfm results` run chose (docs/results.md); TrainConfig holds it as its
+# defaults, and a test checks that the two agree.
+CHOSEN = "K = 5 basis shapes"
+DEV_STEPS = REPORT_STEPS = 3000
+SEEDS = (0, 1, 2)
+EVALUATION = ("drink", "pickup", "yoga", "stretch", "dance")  # the five Akhter sequences
+
+
+def dev_sequences(folder: Path) -> dict:
+    """{name: .npz path} of the development takes, written into ``folder`` (W, mask, S)."""
+    from .data.mocap import mocap_sequence
+    from .resources import sequence_path
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, (take, degrees, seed) in DEV_TAKES.items():
+        path = folder / f"{name}.npz"
+        if not path.is_file():
+            seq = mocap_sequence(sequence_path(take), every=4, seed=seed, degrees_per_frame=degrees)
+            atomic.save_npz(path, W=seq.W, mask=seq.mask, S=seq.S)
+        paths[name] = str(path)
+    return paths
+
+
+def classical_scores(sequence_ref) -> dict:
+    """Our BMM (K chosen without ground truth) and the zero-depth floor on one sequence, both
+    on the Akhter/Dai metric in the camera frame, as the deep model's rows are scored."""
+    import warnings
+
+    from . import metrics
+    from .baselines.bmm import BMMNotConverged, bmm
+    from .data.tracks import load_sequence
+    from .evaluation import zero_depth_error
+
+    sequence = load_sequence(sequence_ref)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BMMNotConverged)  # reported in "bmm_converged"
+        result = bmm(sequence)
+    return {"bmm": metrics.akhter_error(result.S, sequence.S), "bmm_K": result.K, "bmm_converged": result.converged,
+            "zero_depth": zero_depth_error(sequence)}
+
+
+def mean_std(values) -> tuple:
+    values = [float(v) for v in values]
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def _pm(values) -> str:
+    m, s = mean_std(values)
+    return f"{m:.4f} ± {s:.4f}"
+
+
+def defaults_overrides() -> dict:
+    """The candidate keys as the TrainConfig defaults set them now."""
+    keys = sorted({k for c in DEV_CANDIDATES.values() for k in c})
+    defaults = asdict(TrainConfig())
+    return {k: defaults[k] for k in keys}
+
+
+def chosen_candidate(scores: dict) -> str:
+    """The rule: the lowest mean development error; ties go to the earlier candidate."""
+    return min(DEV_CANDIDATES, key=lambda name: (scores[name], list(DEV_CANDIDATES).index(name)))
+
+
+def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
+    """Trains every candidate on every development take (seed 0); returns ``table`` (markdown),
+    ``scores`` {candidate: mean Akhter/Dai}, ``chosen`` and ``defaults_match``."""
+    from .experiments import _slug, run_all
+
+    root = Path(out_dir)
+    takes = dev_sequences(root / "data")
+    jobs = [({**overrides, "seed": 0}, path, steps, root / _slug(name) / take)
+            for name, overrides in DEV_CANDIDATES.items() for take, path in takes.items()]
+    print(f"development: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    classical = {take: classical_scores(path) for take, path in takes.items()}
+    rows = {name: {take: next(results) for take in takes} for name in DEV_CANDIDATES}
+    scores = {name: mean_std(r["akhter_error"] for r in per.values())[0] for name, per in rows.items()}
+    chosen = chosen_candidate(scores)
+    match = DEV_CANDIDATES[chosen] == {k: v for k, v in defaults_overrides().items() if k in DEV_CANDIDATES[chosen]}
+    header = " | ".join(f"{t}: Akhter/Dai | {t}: e3D (orth.) | {t}: mirrored" for t in takes)
+    lines = [f"Development takes (never reported as results): " + "; ".join(
+                 f"{t} = {Path(take).stem}, every 4th frame, camera circling at {deg:g}°/frame (seed {seed})"
+                 for t, (take, deg, seed) in DEV_TAKES.items()) + f". {steps} steps, seed 0, one CPU thread per run.", "",
+             f"| candidate | {header} | mean Akhter/Dai |", "|---|" + "---:|---:|---:|" * len(takes) + "---:|"]
+    for name, per in rows.items():
+        cells = []
+        for r in per.values():
+            cells += [f"{r['akhter_error']:.4f}", f"{r['e3d_orthogonal']:.4f}", f"{r['mirrored_fraction']:.3f}"]
+        mark = "**" if name == chosen else ""
+        lines.append(f"| {mark}{name}{mark} | " + " | ".join(cells) + f" | {mark}{scores[name]:.4f}{mark} |")
+    cells = []
+    for c in classical.values():
+        cells += [f"{c['bmm']:.4f}", "", ""]
+    lines.append("| BMM (ours, measured) | " + " | ".join(cells) + " | |")
+    cells = []
+    for c in classical.values():
+        cells += [f"{c['zero_depth']:.4f}", "", ""]
+    lines.append("| zero depth | " + " | ".join(cells) + " | |")
+    lines += ["", f"Chosen by the rule: **{chosen}**. The TrainConfig defaults "
+              + ("match it." if match else "do NOT match it: update config.TrainConfig.")]
+    return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "defaults_match": match}
+
+
+def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEEDS) -> dict:
+    """The TrainConfig defaults on the five Akhter sequences, ``seeds``; returns ``table`` and
+    ``rows`` {sequence: {"runs": [...], "bmm": ..., "zero_depth": ...}}."""
+    from .experiments import BMM, _slug, run_all
+
+    root = Path(out_dir)
+    jobs = [({"seed": seed}, f"akhter_{name}", steps, root / name / f"seed{seed}") for name in EVALUATION for seed in seeds]
+    print(f"report: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    rows = {name: {"runs": [next(results) for _ in seeds], **classical_scores(f"akhter_{name}")} for name in EVALUATION}
+    for name, row in rows.items():
+        row["unrepaired"] = [without_sign_repair(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
+    cfg = TrainConfig()
+    lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {cfg.batch} windows of "
+             f"{cfg.window} frames (stride {cfg.stride}), K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
+             f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
+             "camera frame. BMM measured: `nrsfm_models.baselines.bmm` on the same tracks, K without ground truth. "
+             "Zero depth: observed x, y with depth 0. Mirrored: fraction of frames whose depth sign disagrees with the "
+             "sequence's majority, after the per-frame sign repair (frame_signs.py; mean over seeds, max in brackets), "
+             "and before it, with its Akhter/Dai error.", "",
+             "| sequence | ours, Akhter/Dai | per seed | e3D (orth.) | mirrored | BMM published | BMM measured "
+             "| zero depth | ≤ BMM published | ≤ BMM measured | < zero depth | before the sign repair: Akhter/Dai, mirrored |",
+             "|---|---:|---|---:|---:|---:|---:|---:|:---:|:---:|:---:|---:|"]
+    for name, row in rows.items():
+        errors = [r["akhter_error"] for r in row["runs"]]
+        mean = mean_std(errors)[0]
+        mirrored = [r["mirrored_fraction"] for r in row["runs"]]
+        verdict = lambda ok: "yes" if ok else "no"  # noqa: E731
+        lines.append(f"| {name} | {_pm(errors)} | {' / '.join(f'{e:.4f}' for e in errors)} | "
+                     f"{_pm(r['e3d_orthogonal'] for r in row['runs'])} | {np.mean(mirrored):.3f} ({max(mirrored):.3f}) | "
+                     f"{BMM[name]:.4f} | {row['bmm']:.4f} | {row['zero_depth']:.4f} | {verdict(mean <= BMM[name])} | "
+                     f"{verdict(mean <= row['bmm'])} | {verdict(mean < row['zero_depth'])} | "
+                     f"{_pm(u['akhter_error'] for u in row['unrepaired'])}, "
+                     f"{np.mean([u['mirrored_fraction'] for u in row['unrepaired']]):.3f} |")
+    return {"table": "\n".join(lines), "rows": rows}
+
+
+def without_sign_repair(run_dir: Path, sequence: str) -> dict:
+    """A finished run's metrics on ``sequence`` with the per-frame sign repair off."""
+    from .evaluation import evaluate
+    from .training import load_run, load_sequence
+
+    cfg, model = load_run(run_dir)
+    seq = load_sequence(sequence)
+    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs=False)[seq.name]
+
+
+# The ablation with seeds: the rows whose single-seed differences were large enough to matter
+# (docs/results.md), at a budget that fits `nrsfm results` into about two hours on 2 cores.
+SEEDED_ABLATION = {"Ours (full)": {}, "w/o GPA layer": {"use_gpa": False}, "w/o context layer": {"use_context": False},
+                   "C3DPO baseline (no context, no GPA, canonicalisation loss)":
+                       {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}}
+SEEDED_ABLATION_SEQUENCES = ("drink", "pickup", "stretch")
+SEEDED_ABLATION_STEPS = 1000
+
+
+def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION_STEPS, seeds=SEEDS) -> dict:
+    """SEEDED_ABLATION's rows on SEEDED_ABLATION_SEQUENCES with ``seeds``: mean ± std of the
+    Akhter/Dai error, and for each row whether its difference from the full model exceeds the
+    seed spread (the two mean ± std intervals do not overlap)."""
+    from .experiments import _slug, run_all
+
+    root = Path(out_dir)
+    jobs = [({**overrides, "seed": seed}, f"akhter_{seq}", steps, root / seq / _slug(name) / f"seed{seed}")
+            for seq in SEEDED_ABLATION_SEQUENCES for name, overrides in SEEDED_ABLATION.items() for seed in seeds]
+    print(f"seeded ablation: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    errors = {seq: {name: [next(results)["akhter_error"] for _ in seeds] for name in SEEDED_ABLATION}
+              for seq in SEEDED_ABLATION_SEQUENCES}
+    cfg = TrainConfig()
+    lines = [f"{steps} steps per run, otherwise the TrainConfig defaults (batch {cfg.batch} windows of {cfg.window} "
+             f"frames, K = {cfg.n_basis}); seeds {', '.join(map(str, seeds))}. Akhter/Dai metric, mean ± std over the "
+             "seeds. 'vs full': the difference of the means, marked * where it exceeds the seed spread (the two "
+             "mean ± std intervals do not overlap).", "",
+             "| row | " + " | ".join(f"{s} | {s} vs full" for s in SEEDED_ABLATION_SEQUENCES) + " |",
+             "|---|" + "---:|---:|" * len(SEEDED_ABLATION_SEQUENCES)]
+    full = next(iter(SEEDED_ABLATION))
+    for name in SEEDED_ABLATION:
+        cells = []
+        for seq in SEEDED_ABLATION_SEQUENCES:
+            (m, s), (fm, fs) = mean_std(errors[seq][name]), mean_std(errors[seq][full])
+            cells.append(f"{m:.4f} ± {s:.4f}")
+            separated = abs(m - fm) > s + fs
+            cells.append("" if name == full else f"{m - fm:+.4f}{'*' if separated else ''}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return {"table": "\n".join(lines), "errors": errors}

@@ -1,0 +1,138 @@
+"""The accuracy protocol (nrsfm_models/protocol.py): the selection rule, the development data,
+the tables, the reuse of finished runs, and the zero-depth floor."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrsfm_models import experiments, protocol
+from nrsfm_models.config import TrainConfig
+from nrsfm_models.data import Sequence
+from nrsfm_models.data.tracks import load_sequence
+from nrsfm_models.evaluation import zero_depth_error
+from nrsfm_models.metrics import akhter_error
+
+TINY = dict(batch=4, width=32, log_every=100, plots=False)
+
+
+def test_the_rule_takes_the_lowest_mean_and_ties_go_to_the_earlier_candidate():
+    names = list(protocol.DEV_CANDIDATES)
+    scores = {name: 0.5 for name in names}
+    assert protocol.chosen_candidate(scores) == names[0]
+    scores[names[2]] = 0.4
+    assert protocol.chosen_candidate(scores) == names[2]
+    scores[names[3]] = 0.4
+    assert protocol.chosen_candidate(scores) == names[2]
+
+
+def test_the_defaults_are_the_candidate_the_rule_chose():
+    # protocol.CHOSEN records the last `nrsfm results` run's winner; the TrainConfig defaults must
+    # be that candidate, or `nrsfm train` would not run the configuration that was reported.
+    chosen = protocol.DEV_CANDIDATES[protocol.CHOSEN]
+    defaults = TrainConfig()
+    assert {k: getattr(defaults, k) for k in chosen} == chosen
+
+
+def test_candidates_only_set_training_keys_and_no_two_are_alike():
+    keys = set(TrainConfig.__dataclass_fields__)
+    seen = []
+    for overrides in protocol.DEV_CANDIDATES.values():
+        assert set(overrides) <= keys
+        TrainConfig(**overrides)  # valid
+        assert overrides not in seen
+        seen.append(overrides)
+
+
+def test_development_takes_are_seeded_views_of_the_bundled_mocap(tmp_path):
+    paths = protocol.dev_sequences(tmp_path)
+    again = protocol.dev_sequences(tmp_path / "again")
+    assert set(paths) == set(protocol.DEV_TAKES)
+    for name, path in paths.items():
+        seq, twin = load_sequence(path), load_sequence(again[name])
+        np.testing.assert_array_equal(seq.W, twin.W)  # the same cameras every time
+        np.testing.assert_allclose(seq.W, seq.S[..., :2], atol=1e-12)  # orthographic views of the truth
+        assert seq.mask.all() and seq.n_points == 31
+    slow, fast = load_sequence(paths["cmu131_01_1deg"]), load_sequence(paths["cmu131_02_3deg"])
+    assert slow.n_frames != fast.n_frames  # two different takes
+
+
+def test_zero_depth_is_the_akhter_error_of_flat_shapes_and_nan_without_complete_truth():
+    seq = load_sequence("akhter_pickup")
+    flat = np.concatenate([seq.W, np.zeros(seq.W.shape[:2] + (1,))], -1)
+    assert zero_depth_error(seq) == pytest.approx(akhter_error(flat, seq.S))
+    assert 0.3 < zero_depth_error(seq) < 1.0
+    partial = Sequence("p", seq.W, np.where(np.arange(seq.n_points) == 0, False, True)[None].repeat(seq.n_frames, 0),
+                       seq.S)
+    assert np.isnan(zero_depth_error(partial))
+    assert np.isnan(zero_depth_error(Sequence("n", seq.W, seq.mask)))
+
+
+def _fake_run(error, mirrored=0.0):
+    return {"akhter_error": error, "e3d_orthogonal": error / 2, "mirrored_fraction": mirrored, "train_seconds": 1.0}
+
+
+def _well_formed(table: str):
+    rows = [line for line in table.splitlines() if line.startswith("|")]
+    assert rows and len({line.count("|") for line in rows}) == 1, table
+
+
+def test_report_table_says_where_the_mean_beats_bmm_and_zero_depth(monkeypatch, tmp_path):
+    # drink: mean 0.03, above the published BMM (0.0266), below the measured 0.04 and zero depth;
+    # the rest: 0.5, worse than everything
+    errors = iter([0.02, 0.03, 0.04] + [0.5] * 12)
+    monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse=False: [_fake_run(next(errors)) for _ in jobs])
+    monkeypatch.setattr(protocol, "classical_scores",
+                        lambda ref: {"bmm": 0.04, "bmm_K": 9, "bmm_converged": True, "zero_depth": 0.45})
+    monkeypatch.setattr(protocol, "without_sign_repair", lambda run_dir, seq: _fake_run(0.6, 0.2))
+    result = protocol.report(str(tmp_path), workers=2, steps=5)
+    _well_formed(result["table"])
+    drink = next(line for line in result["table"].splitlines() if line.startswith("| drink"))
+    assert "0.0300 ± 0.0100" in drink and "0.0200 / 0.0300 / 0.0400" in drink
+    assert "| 0.0266 | 0.0400 | 0.4500 | no | yes | yes |" in drink
+    for name in ("pickup", "yoga", "stretch", "dance"):
+        line = next(row for row in result["table"].splitlines() if row.startswith(f"| {name}"))
+        assert line.endswith("| no | no | no | 0.6000 ± 0.0000, 0.200 |")
+
+
+def test_development_names_the_winner_and_checks_the_defaults(monkeypatch, tmp_path):
+    names = list(protocol.DEV_CANDIDATES)
+    per_candidate = {name: 0.3 + 0.1 * i for i, name in enumerate(names)}
+    per_candidate[protocol.CHOSEN] = 0.1
+    errors = iter([per_candidate[name] for name in names for _ in protocol.DEV_TAKES])
+    monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse=False: [_fake_run(next(errors)) for _ in jobs])
+    monkeypatch.setattr(protocol, "classical_scores",
+                        lambda ref: {"bmm": 0.2, "bmm_K": 7, "bmm_converged": True, "zero_depth": 0.6})
+    result = protocol.development(str(tmp_path), workers=2, steps=5)
+    _well_formed(result["table"])
+    assert result["chosen"] == protocol.CHOSEN and result["defaults_match"]
+    assert f"**{protocol.CHOSEN}**" in result["table"] and "match it." in result["table"]
+
+
+def test_seeded_ablation_marks_differences_beyond_the_seed_spread(monkeypatch, tmp_path):
+    rows = list(protocol.SEEDED_ABLATION)
+    by_row = {rows[0]: [0.10, 0.11, 0.12], rows[1]: [0.10, 0.12, 0.13], rows[2]: [0.30, 0.31, 0.32],
+              rows[3]: [0.05, 0.20, 0.35]}
+    values = iter([v for _ in protocol.SEEDED_ABLATION_SEQUENCES for r in rows for v in by_row[r]])
+    monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse=False: [_fake_run(next(values)) for _ in jobs])
+    table = protocol.seeded_ablation(str(tmp_path), workers=2, steps=5)["table"]
+    _well_formed(table)
+    lines = {line.split(" | ")[0][2:]: line for line in table.splitlines() if line.startswith("| ") and "---" not in line}
+    assert "+0.2000*" in lines[rows[2]]  # far outside the spread
+    assert "*" not in lines[rows[1]] and "*" not in lines[rows[3]]  # inside it
+
+
+def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_path):
+    first = experiments.run(TINY, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
+    import nrsfm_models.training as training
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run of the same configuration was retrained")
+
+    monkeypatch.setattr(training, "train", no_training)
+    again = experiments.run(TINY, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
+    assert again["akhter_error"] == pytest.approx(first["akhter_error"])
+    assert again["train_seconds"] == first["train_seconds"]
+    with pytest.raises(AssertionError, match="retrained"):
+        experiments.run({**TINY, "seed": 1}, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
+    with pytest.raises(AssertionError, match="retrained"):
+        experiments.run(TINY, "akhter_yoga", 4, tmp_path / "run", progress=False, reuse=True)
