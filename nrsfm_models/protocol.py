@@ -193,11 +193,9 @@ def without_sign_repair(run_dir: Path, sequence: str) -> dict:
     return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs=False)[seq.name]
 
 
-# The ablation with seeds: the rows whose single-seed differences were large enough to matter
-# (docs/results.md), at a budget that fits `nrsfm results` into about two hours on 2 cores.
-SEEDED_ABLATION = {"Ours (full)": {}, "w/o GPA layer": {"use_gpa": False}, "w/o context layer": {"use_context": False},
-                   "C3DPO baseline (no context, no GPA, canonicalisation loss)":
-                       {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}}
+# The ablation with seeds: the paper's two layers, each removed, at a budget that fits
+# `nrsfm results` into about two hours on 2 cores (the C3DPO baseline is the demo's third row).
+SEEDED_ABLATION = {"Ours (full)": {}, "w/o GPA layer": {"use_gpa": False}, "w/o context layer": {"use_context": False}}
 SEEDED_ABLATION_SEQUENCES = ("drink", "pickup", "stretch")
 SEEDED_ABLATION_STEPS = 1000
 

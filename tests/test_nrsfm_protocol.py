@@ -110,15 +110,14 @@ def test_development_names_the_winner_and_checks_the_defaults(monkeypatch, tmp_p
 
 def test_seeded_ablation_marks_differences_beyond_the_seed_spread(monkeypatch, tmp_path):
     rows = list(protocol.SEEDED_ABLATION)
-    by_row = {rows[0]: [0.10, 0.11, 0.12], rows[1]: [0.10, 0.12, 0.13], rows[2]: [0.30, 0.31, 0.32],
-              rows[3]: [0.05, 0.20, 0.35]}
+    by_row = {rows[0]: [0.10, 0.11, 0.12], rows[1]: [0.05, 0.20, 0.35], rows[2]: [0.30, 0.31, 0.32]}
     values = iter([v for _ in protocol.SEEDED_ABLATION_SEQUENCES for r in rows for v in by_row[r]])
     monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse=False: [_fake_run(next(values)) for _ in jobs])
     table = protocol.seeded_ablation(str(tmp_path), workers=2, steps=5)["table"]
     _well_formed(table)
     lines = {line.split(" | ")[0][2:]: line for line in table.splitlines() if line.startswith("| ") and "---" not in line}
     assert "+0.2000*" in lines[rows[2]]  # far outside the spread
-    assert "*" not in lines[rows[1]] and "*" not in lines[rows[3]]  # inside it
+    assert "*" not in lines[rows[1]]  # inside it
 
 
 def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_path):
