@@ -16,9 +16,9 @@
            the 64-frame windows once tuned on them (docs/results.md keeps it, labelled tuned)
   unseen   the paper's "all" and "unseen" rows (Table 2): Akhter leave-one-out, CMU 131_01 -> 131_02
   results  the accuracy protocol (protocol.py: the default configuration chosen on development
-           data, then three seeds on the Akhter sequences against BMM and zero depth), the
-           unseen setting and the seeded ablation, written to docs/results.md (about 2 hours
-           on 2 cores; finished runs in --out-dir are reused)
+           data, then three seeds on the Akhter sequences against BMM and zero depth) and the
+           seeded ablation, written to docs/results.md (about 2 hours on 2 cores; finished
+           runs in --out-dir are reused)
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
 (the copies in bundled/npz), ``akhter2008/drink.mat``, ``cmu_mocap_bvh/scaled_131_01.bvh``.
@@ -293,7 +293,7 @@ def parser() -> argparse.ArgumentParser:
     for name, helptext, steps in (("ablate", "the paper's ablation rows on bundled sequences", experiments.ABLATION_STEPS),
                                   ("accuracy", "full model and C3DPO on the Akhter sequences vs BMM", experiments.ACCURACY_STEPS),
                                   ("unseen", "the paper's all / unseen rows (Table 2)", experiments.ACCURACY_STEPS),
-                                  ("results", "the protocol, unseen and seeded ablation into docs/results.md", None)):
+                                  ("results", "the protocol and the seeded ablation into docs/results.md", None)):
         a = sub.add_parser(name, help=helptext)
         if steps is not None:
             a.add_argument("--steps", type=int, default=steps)

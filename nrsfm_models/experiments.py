@@ -354,21 +354,21 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-def results_block(development: dict, report: dict, unseen_table: str, ablation: dict, minutes: float,
-                  workers: int) -> str:
+def results_block(development: dict, report: dict, ablation: dict, minutes: float, workers: int) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
-        "## The unseen setting (paper Table 2), default configuration", "", unseen_table, "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
-        f"{os.cpu_count()} cores ({platform.machine()}), one thread per run."])
+        f"{os.cpu_count()} cores ({platform.machine()}), one thread per run (finished runs in the output "
+        "folder reused and re-scored)."])
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Runs the protocol (protocol.py: development, the seeded report), the unseen setting and
-    the seeded ablation, and replaces the generated block of ``results_md``; the analysis
-    around it is kept. Finished runs in ``out_dir`` are reused (experiments.run)."""
+    """Runs the protocol (protocol.py: development, the seeded report) and the seeded ablation,
+    and replaces the generated block of ``results_md``; the analysis around it is kept.
+    Finished runs in ``out_dir`` are reused (experiments.run). The unseen setting is its own
+    command (``nrsfm unseen``, about 17 minutes more): it keeps the whole run near 2 hours."""
     from . import protocol
 
     started = time.perf_counter()
@@ -378,10 +378,8 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
         print(f"warning: the development rule chose {development['chosen']!r}, which the TrainConfig defaults do not "
               "match: the report below trains the defaults", flush=True)
     report = protocol.report(str(out / "report"), workers)
-    unseen_table = unseen(ACCURACY_STEPS, str(out / "unseen"), workers, DEFAULT_WINDOWS)
     ablation = protocol.seeded_ablation(str(out / "ablation"), workers)
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, results_block(development, report, unseen_table, ablation,
-                                                                      minutes, workers)))
+    results_md.write_text(replace_generated_block(text, results_block(development, report, ablation, minutes, workers)))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

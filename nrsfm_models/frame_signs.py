@@ -22,9 +22,16 @@ own sign over its mirror image. Then nothing is flipped: the repair applies only
 median frame's other sign fits at least ``1 / (1 - margin)`` times worse than its chosen one
 (``evidence``).
 
+The descent starts from one pass in time order (``temporal_signs``). A model that drifts into
+the mirror solution does so gradually, over a few frames, so no frame differs much from its
+predecessor, and when half of the frames are mirrored the mean of all of them is a blend that
+fits both signs equally. Comparing each frame with the GPA mean of the ``memory`` frames before
+it (already corrected) keeps the body's chirality from before the drift and carries it
+across.
+
 stitching.py makes whole windows agree with their neighbours; this goes further, frame by
-frame, and catches what the window chain cannot: a block of frames inside one window that the
-model reconstructed mirrored.
+frame, and catches what the window chain cannot: a block of frames inside one window, or
+blocks longer than a window, that the model reconstructed mirrored.
 """
 from __future__ import annotations
 
@@ -72,8 +79,35 @@ def _fit_residuals(X: torch.Tensor, w: torch.Tensor, mean: torch.Tensor) -> torc
     return squared.T
 
 
+def _signed(X: torch.Tensor, signs: torch.Tensor) -> torch.Tensor:
+    return X * torch.where(signs[:, None, None] < 0, MIRROR, torch.ones(3, dtype=X.dtype))
+
+
+def temporal_signs(X: torch.Tensor, w: torch.Tensor, margin: float, memory: int) -> torch.Tensor:
+    """(F,) signs from one pass in time order: each frame keeps the correction of the frame
+    before it unless the other sign fits the GPA mean of the ``memory`` frames before it
+    (already corrected) clearly better. A model drifting into the mirror solution changes its
+    shape gradually, so no frame differs much from its predecessor; the memory spans the
+    drift and still holds the body's chirality from before it."""
+    F = X.shape[0]
+    signs = torch.ones(F, dtype=torch.float64)
+    Y = X.clone()
+    for f in range(1, F):
+        lo = max(0, f - memory)
+        if not bool(w[lo:f].any()) or not bool(w[f].any()):
+            signs[f] = signs[f - 1]
+            Y[f] = X[f] * (MIRROR if signs[f] < 0 else 1.0)
+            continue
+        reference = procrustes.gpa(Y[lo:f], w[lo:f]).mean
+        as_given, mirrored = _fit_residuals(X[f:f + 1], w[f:f + 1], reference)[0].tolist()
+        keep, other = (as_given, mirrored) if signs[f - 1] > 0 else (mirrored, as_given)
+        signs[f] = -signs[f - 1] if other < (1 - margin) * keep else signs[f - 1]
+        Y[f] = X[f] * (MIRROR if signs[f] < 0 else 1.0)
+    return signs
+
+
 def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None, *, margin: float = 0.25,
-                           max_iter: int = 20) -> FrameSigns:
+                           max_iter: int = 20, memory: int = 30) -> FrameSigns:
     """The per-frame depth signs that make a reconstruction one body (module docstring).
 
     Args:
@@ -83,6 +117,8 @@ def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None
             times its own (and kept flipped only while it stays below ``1 / (1 - margin)``
             times): hysteresis, so that ambiguous frames do not oscillate.
         max_iter: sweeps of the descent at most.
+        memory: frames behind each frame whose mean it is compared with in the first pass
+            (0: no first pass, the descent starts from the model's signs).
     """
     if camera_shape.ndim != 3 or camera_shape.shape[-1] != 3:
         raise ValueError(f"consistent_frame_signs: camera_shape must have shape (F, P, 3); got "
@@ -96,11 +132,12 @@ def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None
         raise ValueError(f"consistent_frame_signs: margin must lie in [0, 1); got {margin}")
     w = mask.to(torch.float64)
     X = _centred(torch.nan_to_num(camera_shape.to(torch.float64)), w)
-    signs = torch.ones(F, dtype=torch.float64)
+    signs = temporal_signs(X, w, margin, memory) if memory > 0 else torch.ones(F, dtype=torch.float64)
+    if (signs < 0).sum() * 2 > F:
+        signs = -signs
     converged, iterations = False, 0
     for iterations in range(1, max_iter + 1):
-        signed = X * torch.where(signs[:, None, None] < 0, MIRROR, torch.ones(3, dtype=torch.float64))
-        mean = procrustes.gpa(signed, w).mean
+        mean = procrustes.gpa(_signed(X, signs), w).mean
         residual = _fit_residuals(X, w, mean)
         as_given, mirrored = residual[:, 0], residual[:, 1]
         flip = torch.where(signs < 0, mirrored * (1 - margin) < as_given, mirrored < (1 - margin) * as_given)

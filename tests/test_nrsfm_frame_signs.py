@@ -132,3 +132,26 @@ def test_reconstruction_repairs_frames_mirrored_inside_windows():
     assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
     # the mirrored frames' cameras stay proper rotations
     assert torch.allclose(torch.linalg.det(after["rotation"]), torch.ones(60))
+
+
+def test_a_gradual_drift_into_the_mirror_solution_is_undone():
+    # What a trained model did on yoga (seed 0 of the report): over a few frames its depth
+    # passes through zero into the mirror image, stays there for longer than a window, and comes
+    # back. Half of the frames end up mirrored, so the mean of all of them fits both signs.
+    S = _body(F=120, deformation=0.1, seed=5)
+    depth_sign = torch.ones(120, dtype=S.dtype)
+    ramp = torch.cos(torch.linspace(0, torch.pi, 8, dtype=S.dtype))
+    depth_sign[26:34], depth_sign[34:86], depth_sign[86:94] = ramp, -1.0, -ramp
+    drifted = S.clone()
+    drifted[..., 2] *= depth_sign[:, None]
+    without_memory = consistent_frame_signs(drifted, memory=0)
+    result = consistent_frame_signs(drifted)
+    assert result.applied
+    clearly = depth_sign.abs() > 0.5  # the frames that are not flat in the middle of the drift
+    got = torch.where(result.signs[clearly] > 0, depth_sign[clearly], -depth_sign[clearly])
+    assert (got > 0).all() or (got < 0).all()  # one chirality throughout, up to the global sign
+    # the model's majority sign is kept
+    assert int((result.signs < 0).sum()) * 2 <= 120
+    # the descent alone, from the model's signs, does not find it
+    wrong = torch.where(without_memory.signs[clearly] > 0, depth_sign[clearly], -depth_sign[clearly])
+    assert not ((wrong > 0).all() or (wrong < 0).all())
