@@ -130,6 +130,9 @@ def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None
         raise ValueError(f"consistent_frame_signs: mask must have shape (F, P) = ({F}, {P}); got {tuple(mask.shape)}")
     if not 0 <= margin < 1:
         raise ValueError(f"consistent_frame_signs: margin must lie in [0, 1); got {margin}")
+    if F < 2 or P < 4:  # one frame has no other to agree with; three points or fewer are planar
+        return FrameSigns(torch.ones(F, dtype=torch.float64), torch.ones(F, 2, dtype=torch.float64), 0, True, 1.0,
+                          False)
     w = mask.to(torch.float64)
     X = _centred(torch.nan_to_num(camera_shape.to(torch.float64)), w)
     signs = temporal_signs(X, w, margin, memory) if memory > 0 else torch.ones(F, dtype=torch.float64)

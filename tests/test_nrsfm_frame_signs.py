@@ -155,3 +155,20 @@ def test_a_gradual_drift_into_the_mirror_solution_is_undone():
     # the descent alone, from the model's signs, does not find it
     wrong = torch.where(without_memory.signs[clearly] > 0, depth_sign[clearly], -depth_sign[clearly])
     assert not ((wrong > 0).all() or (wrong < 0).all())
+
+
+@pytest.mark.parametrize("F, P", [(1, 5), (3, 2), (3, 3)])
+def test_too_few_frames_or_points_give_no_evidence_and_no_error(F, P):
+    # a single frame has nothing to agree with, and three points or fewer are always planar
+    # (a mirror image is then a rotation): the model's signs stay
+    result = consistent_frame_signs(torch.randn(F, P, 3, generator=torch.Generator().manual_seed(F + P)))
+    assert (result.signs > 0).all() and not result.applied
+
+
+def test_frames_with_nothing_visible_keep_the_sign_before_them():
+    S = _body(F=40)
+    mask = torch.ones(S.shape[:2])
+    mask[10:13] = 0
+    flip = _flip_pattern(40, [(20, 6)])
+    result = consistent_frame_signs(_mirror(S, flip), mask)
+    assert torch.equal(result.signs < 0, torch.as_tensor(flip))
