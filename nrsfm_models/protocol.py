@@ -6,7 +6,8 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
    of them three times faster than the loader's default. They are a stand-in for the failure
    the Akhter sequences do not show (a walking body, a moving camera, frames wrong one by
    one) and they are never reported as results.
-2. **Candidates** (``DEV_CANDIDATES``): fixed before any of them ran; each is a set of
+2. **Candidates** (``DEV_CANDIDATES``): fixed before the development runs that chose among
+   them (scratch runs had shown 64-frame windows failing on the 1° take); each is a set of
    TrainConfig overrides on top of the defaults of the previous protocol.
 3. **Rule**: the candidate with the lowest mean Akhter/Dai error over the development takes
    (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
