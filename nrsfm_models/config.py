@@ -33,6 +33,7 @@ class TrainConfig:
     sequence: Union[str, list] = "akhter_drink"
     window: int = 32
     stride: int = 8
+    dilation: int = 1  # frames of a window this many apart (data/windows.py)
     augment_inplane: float = 0.0  # C3DPO's in-plane rotation augmentation: max angle, radians
     # optimisation
     steps: int = 3000
@@ -81,6 +82,7 @@ class TrainConfig:
 FIELD_HELP = {
     "sequence": "a sequence file (.npz, .csv, .json, .mat, .bvh) or bundled name, or a list of them",
     "window": "frames per training window", "stride": "frames between window starts",
+    "dilation": "frames of a window this many apart (1: consecutive; lowered for short sequences)",
     "augment_inplane": "max in-plane rotation augmentation, radians (C3DPO)",
     "steps": "training steps", "batch": "windows per step (over all processes)", "lr": "Adam learning rate",
     "lr_milestones": "fractions of the run where lr *= lr_gamma", "lr_gamma": "lr decay factor",
@@ -109,7 +111,7 @@ def _is_number(v) -> bool:
 def _check(cfg, name: str):
     """None, or what is wrong with the field ``name`` (the message names it)."""
     v = getattr(cfg, name)
-    positive_ints = ("window", "stride", "steps", "batch", "n_basis", "width", "log_every")
+    positive_ints = ("window", "stride", "dilation", "steps", "batch", "n_basis", "width", "log_every")
     if name in positive_ints:
         return None if _is_int(v) and v >= 1 else f"{name} must be a positive integer (got {v!r})"
     if name in ("seed", "eval_every", "checkpoint_every"):
@@ -146,6 +148,14 @@ def help_text() -> str:
 
 
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
+# Keys added after run folders had been saved, with the value every run saved before them used.
+# A saved run's config.json lacks them, and must not pick up today's default instead.
+ADDED_LATER = {"dilation": 1}
+
+
+def saved_run_values(values: dict) -> dict:
+    """A saved run's config.json values, with the keys it predates at the value it ran with."""
+    return {**ADDED_LATER, **values}
 
 
 def config_from_dict(values: dict, base: TrainConfig = None) -> TrainConfig:
@@ -155,8 +165,10 @@ def config_from_dict(values: dict, base: TrainConfig = None) -> TrainConfig:
     return replace(base or TrainConfig(), **values)
 
 
-def load_config(reference) -> TrainConfig:
-    """A JSON file of TrainConfig fields, or a bundled config's name (resources.config_path)."""
+def load_config(reference, saved_run: bool = False) -> TrainConfig:
+    """A JSON file of TrainConfig fields, or a bundled config's name (resources.config_path).
+    A bundled or hand-written config takes today's defaults for the keys it leaves out; a run's
+    own config.json (``saved_run``) takes, for keys newer than it, the value it ran with."""
     path = config_path(reference)
     try:
         values = json.loads(path.read_text())
@@ -166,7 +178,7 @@ def load_config(reference) -> TrainConfig:
         raise ConfigError(f"config file {path} cannot be read: {exc}") from None
     if not isinstance(values, dict):
         raise ConfigError(f"config file {path} must hold a JSON object of TrainConfig fields")
-    return config_from_dict(values)
+    return config_from_dict(saved_run_values(values) if saved_run else values)
 
 
 def save_config(cfg: TrainConfig, path) -> None:

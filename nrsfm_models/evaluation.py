@@ -19,7 +19,7 @@ import torch
 
 from . import metrics, stitching
 from .frame_signs import consistent_frame_signs
-from .data import Sequence, windows_at
+from .data import Sequence, fitting_dilation, windows_at
 
 
 def predict(model, W: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -45,7 +45,7 @@ def _observed_xy(camera_shape, W, mask):
 
 
 def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True,
-                         frame_signs: bool = True) -> dict:
+                         frame_signs: bool = True, dilation: int = 1) -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
     ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
     observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
@@ -55,10 +55,42 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
 
     With ``overlap`` (the default) windows overlap by half and share one depth sign
     (stitching.py); without it they tile the sequence, plus one last window ending at the final
-    frame, each with the sign the model gave it. With ``frame_signs`` (the default) every frame
-    then gets the depth sign that makes it fit the sequence's GPA mean shape
+    frame, each with the sign the model gave it. With ``dilation`` d > 1 (a model trained on
+    windows of frames d apart, data/windows.py) the sequence is reconstructed as d interleaved
+    subsequences (frames r, r + d, ...), each as above, and the subsequences are then given one
+    sign through their neighbouring frames (stitching.chained_residue_signs; ``residue_signs``
+    (d,) in the result). d is lowered where the sequence is too short for windows of
+    ``window`` frames d apart. With ``frame_signs`` (the default) every frame then gets the
+    depth sign that makes it fit the sequence's GPA mean shape
     (frame_signs.consistent_frame_signs); ``frame_signs`` (F,) in the result holds them (all +1
     when off)."""
+    F = sequence.n_frames
+    dilation = fitting_dilation(F, window, dilation)
+    if dilation == 1:
+        result = _reconstruct_consecutive(model, sequence, window, device, overlap)
+        result["residue_signs"] = torch.ones(1, dtype=torch.float64)
+    else:
+        parts = [_reconstruct_consecutive(model, _frames(sequence, slice(r, None, dilation)), window, device, overlap)
+                 for r in range(dilation)]
+        residue_signs = stitching.chained_residue_signs([p["camera_shape"] for p in parts], [p["mask"] for p in parts])
+        parts = [stitching.mirror_where(p, torch.tensor(sign < 0).expand(p["mask"].shape[0]))
+                 for p, sign in zip(parts, residue_signs.tolist())]
+        result = {k: _interleave([p[k] for p in parts], F, dilation) for k in parts[0] if k != "window_signs"}
+        result["window_signs"] = torch.cat([p["window_signs"] * s for p, s in zip(parts, residue_signs.tolist())])
+        result["residue_signs"] = residue_signs
+    per_frame = torch.ones(F, dtype=torch.float64)
+    if frame_signs:
+        # in the data's units: frames owned by different windows carry different window scales
+        in_units = result["pred"].double() * result["scale"].double()[:, None, None]
+        per_frame = consistent_frame_signs(in_units, result["mask"]).signs
+        result = stitching.mirror_where(result, per_frame < 0)
+    result.setdefault("gt", None)
+    result["frame_signs"] = per_frame
+    return result
+
+
+def _reconstruct_consecutive(model, sequence: Sequence, window: int, device, overlap: bool) -> dict:
+    """reconstruct_sequence's windows of consecutive frames, chained to one sign, stitched."""
     F = sequence.n_frames
     stride = max(1, window // 2) if overlap else window
     starts = stitching.window_starts(F, window, stride)
@@ -73,16 +105,22 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
         windowed["gt"] = S
     signs = stitching.chained_signs(out["camera_shape"], mask, starts) if overlap else torch.ones(len(starts))
     result = stitching.stitch(stitching.mirror_windows(windowed, signs), F, starts)
-    per_frame = torch.ones(F, dtype=torch.float64)
-    if frame_signs:
-        # in the data's units: frames owned by different windows carry different window scales
-        in_units = result["pred"].double() * result["scale"].double()[:, None, None]
-        per_frame = consistent_frame_signs(in_units, result["mask"]).signs
-        result = stitching.mirror_where(result, per_frame < 0)
-    result.setdefault("gt", None)
     result["window_signs"] = signs
-    result["frame_signs"] = per_frame
     return result
+
+
+def _frames(sequence: Sequence, frames: slice) -> Sequence:
+    """The sequence restricted to ``frames`` (tracks, mask and ground truth)."""
+    S = None if sequence.S is None else sequence.S[frames]
+    return Sequence(f"{sequence.name}[{frames.start}::{frames.step}]", sequence.W[frames], sequence.mask[frames], S)
+
+
+def _interleave(parts: list, n_frames: int, dilation: int) -> torch.Tensor:
+    """(F, ...) from the d tensors of frames r, r + d, ... (r = 0 .. d - 1)."""
+    out = parts[0].new_empty((n_frames,) + tuple(parts[0].shape[1:]))
+    for r, part in enumerate(parts):
+        out[r::dilation] = part
+    return out
 
 
 def reprojection(recon: dict) -> torch.Tensor:
@@ -144,21 +182,23 @@ def reference_scores(sequence: Sequence) -> dict:
             "akhter_recon_akhter_error": metrics.akhter_error(shat, world)}
 
 
-def evaluate(model, sequences, window: int, device="cpu", frame_signs: bool = True) -> dict:
+def evaluate(model, sequences, window: int, device="cpu", frame_signs: bool = True, dilation: int = 1) -> dict:
     """{sequence name: metrics}, plus "mean" over sequences when there are several.
-    ``frame_signs``: see reconstruct_sequence (off: to measure what the repair changes)."""
+    ``frame_signs``, ``dilation``: see reconstruct_sequence (``frame_signs`` off: to measure
+    what the repair changes)."""
     results = {}
     for seq in sequences:
-        results[seq.name] = score(reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs), seq)
+        recon = reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs, dilation=dilation)
+        results[seq.name] = score(recon, seq)
     if len(results) > 1:
         keys = set.intersection(*(set(r) for r in results.values()))
         results["mean"] = {k: float(np.mean([r[k] for r in results.values()])) for k in sorted(keys)}
     return results
 
 
-def report(model, sequences, window: int, device="cpu") -> dict:
+def report(model, sequences, window: int, device="cpu", dilation: int = 1) -> dict:
     """What a run reports: ``per_sequence`` metrics (evaluate) and, where the files have one,
     the ``reference`` scores of Akhter et al.'s own reconstruction."""
     references = {s.name: reference_scores(s) for s in sequences}
-    return {"per_sequence": evaluate(model, sequences, window, device),
+    return {"per_sequence": evaluate(model, sequences, window, device, dilation=dilation),
             "reference": {name: r for name, r in references.items() if r}}

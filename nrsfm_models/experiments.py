@@ -21,7 +21,7 @@ DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 # paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
 # docs/results.md; its row is in the ablation table). the bundled config akhter.json is the same run.
 BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)  # = the TrainConfig defaults
-DEFAULT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch}
+DEFAULT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch, "dilation": BASE.dilation}
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}
 DEMO_RUNS = {
@@ -129,11 +129,12 @@ def finished_run(cfg: TrainConfig):
     holds no finished run or one of another configuration (output-only keys aside)."""
     from dataclasses import asdict
 
+    from .config import saved_run_values
     from .training import RESUME_FREE
 
     folder = Path(cfg.out_dir)
     try:
-        saved = json.loads((folder / "config.json").read_text())
+        saved = saved_run_values(json.loads((folder / "config.json").read_text()))
         metrics = json.loads((folder / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
@@ -153,7 +154,7 @@ def rescore(folder: Path, metrics: dict) -> dict:
 
     cfg, model = load_run(folder)
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
-    scores = report(model, sequences, cfg.window)
+    scores = report(model, sequences, cfg.window, dilation=cfg.dilation)
     return {**_summary(scores["per_sequence"]), "train_seconds": metrics.get("train_seconds"), "steps": cfg.steps,
             **scores}
 
@@ -201,9 +202,16 @@ def demo(steps: int, sequence: str, out_dir: str) -> dict:
     return rows
 
 
+def windows_text(windows: dict = None) -> str:
+    """'16 windows of 32 frames (stride 8)', with the frames' spacing where it is not 1, for
+    ``windows`` (keys batch, window, stride, dilation; BASE's where absent)."""
+    w = {"batch": BASE.batch, "window": BASE.window, "stride": BASE.stride, "dilation": BASE.dilation, **(windows or {})}
+    spacing = f" {w['dilation']} apart" if w["dilation"] != 1 else ""
+    return f"{w['batch']} windows of {w['window']} frames{spacing} (stride {w['stride']})"
+
+
 def _budget(steps: int, workers: int, windows: dict = None) -> str:
-    w = {"batch": BASE.batch, "window": BASE.window, "stride": BASE.stride, **(windows or {})}
-    return (f"{steps} steps, batch {w['batch']} windows of {w['window']} frames (stride {w['stride']}), Adam lr "
+    return (f"{steps} steps, batch {windows_text(windows)}, Adam lr "
             f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
             f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, seed {BASE.seed}; "
             + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else f"{torch.get_num_threads()} CPU threads")
@@ -281,7 +289,7 @@ def score_run(run_dir: Path, sequence: str) -> dict:
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], min(cfg.window, seq.n_frames))[seq.name]
+    return evaluate(model, [seq], min(cfg.window, seq.n_frames), dilation=cfg.dilation)[seq.name]
 
 
 def unseen_table(rows: list, steps: int, workers: int, windows: dict) -> str:

@@ -30,12 +30,12 @@ from .errors import ConfigError
 KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid")
 
 
-def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu") -> dict:
+def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1) -> dict:
     """The reconstruction of every frame of ``sequence`` in its own units (module docstring)."""
     from .evaluation import reconstruct_sequence, reprojection
 
     window = min(window, sequence.n_frames)  # the model takes windows of any length
-    r = reconstruct_sequence(model, sequence, window, device)
+    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation)
     mask = sequence.mask
     counts = mask.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -62,6 +62,22 @@ def chained_signs(camera_shape: torch.Tensor, mask: torch.Tensor, starts: List[i
     return signs
 
 
+def chained_residue_signs(camera_shapes: List[torch.Tensor], masks: List[torch.Tensor]) -> torch.Tensor:
+    """(d,) +1 or -1 per residue of a sequence reconstructed as d interleaved subsequences
+    (frames r, r + d, ...; ``camera_shapes[r]`` (F_r, P, 3), each with one sign throughout):
+    residue r takes residue r - 1's sign, flipped when its frames' centred depths
+    anticorrelate with those of the frames just before them (which are residue r - 1's).
+    Neighbouring frames are nearly the same shape, so this is the overlap rule of
+    ``chained_signs`` with frame pairs in place of shared frames."""
+    signs = torch.ones(len(camera_shapes), dtype=torch.float64)
+    for r in range(1, len(camera_shapes)):
+        n = camera_shapes[r].shape[0]  # residue r never has more frames than residue r - 1
+        current = _centred_depth(camera_shapes[r], masks[r])
+        before = _centred_depth(camera_shapes[r - 1][:n], masks[r - 1][:n])
+        signs[r] = signs[r - 1] * (-1.0 if (current * before).sum() < 0 else 1.0)
+    return signs
+
+
 def owners(n_frames: int, window: int, starts: List[int]):
     """For every frame, (window index, position in it) of the window where it is most central."""
     frame = torch.arange(n_frames)

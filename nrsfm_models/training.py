@@ -20,8 +20,8 @@ import torch
 
 from . import atomic, distributed
 from .checkpoint import load_checkpoint, load_weights, restore, save_checkpoint
-from .config import TrainConfig, save_config
-from .data import concat_windows, make_windows
+from .config import TrainConfig, save_config, saved_run_values
+from .data import concat_windows, fitting_dilation, make_windows
 from .data.tracks import load_sequence
 from .errors import CheckpointError, ConfigError, Interrupted, NotARunFolder, RunFolderError
 from .evaluation import evaluate, reconstruct_sequence, report
@@ -57,7 +57,7 @@ def load_run(run_dir) -> tuple:
         raise NotARunFolder(f"{run_dir} is not a run folder: no config.json")
     from .config import load_config
 
-    cfg = load_config(config_path)
+    cfg = load_config(config_path, saved_run=True)
     weights = run_dir / "model.pt" if (run_dir / "model.pt").is_file() else run_dir / "checkpoint.pt"
     state = load_weights(weights)
     n_points = state["predictor.shape_basis.bias"].numel() // 3
@@ -158,7 +158,8 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     device = _device(cfg, ctx)
     local = ctx.shard(cfg.batch)
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
-    windows = concat_windows([make_windows(s, cfg.window, cfg.stride) for s in sequences])
+    windows = concat_windows([make_windows(s, cfg.window, cfg.stride, dilation=fitting_dilation(s.n_frames, cfg.window, cfg.dilation))
+                              for s in sequences])
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, windows.W.shape[2]).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -167,9 +168,10 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     first, elapsed_before = 1, 0.0
     if resume:
         state, wanted = load_checkpoint(out_dir / "checkpoint.pt"), asdict(cfg)
-        # how often to checkpoint or log does not change the trajectory, and keys newer than
-        # the checkpoint keep their defaults
-        changed = sorted(k for k in state["config"] if k not in RESUME_FREE and state["config"][k] != wanted.get(k))
+        # how often to checkpoint or log does not change the trajectory; a key newer than the
+        # checkpoint must hold the value the checkpoint ran with (config.ADDED_LATER)
+        saved = saved_run_values(state["config"])
+        changed = sorted(k for k in saved if k not in RESUME_FREE and saved[k] != wanted.get(k))
         if changed:
             raise CheckpointError(f"resume: the configuration differs from the checkpoint's in {changed}")
         restore(state, model=model, optimizer=optimizer, generator=generator)
@@ -213,7 +215,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
                         {**logged, "step": step, "lr": lr, "seconds": time.perf_counter() - started})
             shown = {"loss": logged["loss"], "reproj": logged["reprojection"]}
             if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
-                summary = _summary(evaluate(model, sequences, cfg.window, device))
+                summary = _summary(evaluate(model, sequences, cfg.window, device, dilation=cfg.dilation))
                 _append_row(out_dir / "eval.csv", ("step", *summary), {"step": step, **summary})
                 shown["mpjpe"] = summary["mpjpe_best_flip"]
             if bar is not None:
@@ -249,18 +251,18 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
 
 def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dict:
     atomic.save_torch(out_dir / "model.pt", model.state_dict())
-    scores = report(model, sequences, cfg.window, device)
+    scores = report(model, sequences, cfg.window, device, dilation=cfg.dilation)
     summary = _summary(scores["per_sequence"])
     result = {**summary, "train_seconds": seconds, "steps": cfg.steps, **scores}
     if summary:
         _append_row(out_dir / "eval.csv", ("step", *summary), {"step": cfg.steps, **summary})
     atomic.write_json(out_dir / "metrics.json", result)  # before the plots: a plotting failure never loses it
     if cfg.plots:
-        write_plots(model, sequences[0], cfg.window, out_dir, device)
+        write_plots(model, sequences[0], cfg.window, out_dir, device, dilation=cfg.dilation)
     return result
 
 
-def write_plots(model, sequence, window: int, out_dir: Path, device="cpu") -> bool:
+def write_plots(model, sequence, window: int, out_dir: Path, device="cpu", dilation: int = 1) -> bool:
     """loss.png and (with ground truth) reconstruction.png; without matplotlib a one-line note
     and False: plots are optional, the metrics are written before them."""
     from .plots import have_matplotlib, plot_losses, plot_reconstructions, sequence_edges
@@ -271,7 +273,7 @@ def write_plots(model, sequence, window: int, out_dir: Path, device="cpu") -> bo
     if (out_dir / "log.csv").is_file():
         plot_losses(out_dir / "log.csv", out_dir / "loss.png")
     if sequence.S is not None:
-        recon = reconstruct_sequence(model, sequence, window, device)
+        recon = reconstruct_sequence(model, sequence, window, device, dilation=dilation)
         plot_reconstructions(recon["gt"].numpy(), recon["pred"].numpy(), out_dir / "reconstruction.png",
                              edges=sequence_edges(sequence))
     return True

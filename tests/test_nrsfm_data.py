@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from nrsfm_models.data import (load_akhter_mat, load_bvh, load_c3dpo_json, load_npz, make_windows,
-                               orthographic_cameras, save_npz)
+from nrsfm_models.data import (fitting_dilation, load_akhter_mat, load_bvh, load_c3dpo_json, load_npz, make_windows,
+                               orthographic_cameras, save_npz, windows_at)
 from nrsfm_models.data.sequence import DataError, Sequence
 
 from nrsfm_models.resources import bundled_path
@@ -132,3 +132,34 @@ def test_windows_shapes_normalisation_and_masks():
     np.testing.assert_allclose(w.S[..., :2].numpy(), w.W.numpy(), atol=1e-5)  # still W = S[..., :2]
     with pytest.raises(DataError, match="fewer than one window"):
         make_windows(seq, length=400)
+
+
+@pytest.mark.parametrize("dilation, stride", [(2, 8), (3, 8), (4, 8), (4, 2)])
+def test_dilated_windows_space_their_frames_and_cover_every_residue(dilation, stride):
+    seq = load_npz(bundled_path("npz/akhter_yoga.npz"))
+    w = make_windows(seq, length=16, stride=stride, dilation=dilation)
+    starts = w.start.numpy()
+    assert set(starts % dilation) == set(range(dilation))  # no residue left out of training
+    for r in range(dilation):
+        gaps = np.diff(starts[starts % dilation == r])
+        assert (gaps == max(1, stride // dilation) * dilation).all()
+    assert starts.max() + 15 * dilation < seq.n_frames
+    i = len(w) // 2
+    frames = starts[i] + dilation * np.arange(16)
+    expected = windows_at(seq, 16, [starts[i]], dilation=dilation)
+    torch.testing.assert_close(w.W[i], expected.W[0])
+    np.testing.assert_allclose(w.S[i, :, :, :2].numpy(), w.W[i].numpy(), atol=1e-5)
+    # the window holds those frames: its centred ground truth, up to the window's one scale
+    gt = seq.S[frames] - seq.S[frames].mean(1, keepdims=True)
+    np.testing.assert_allclose(w.S[i].numpy() * float(w.scale[i]), gt, atol=1e-3 * np.abs(gt).max())
+    with pytest.raises(DataError, match="16 frames 40 apart"):
+        make_windows(seq, length=16, dilation=40)
+    with pytest.raises(ValueError, match="dilation must be >= 1"):
+        make_windows(seq, length=16, dilation=0)
+
+
+def test_fitting_dilation_lowers_the_spacing_for_short_sequences():
+    assert fitting_dilation(300, 32, 4) == 4
+    assert fitting_dilation(100, 32, 4) == 3
+    assert fitting_dilation(40, 32, 4) == 1
+    assert fitting_dilation(10, 32, 4) == 1  # shorter than a window: the window shrinks instead

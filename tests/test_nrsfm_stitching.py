@@ -96,3 +96,49 @@ def test_mirroring_keeps_rotations_proper_and_xy_unchanged():
     # The mirrored camera shape is a mirrored canonical shape seen by the new camera.
     D = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))
     torch.testing.assert_close(out["camera_shape"][1], (shape[1] @ D) @ out["rotation"][1].mT)
+
+
+class FrameMatchingOracle(torch.nn.Module):
+    """Finds each input frame in the sequence (the frame whose centred xy, up to one scale, it
+    is) and returns that frame's ground truth: right for windows of any frames in any order.
+    The depth of the windows whose index is in ``flipped[k]`` on the k-th call is mirrored: a
+    model right up to the sign, chosen per window and per call."""
+
+    def __init__(self, sequence, flipped):
+        super().__init__()
+        self.W = torch.as_tensor(sequence.W - sequence.W.mean(1, keepdims=True))
+        self.S = torch.as_tensor(sequence.S - sequence.S.mean(1, keepdims=True))
+        self.flipped, self.calls = flipped, 0
+
+    def forward(self, W, mask, with_gpa=False):
+        frames = W.double().flatten(-2)  # (N, F, 2P)
+        library = self.W.flatten(-2)  # (T, 2P)
+        scale = (frames @ library.T) / library.square().sum(-1)  # best scale of each library frame
+        residual = (frames[..., None, :] - scale[..., None] * library).square().sum(-1)
+        best = residual.argmin(-1)
+        out = self.S[best] * torch.gather(scale, -1, best[..., None])[..., None]
+        for i in self.flipped.get(self.calls, ()):
+            if i < len(out):
+                out[i, ..., 2] *= -1
+        self.calls += 1
+        out = out.to(W.dtype)
+        return {"camera_shape": out, "rotation": torch.eye(3).expand(*out.shape[:2], 3, 3).clone()}
+
+
+@pytest.mark.parametrize("dilation", [2, 3])
+@pytest.mark.parametrize("flipped", [{}, {1: {0, 1, 2, 3, 4, 5}}, {0: {2}, 1: {0, 1, 2, 3, 4, 5}, 2: {1}}])
+def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation, flipped):
+    seq = _sequence(F=60)
+    model = FrameMatchingOracle(seq, flipped)
+    recon = reconstruct_sequence(model, seq, 8, frame_signs=False, dilation=dilation)
+    assert model.calls == dilation  # one pass over each subsequence of frames r, r + d, ...
+    assert recon["pred"].shape == (60, 9, 3) and recon["residue_signs"].shape == (dilation,)
+    assert score(recon, seq)["mirrored_fraction"] == 0.0
+    err = min((recon["pred"] * torch.tensor([1.0, 1.0, s]) - recon["gt"]).abs().max() for s in (1.0, -1.0))
+    assert err < 1e-4
+    # every frame is its own: the observed xy come back in frame order
+    windows = windows_at(seq, 60, [0])
+    torch.testing.assert_close(recon["W"] * recon["scale"][:, None, None], windows.W[0] * windows.scale[0], atol=1e-4, rtol=0)
+    # a sequence too short for windows of frames d apart is reconstructed with closer frames
+    short = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 32, frame_signs=False, dilation=dilation)
+    assert short["residue_signs"].shape == (1,) and score(short, seq)["mirrored_fraction"] == 0.0

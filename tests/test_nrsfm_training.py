@@ -20,7 +20,7 @@ from nrsfm_models.evaluation import reconstruct_sequence
 from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
 from nrsfm_models.progress import ProgressBar
 from nrsfm_models.resources import list_configs, list_sequences, sequence_path
-from nrsfm_models.training import learning_rate, load_run, rotate_inplane, train
+from nrsfm_models.training import learning_rate, load_run, load_sequence, rotate_inplane, train
 
 ROOT = Path(__file__).resolve().parents[1]  # on PYTHONPATH for the subprocesses
 YOGA = "akhter_yoga"  # a bundled name (resources.py), as configs use
@@ -50,6 +50,32 @@ def test_config_validation_and_files(tmp_path):
         {"steps": 5, "use_gpa": False, "sequence": "a.npz", "lr_milestones": [0.5]}
     with pytest.raises(ValueError, match="key=value"):
         parse_overrides(["steps"])
+    with pytest.raises(ValueError, match="dilation must be a positive integer"):
+        TrainConfig(dilation=0)
+
+
+def test_a_saved_run_keeps_the_value_of_keys_newer_than_it(tmp_path, monkeypatch):
+    # A run saved before `dilation` existed trained on consecutive frames; loading its
+    # config.json must say so even when the default has moved on. Here the value before the
+    # key (2) differs from today's default (1), so the test sees which one was taken.
+    import nrsfm_models.config as config
+
+    assert config.ADDED_LATER["dilation"] == 1
+    monkeypatch.setattr(config, "ADDED_LATER", {"dilation": 2})
+    old = {k: v for k, v in asdict(TrainConfig()).items() if k != "dilation"}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert load_config(tmp_path / "config.json", saved_run=True).dilation == 2
+    assert load_config(tmp_path / "config.json").dilation == TrainConfig().dilation  # a hand-written config: defaults
+
+
+def test_dilated_windows_train_and_reconstruct(tmp_path):
+    result = train(TrainConfig(**TINY, window=16, stride=8, dilation=3, out_dir=str(tmp_path / "run")), progress=False)
+    assert math.isfinite(result["akhter_error"])
+    cfg, model = load_run(tmp_path / "run")
+    assert cfg.dilation == 3
+    seq = load_sequence(YOGA)
+    recon = reconstruct_sequence(model, seq, 16, dilation=3)
+    assert recon["residue_signs"].shape == (3,) and recon["pred"].shape == (seq.n_frames, seq.n_points, 3)
 
 
 def test_learning_rate_steps_down_at_the_milestones():

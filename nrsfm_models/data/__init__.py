@@ -6,9 +6,9 @@ from .cameras import orthographic_cameras
 from .mocap import mocap_sequence
 from .npz import load_npz, save_npz
 from .sequence import Sequence
-from .windows import Windows, concat_windows, make_windows, windows_at
+from .windows import Windows, concat_windows, fitting_dilation, make_windows, windows_at
 
 __all__ = [
-    "BvhSkeleton", "Sequence", "Windows", "concat_windows", "load_akhter_mat", "load_bvh", "load_c3dpo_json", "load_npz",
+    "BvhSkeleton", "Sequence", "Windows", "concat_windows", "fitting_dilation", "load_akhter_mat", "load_bvh", "load_c3dpo_json", "load_npz",
     "make_windows", "mocap_sequence", "orthographic_cameras", "save_npz", "windows_at",
 ]

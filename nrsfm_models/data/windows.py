@@ -1,5 +1,10 @@
 """Cutting sequences into training windows of F frames, normalised.
 
+A window holds F frames ``dilation`` frames apart (1: consecutive). Spacing them out widens
+the range of views and poses one window sees for the same F: under a slow camera, 32
+consecutive frames see the body from a narrow arc, and the low-rank and GPA terms then say
+little about depth (docs/results.md, "Why frames fail one by one").
+
 Normalisation (per window): every frame is centred on the mean of its visible 2-D points
 (the 3-D ground truth on its own visible 3-D centroid), then the whole window, 2-D and 3-D
 alike, is divided by one scale: the RMS of the centred visible 2-D points over the window.
@@ -37,22 +42,41 @@ def _centre(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return (x - (x * m).sum(-2, keepdims=True) / count) * m
 
 
-def make_windows(sequence: Sequence, length: int = 32, stride: Optional[int] = None, dtype=torch.float32) -> Windows:
-    """Windows of ``length`` frames every ``stride`` frames (default: ``length``, no overlap).
-    A sequence shorter than ``length`` is an error."""
+def fitting_dilation(n_frames: int, length: int, dilation: int) -> int:
+    """The largest dilation up to ``dilation`` at which each of the d interleaved subsequences
+    of an ``n_frames`` sequence still holds a window of ``length`` frames: a short sequence is
+    trained and reconstructed with closer frames rather than refused."""
+    return max(1, min(dilation, n_frames // max(length, 1)))
+
+
+def make_windows(sequence: Sequence, length: int = 32, stride: Optional[int] = None, dtype=torch.float32,
+                 dilation: int = 1) -> Windows:
+    """Windows of ``length`` frames ``dilation`` apart, one every ``stride`` frames (default:
+    ``length``, no overlap). With ``dilation`` d > 1 the frames of a window share one residue
+    modulo d, and every residue gets windows: in each residue's subsequence (frames r, r + d,
+    ...) they start every max(1, stride // d) subsequence frames, so about the same span of
+    time separates neighbouring windows as with consecutive frames. A sequence too short for
+    one window is an error."""
     stride = length if stride is None else stride
-    if length < 1 or stride < 1:
-        raise ValueError(f"make_windows: length and stride must be >= 1; got {length}, {stride}")
-    F = sequence.n_frames
-    if F < length:
-        raise DataError(f"{sequence.name}: {F} frames, fewer than one window of {length}")
-    return windows_at(sequence, length, np.arange(0, F - length + 1, stride), dtype)
+    if length < 1 or stride < 1 or dilation < 1:
+        raise ValueError(f"make_windows: length, stride and dilation must be >= 1; got {length}, {stride}, {dilation}")
+    F, span = sequence.n_frames, (length - 1) * dilation + 1
+    if F < span:
+        raise DataError(f"{sequence.name}: {F} frames, fewer than one window of {length} frames {dilation} apart "
+                        f"({span} frames)")
+    if dilation == 1:
+        starts = np.arange(0, F - span + 1, stride)
+    else:
+        step = max(1, stride // dilation) * dilation
+        starts = np.sort(np.concatenate([np.arange(r, F - span + 1, step) for r in range(min(dilation, F - span + 1))]))
+    return windows_at(sequence, length, starts, dtype, dilation)
 
 
-def windows_at(sequence: Sequence, length: int, starts, dtype=torch.float32) -> Windows:
-    """The windows of ``length`` frames that start at ``starts``, normalised (module docstring)."""
+def windows_at(sequence: Sequence, length: int, starts, dtype=torch.float32, dilation: int = 1) -> Windows:
+    """The windows of ``length`` frames ``dilation`` apart that start at ``starts``, normalised
+    (module docstring)."""
     starts = np.asarray(starts, dtype=np.int64)
-    idx = starts[:, None] + np.arange(length)[None]
+    idx = starts[:, None] + dilation * np.arange(length)[None]
     mask = sequence.mask[idx]
     W = _centre(sequence.W[idx], mask)
     counts = np.maximum(mask.sum((-2, -1)), 1)
