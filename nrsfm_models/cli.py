@@ -91,12 +91,12 @@ def _eval(args) -> None:
 
     cfg, model = load_run(args.run)
     sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]
-    result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)))
+    result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)), dilation=cfg.dilation)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_json(out / "eval_metrics.json", result)
     if not args.no_plots:
-        write_plots(model, sequences[0], cfg.window, out)
+        write_plots(model, sequences[0], cfg.window, out, dilation=cfg.dilation)
     print(experiments.metrics_table(result["per_sequence"]))
 
 
@@ -120,7 +120,7 @@ def _reconstruct(args) -> None:
         run_dir = Path(args.model)
     else:
         run_dir = Path(args.run_dir or out.with_name(out.stem + "_run"))
-        cfg = load_config(args.config or "akhter")
+        cfg = load_config(args.config) if args.config else TrainConfig()  # the protocol's defaults (issue 13)
         values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
                   "out_dir": str(run_dir), **({"steps": args.steps} if args.steps else {}), **parse_overrides(args.set)}
         cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
@@ -130,7 +130,7 @@ def _reconstruct(args) -> None:
     cfg, model = load_run(run_dir)
     if model.predictor.n_points != sequence.n_points:
         raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has {sequence.n_points}")
-    result = reconstruct_tracks(model, sequence, cfg.window)
+    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_reconstruction(out, result, args.tracks, run_dir)
     error = result["reprojection_error"]
@@ -248,8 +248,8 @@ def parser() -> argparse.ArgumentParser:
     raw = argparse.RawDescriptionHelpFormatter
     r = sub.add_parser("reconstruct", help="2-D tracks in, a 3-D reconstruction out", formatter_class=raw,
                        description="Reconstruct 3-D from 2-D tracks (F frames, P points). With --model, a trained run "
-                                   "folder's model; without it, train one on the tracks first (config akhter, the best "
-                                   "documented one; --steps and --max-seconds set the budget).",
+                                   "folder's model; without it, train one on the tracks first (the TrainConfig defaults, which "
+                                   "docs/results.md reports, or --config; --steps and --max-seconds set the budget).",
                        epilog=RECONSTRUCT_EPILOG)
     r.add_argument("tracks", help="the 2-D tracks (.npz, .csv, .json, .mat, .bvh; below)")
     r.add_argument("--out", required=True, help="the reconstruction .npz to write")
@@ -345,7 +345,7 @@ def _run(args) -> None:
         windows = {k: getattr(args, k) for k in experiments.ACCURACY_WINDOWS}
         print(experiments.accuracy(args.steps, args.out_dir, args.workers, windows))
     elif args.command == "unseen":
-        windows = {k: getattr(args, k) for k in experiments.ACCURACY_WINDOWS}
+        windows = {k: getattr(args, k) for k in experiments.DEFAULT_WINDOWS}
         print(experiments.unseen(args.steps, args.out_dir, args.workers, windows))
     else:
         experiments.write_results(args.out_dir, Path(args.results), args.workers)

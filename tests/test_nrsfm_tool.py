@@ -9,7 +9,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -260,7 +260,10 @@ def test_reconstruct_trains_first_without_a_model(tmp_path):
                "--quiet")
     assert done.returncode == 0, done.stderr
     assert load_reconstruction(out)["S"].shape == (20, seq.n_points, 3)
-    assert json.loads((tmp_path / "out" / "r_run" / "config.json").read_text())["window"] == 20
+    trained = json.loads((tmp_path / "out" / "r_run" / "config.json").read_text())
+    assert trained["window"] == 20
+    defaults = asdict(TrainConfig())  # with no --config, the defaults that docs/results.md reports
+    assert all(trained[k] == defaults[k] for k in ("n_basis", "dilation", "beta", "lr", "alpha", "use_gpa"))
     again = cli("reconstruct", str(short), "--out", str(out), "--steps", "3", "--quiet")
     assert again.returncode == 2 and "not empty" in again.stderr  # the run it trained is kept
 
