@@ -8,7 +8,8 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
    one) and they are never reported as results.
 2. **Candidates** (``DEV_CANDIDATES``): fixed before the development runs that chose among
    them (scratch runs had shown 64-frame windows failing on the 1° take); each is a set of
-   TrainConfig overrides on top of the defaults of the previous protocol.
+   TrainConfig overrides on top of the defaults of the previous protocol. A second round
+   (frames 2 or 4 apart) came after the report had been seen, and lost on development.
 3. **Rule**: the candidate with the lowest mean Akhter/Dai error over the development takes
    (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
    ``nrsfm train`` and ``nrsfm reconstruct`` use it with no flags. ``development`` names the
@@ -38,10 +39,14 @@ DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
 # The previous protocol's defaults were chosen by looking at the Akhter sequences' ground
 # truth; each candidate changes one thing that the failure analysis of issue 13 named.
 DEV_CANDIDATES = {
-    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10},
-    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5},
-    "nuclear weight beta = 3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "beta": 3.0},
-    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4},
+    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "dilation": 1},
+    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1},
+    "nuclear weight beta = 3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "beta": 3.0, "dilation": 1},
+    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4, "dilation": 1},
+    # added after the first development round (session 7): the failure analysis there found
+    # too narrow a camera arc per window on the 1° take; frames 2 or 4 apart widen it
+    "K = 5, frames 2 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 2},
+    "K = 5, frames 4 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 4},
 }
 # The candidate the last `nrsfm results` run chose (docs/results.md); TrainConfig holds it as its
 # defaults, and a test checks that the two agree.
@@ -150,7 +155,7 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
 def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEEDS) -> dict:
     """The TrainConfig defaults on the five Akhter sequences, ``seeds``; returns ``table`` and
     ``rows`` {sequence: {"runs": [...], "bmm": ..., "zero_depth": ...}}."""
-    from .experiments import BMM, _slug, run_all
+    from .experiments import BMM, _slug, run_all, windows_text
 
     root = Path(out_dir)
     jobs = [({"seed": seed}, f"akhter_{name}", steps, root / name / f"seed{seed}") for name in EVALUATION for seed in seeds]
@@ -160,8 +165,7 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
     for name, row in rows.items():
         row["unrepaired"] = [without_sign_repair(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
     cfg = TrainConfig()
-    lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {cfg.batch} windows of "
-             f"{cfg.window} frames (stride {cfg.stride}), K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
+    lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
              f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
              "camera frame. BMM measured: `nrsfm_models.baselines.bmm` on the same tracks, K without ground truth. "
              "Zero depth: observed x, y with depth 0. Mirrored: fraction of frames whose depth sign disagrees with the "
@@ -191,7 +195,7 @@ def without_sign_repair(run_dir: Path, sequence: str) -> dict:
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs=False)[seq.name]
+    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs=False, dilation=cfg.dilation)[seq.name]
 
 
 # The ablation with seeds: the paper's two layers, each removed, at a budget that fits
@@ -205,7 +209,7 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
     """SEEDED_ABLATION's rows on SEEDED_ABLATION_SEQUENCES with ``seeds``: mean ± std of the
     Akhter/Dai error, and for each row whether its difference from the full model exceeds the
     seed spread (the two mean ± std intervals do not overlap)."""
-    from .experiments import _slug, run_all
+    from .experiments import _slug, run_all, windows_text
 
     root = Path(out_dir)
     jobs = [({**overrides, "seed": seed}, f"akhter_{seq}", steps, root / seq / _slug(name) / f"seed{seed}")
@@ -215,8 +219,7 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
     errors = {seq: {name: [next(results)["akhter_error"] for _ in seeds] for name in SEEDED_ABLATION}
               for seq in SEEDED_ABLATION_SEQUENCES}
     cfg = TrainConfig()
-    lines = [f"{steps} steps per run, otherwise the TrainConfig defaults (batch {cfg.batch} windows of {cfg.window} "
-             f"frames, K = {cfg.n_basis}); seeds {', '.join(map(str, seeds))}. Akhter/Dai metric, mean ± std over the "
+    lines = [f"{steps} steps per run, otherwise the TrainConfig defaults (batch {windows_text()}, K = {cfg.n_basis}); seeds {', '.join(map(str, seeds))}. Akhter/Dai metric, mean ± std over the "
              "seeds. 'vs full': the difference of the means, marked * where it exceeds the seed spread (the two "
              "mean ± std intervals do not overlap).", "",
              "| row | " + " | ".join(f"{s} | {s} vs full" for s in SEEDED_ABLATION_SEQUENCES) + " |",
