@@ -1,0 +1,56 @@
+"""How much of a run's error is the per-frame depth sign, and what other sign rules would give:
+the measurements behind docs/results.md, "What the depth sign costs".
+
+    python scripts/sign_diagnostics.py RUN_DIR [RUN_DIR ...]
+
+For every trained run it prints the Akhter/Dai error and the mirrored fraction of four
+reconstructions of its sequence:
+
+- ``none``: the window chain only (frame_signs.py off);
+- ``repair``: the shipped per-frame repair (``consistent_frame_signs`` with its defaults);
+- ``no hysteresis``: the same descent searched with margin 0 (each frame takes the sign that
+  fits the GPA mean better), kept only where its evidence clears the same 1 / (1 - 0.25) bar;
+- ``truth``: every frame given the sign the ground truth says. This one uses the ground truth:
+  it bounds what any sign rule can reach with the model's shapes, and is no method.
+"""
+from __future__ import annotations
+
+import sys
+
+import torch
+
+GATE = 1 / (1 - 0.25)  # the shipped repair's evidence bar (frame_signs.consistent_frame_signs)
+
+
+def diagnose(run_dir: str) -> None:
+    from nrsfm_models import metrics, stitching
+    from nrsfm_models.evaluation import reconstruct_sequence, score
+    from nrsfm_models.frame_signs import consistent_frame_signs
+    from nrsfm_models.training import load_run, load_sequence
+
+    cfg, model = load_run(run_dir)
+    seq = load_sequence(cfg.sequence_paths()[0])
+    recon = reconstruct_sequence(model, seq, min(cfg.window, seq.n_frames), frame_signs=False, dilation=cfg.dilation)
+    in_units = recon["pred"].double() * recon["scale"].double()[:, None, None]
+    shipped = consistent_frame_signs(in_units, recon["mask"])
+    searched = consistent_frame_signs(in_units, recon["mask"], margin=0.0)
+    wrong = metrics.mirrored_frames(recon["pred"], recon["gt"], recon["mask"]).bool()
+    flips = {"none": torch.zeros_like(wrong), "repair": shipped.signs < 0,
+             "no hysteresis": (searched.signs < 0) & (searched.evidence >= GATE), "truth": wrong}
+    cells = []
+    for name, flip in flips.items():
+        s = score(stitching.mirror_where(recon, flip), seq)
+        cells.append(f"{name} {s['akhter_error']:.4f} ({s['mirrored_fraction']:.3f})")
+    print(f"{run_dir}: " + " | ".join(cells) + f" | evidence {shipped.evidence:.2f} / {searched.evidence:.2f}", flush=True)
+
+
+def main(argv) -> None:
+    if not argv:
+        raise SystemExit(__doc__)
+    torch.set_num_threads(1)
+    for run_dir in argv:
+        diagnose(run_dir)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
