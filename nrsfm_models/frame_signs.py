@@ -112,7 +112,8 @@ def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None
 
     Args:
         camera_shape: (F, P, 3) the reconstruction, camera frame (depth is the last column).
-        mask: optional (F, P) visibility; unseen points take no part.
+        mask: optional (F, P) visibility; unseen points, and points that are not finite, take
+            no part.
         margin: a frame is flipped only when its mirror image's residual is below ``1 - margin``
             times its own (and kept flipped only while it stays below ``1 / (1 - margin)``
             times): hysteresis, so that ambiguous frames do not oscillate.
@@ -133,7 +134,8 @@ def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None
     if F < 2 or P < 4:  # one frame has no other to agree with; three points or fewer are planar
         return FrameSigns(torch.ones(F, dtype=torch.float64), torch.ones(F, 2, dtype=torch.float64), 0, True, 1.0,
                           False)
-    w = mask.to(torch.float64)
+    # a non-finite point (a model's NaN) is treated as unseen rather than as a point at 0
+    w = mask.to(torch.float64) * torch.isfinite(camera_shape).all(-1)
     X = _centred(torch.nan_to_num(camera_shape.to(torch.float64)), w)
     signs = temporal_signs(X, w, margin, memory) if memory > 0 else torch.ones(F, dtype=torch.float64)
     if (signs < 0).sum() * 2 > F:

@@ -80,6 +80,15 @@ def test_unseen_points_take_no_part_even_as_nan():
     result = consistent_frame_signs(X, mask)
     assert torch.equal(result.signs < 0, torch.as_tensor(_flip_pattern(len(S), [(30, 8)])))
     assert torch.isfinite(result.residual).all()
+    # NaN where the mask says visible (a model's bad output) is not read as a point at 0:
+    # the same answer as with those points masked
+    Y = X.clone()
+    Y[mask == 0] = 1.0
+    Y[::3, 5] = float("nan")
+    hidden = mask.clone()
+    hidden[::3, 5] = 0
+    torch.testing.assert_close(consistent_frame_signs(Y, torch.ones_like(mask) * (mask > 0)).residual,
+                               consistent_frame_signs(Y, hidden).residual)
 
 
 def test_float32_input_and_scale_do_not_matter():
