@@ -186,7 +186,7 @@ def metrics_table(per_sequence: dict) -> str:
 
 
 def demo(steps: int, sequence: str, out_dir: str) -> dict:
-    print(f"NRSfM demo: {sequence}, {steps} training steps per model on {torch.get_num_threads()} CPU threads; "
+    print(f"NRSfM demo: {sequence}, {steps} training steps per model on {_threads(torch.get_num_threads())}; "
           "MPJPE and Stress in normalised units (per-window RMS 1), e3D and Akhter/Dai scale-free")
     rows = {}
     for name, overrides in DEMO_RUNS.items():
@@ -210,11 +210,15 @@ def windows_text(windows: dict = None) -> str:
     return f"{w['batch']} windows of {w['window']} frames{spacing} (stride {w['stride']})"
 
 
+def _threads(n: int) -> str:
+    return "1 CPU thread" if n == 1 else f"{n} CPU threads"
+
+
 def _budget(steps: int, workers: int, windows: dict = None) -> str:
     return (f"{steps} steps, batch {windows_text(windows)}, Adam lr "
             f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
             f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, seed {BASE.seed}; "
-            + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else f"{torch.get_num_threads()} CPU threads")
+            + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else _threads(torch.get_num_threads()))
             + f" on {os.cpu_count()} cores ({platform.machine()})")
 
 
