@@ -366,21 +366,23 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-def results_block(development: dict, report: dict, ablation: dict, minutes: float, workers: int) -> str:
+def results_block(development: dict, report: dict, ablation: dict, gpa: dict, minutes: float, workers: int) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
+        "### The GPA layer at the report's budget", "", gpa["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
         f"{os.cpu_count()} cores ({platform.machine()}), one thread per run (finished runs in the output "
         "folder reused and re-scored)."])
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Runs the protocol (protocol.py: development, the seeded report) and the seeded ablation,
-    and replaces the generated block of ``results_md``; the analysis around it is kept.
-    Finished runs in ``out_dir`` are reused (experiments.run). The unseen setting is its own
-    command (``nrsfm unseen``, about 17 minutes more): it keeps the whole run near 2 hours."""
+    """Runs the protocol (protocol.py: development, the seeded report), the seeded ablation and
+    the GPA row at the report's budget (its full-model runs are the report's), and replaces the
+    generated block of ``results_md``; the analysis around it is kept. Finished runs in
+    ``out_dir`` are reused (experiments.run). The unseen setting is its own command (``nrsfm
+    unseen``, about 19 minutes more)."""
     from . import protocol
 
     started = time.perf_counter()
@@ -391,7 +393,10 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
               "match: the report below trains the defaults", flush=True)
     report = protocol.report(str(out / "report"), workers)
     ablation = protocol.seeded_ablation(str(out / "ablation"), workers)
+    gpa = protocol.seeded_ablation(str(out / "gpa_3000"), workers, steps=protocol.REPORT_STEPS,
+                                   rows=protocol.GPA_AT_REPORT_BUDGET, full_runs=str(out / "report"))
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, results_block(development, report, ablation, minutes, workers)))
+    results_md.write_text(replace_generated_block(text, results_block(development, report, ablation, gpa, minutes,
+                                                                      workers)))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

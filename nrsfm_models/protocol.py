@@ -205,27 +205,42 @@ SEEDED_ABLATION_SEQUENCES = ("drink", "pickup", "stretch")
 SEEDED_ABLATION_STEPS = 1000
 
 
-def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION_STEPS, seeds=SEEDS) -> dict:
-    """SEEDED_ABLATION's rows on SEEDED_ABLATION_SEQUENCES with ``seeds``: mean ± std of the
-    Akhter/Dai error, and for each row whether its difference from the full model exceeds the
-    seed spread (the two mean ± std intervals do not overlap)."""
+# The GPA layer's row again at the report's budget: the full model's runs are the report's own.
+GPA_AT_REPORT_BUDGET = {"Ours (full)": {}, "w/o GPA layer": {"use_gpa": False}}
+
+
+def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION_STEPS, seeds=SEEDS,
+                    rows: dict = None, full_runs: str = None) -> dict:
+    """``rows`` (default SEEDED_ABLATION; the first is the full model) on
+    SEEDED_ABLATION_SEQUENCES with ``seeds``: mean ± std of the Akhter/Dai error, and for each
+    row whether its difference from the full model exceeds the seed spread (the two mean ± std
+    intervals do not overlap). ``full_runs``: a report folder whose ``<sequence>/seed<k>`` runs
+    are the full model's at this budget, reused instead of trained again."""
     from .experiments import _slug, run_all, windows_text
 
+    rows = SEEDED_ABLATION if rows is None else rows
+    full = next(iter(rows))
     root = Path(out_dir)
-    jobs = [({**overrides, "seed": seed}, f"akhter_{seq}", steps, root / seq / _slug(name) / f"seed{seed}")
-            for seq in SEEDED_ABLATION_SEQUENCES for name, overrides in SEEDED_ABLATION.items() for seed in seeds]
+
+    def folder(seq: str, name: str, seed: int) -> Path:
+        if name == full and full_runs is not None:
+            return Path(full_runs) / seq / f"seed{seed}"
+        return root / seq / _slug(name) / f"seed{seed}"
+
+    jobs = [({**overrides, "seed": seed}, f"akhter_{seq}", steps, folder(seq, name, seed))
+            for seq in SEEDED_ABLATION_SEQUENCES for name, overrides in rows.items() for seed in seeds]
     print(f"seeded ablation: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     results = iter(run_all(jobs, workers, reuse=True))
-    errors = {seq: {name: [next(results)["akhter_error"] for _ in seeds] for name in SEEDED_ABLATION}
+    errors = {seq: {name: [next(results)["akhter_error"] for _ in seeds] for name in rows}
               for seq in SEEDED_ABLATION_SEQUENCES}
     cfg = TrainConfig()
-    lines = [f"{steps} steps per run, otherwise the TrainConfig defaults (batch {windows_text()}, K = {cfg.n_basis}); seeds {', '.join(map(str, seeds))}. Akhter/Dai metric, mean ± std over the "
+    lines = [f"{steps} steps per run, otherwise the TrainConfig defaults (batch {windows_text()}, K = {cfg.n_basis}); "
+             f"seeds {', '.join(map(str, seeds))}. Akhter/Dai metric, mean ± std over the "
              "seeds. 'vs full': the difference of the means, marked * where it exceeds the seed spread (the two "
              "mean ± std intervals do not overlap).", "",
              "| row | " + " | ".join(f"{s} | {s} vs full" for s in SEEDED_ABLATION_SEQUENCES) + " |",
              "|---|" + "---:|---:|" * len(SEEDED_ABLATION_SEQUENCES)]
-    full = next(iter(SEEDED_ABLATION))
-    for name in SEEDED_ABLATION:
+    for name in rows:
         cells = []
         for seq in SEEDED_ABLATION_SEQUENCES:
             (m, s), (fm, fs) = mean_std(errors[seq][name]), mean_std(errors[seq][full])

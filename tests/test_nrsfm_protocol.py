@@ -120,6 +120,25 @@ def test_seeded_ablation_marks_differences_beyond_the_seed_spread(monkeypatch, t
     assert "*" not in lines[rows[1]]  # inside it
 
 
+def test_the_gpa_row_at_the_report_budget_reuses_the_reports_full_runs(monkeypatch, tmp_path):
+    seen = []
+
+    def fake_run_all(jobs, workers, reuse=False):
+        seen.extend(jobs)
+        return [_fake_run(0.1) for _ in jobs]
+
+    monkeypatch.setattr(experiments, "run_all", fake_run_all)
+    protocol.seeded_ablation(str(tmp_path / "gpa"), workers=2, steps=protocol.REPORT_STEPS,
+                             rows=protocol.GPA_AT_REPORT_BUDGET, full_runs=str(tmp_path / "report"))
+    full = [job for job in seen if job[0] == {"seed": job[0]["seed"]}]
+    without = [job for job in seen if job[0].get("use_gpa") is False]
+    assert len(full) == len(without) == len(protocol.SEEDED_ABLATION_SEQUENCES) * len(protocol.SEEDS)
+    # the full model's jobs are the report's own (same overrides, same folders), so reuse finds them
+    assert {(j[1], str(j[3])) for j in full} == {(f"akhter_{q}", str(tmp_path / "report" / q / f"seed{k}"))
+                                               for q in protocol.SEEDED_ABLATION_SEQUENCES for k in protocol.SEEDS}
+    assert all(str(j[3]).startswith(str(tmp_path / "gpa")) and j[2] == protocol.REPORT_STEPS for j in without)
+
+
 def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_path):
     first = experiments.run(TINY, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
     import nrsfm_models.training as training
