@@ -44,6 +44,7 @@ import procrustes
 from .stitching import MIRROR as _MIRROR
 
 MIRROR = _MIRROR.to(torch.float64)
+MARGIN = 0.25  # the default margin; the repair applies when the evidence reaches 1 / (1 - MARGIN)
 
 
 @dataclass
@@ -106,7 +107,7 @@ def temporal_signs(X: torch.Tensor, w: torch.Tensor, margin: float, memory: int)
     return signs
 
 
-def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None, *, margin: float = 0.25,
+def consistent_frame_signs(camera_shape: torch.Tensor, mask: torch.Tensor = None, *, margin: float = MARGIN,
                            max_iter: int = 20, memory: int = 30) -> FrameSigns:
     """The per-frame depth signs that make a reconstruction one body (module docstring).
 

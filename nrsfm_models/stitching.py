@@ -69,12 +69,11 @@ def chained_residue_signs(camera_shapes: List[torch.Tensor], masks: List[torch.T
     anticorrelate with those of the frames just before them (which are residue r - 1's).
     Neighbouring frames are nearly the same shape, so this is the overlap rule of
     ``chained_signs`` with frame pairs in place of shared frames."""
-    signs = torch.ones(len(camera_shapes), dtype=torch.float64)
-    for r in range(1, len(camera_shapes)):
-        n = camera_shapes[r].shape[0]  # residue r never has more frames than residue r - 1
-        current = _centred_depth(camera_shapes[r], masks[r])
-        before = _centred_depth(camera_shapes[r - 1][:n], masks[r - 1][:n])
-        signs[r] = signs[r - 1] * (-1.0 if (current * before).sum() < 0 else 1.0)
+    depths = [_centred_depth(shape, mask) for shape, mask in zip(camera_shapes, masks)]
+    signs = torch.ones(len(depths), dtype=torch.float64)
+    for r in range(1, len(depths)):
+        n = depths[r].shape[0]  # residue r never has more frames than residue r - 1
+        signs[r] = signs[r - 1] * (-1.0 if (depths[r] * depths[r - 1][:n]).sum() < 0 else 1.0)
     return signs
 
 

@@ -9,7 +9,8 @@ reconstructions of its sequence:
 - ``none``: the window chain only (frame_signs.py off);
 - ``repair``: the shipped per-frame repair (``consistent_frame_signs`` with its defaults);
 - ``no hysteresis``: the same descent searched with margin 0 (each frame takes the sign that
-  fits the GPA mean better), kept only where its evidence clears the same 1 / (1 - 0.25) bar;
+  fits the GPA mean better), kept only where its evidence clears the shipped repair's bar
+  (1 / (1 - frame_signs.MARGIN));
 - ``truth``: every frame given the sign the ground truth says. This one uses the ground truth:
   it bounds what any sign rule can reach with the model's shapes, and is no method.
 """
@@ -19,13 +20,11 @@ import sys
 
 import torch
 
-GATE = 1 / (1 - 0.25)  # the shipped repair's evidence bar (frame_signs.consistent_frame_signs)
-
 
 def diagnose(run_dir: str) -> None:
     from nrsfm_models import metrics, stitching
     from nrsfm_models.evaluation import reconstruct_sequence, score
-    from nrsfm_models.frame_signs import consistent_frame_signs
+    from nrsfm_models.frame_signs import MARGIN, consistent_frame_signs
     from nrsfm_models.training import load_run, load_sequence
 
     cfg, model = load_run(run_dir)
@@ -36,7 +35,7 @@ def diagnose(run_dir: str) -> None:
     searched = consistent_frame_signs(in_units, recon["mask"], margin=0.0)
     wrong = metrics.mirrored_frames(recon["pred"], recon["gt"], recon["mask"]).bool()
     flips = {"none": torch.zeros_like(wrong), "repair": shipped.signs < 0,
-             "no hysteresis": (searched.signs < 0) & (searched.evidence >= GATE), "truth": wrong}
+             "no hysteresis": (searched.signs < 0) & (searched.evidence >= 1 / (1 - MARGIN)), "truth": wrong}
     cells = []
     for name, flip in flips.items():
         s = score(stitching.mirror_where(recon, flip), seq)
