@@ -4,9 +4,11 @@ Protocol (C3DPO's): the reconstruction lives in the camera frame, R_f S~_f, with
 of visible points in place of the reprojected ones; the model runs without the GPA layer. A
 sequence is cut into windows that overlap by half and are given one depth sign, chained over
 their shared frames without ground truth (stitching.py); each frame is taken from the window
-where it is most central, so every frame is scored exactly once. Then each frame whose mirror
-image fits the sequence's GPA mean shape clearly better than itself is mirrored
-(frame_signs.py), again without ground truth.
+where it is most central, so every frame is scored exactly once. Then each frame takes the
+depth sign that a whole-sequence factorisation of the same tracks (BMM) gives it
+(reference_signs.py). Where BMM cannot give one (too few points seen in every frame), each
+frame whose mirror image fits the sequence's GPA mean shape clearly better than itself is
+mirrored instead (frame_signs.py). Neither uses ground truth.
 
 Units: MPJPE and Stress in the normalised units of each frame's window (RMS of the visible 2-D
 points 1), comparable across sequences; e3D and the Akhter/Dai metric are scale-free and are
@@ -20,6 +22,11 @@ import torch
 from . import metrics, stitching
 from .frame_signs import consistent_frame_signs
 from .data import Sequence, fitting_dilation, windows_at
+from .reference_signs import factorisation_signs
+
+# how reconstruct_sequence gives each frame its depth sign (its docstring)
+FRAME_SIGN_RULES = ("factorisation", "mean_shape", "none")
+DEFAULT_FRAME_SIGNS = "factorisation"  # chosen on the development runs: protocol.sign_rules
 
 
 def predict(model, W: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -45,7 +52,7 @@ def _observed_xy(camera_shape, W, mask):
 
 
 def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True,
-                         frame_signs: bool = True, dilation: int = 1) -> dict:
+                         frame_signs: str = DEFAULT_FRAME_SIGNS, dilation: int = 1) -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
     ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
     observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
@@ -60,10 +67,17 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     subsequences (frames r, r + d, ...), each as above, and the subsequences are then given one
     sign through their neighbouring frames (stitching.chained_residue_signs; ``residue_signs``
     (d,) in the result). d is lowered where the sequence is too short for windows of
-    ``window`` frames d apart. With ``frame_signs`` (the default) every frame then gets the
-    depth sign that makes it fit the sequence's GPA mean shape
-    (frame_signs.consistent_frame_signs); ``frame_signs`` (F,) in the result holds them (all +1
-    when off)."""
+    ``window`` frames d apart.
+
+    ``frame_signs`` then gives every frame its own depth sign, without ground truth:
+    ``"factorisation"`` (the default) the sign BMM's reconstruction of the same tracks gives it
+    (reference_signs.factorisation_signs; with points missing, BMM sees those observed in
+    every frame), falling back to ``"mean_shape"`` where BMM cannot give one (fewer than four
+    such points, too few frames, tracks no basis fits); ``"mean_shape"`` the sign that makes it fit
+    the sequence's GPA mean shape (frame_signs.consistent_frame_signs); ``"none"`` the window
+    chain's sign. ``frame_signs`` (F,) in the result holds the signs (all +1 for ``"none"``),
+    ``frame_sign_rule`` the rule that gave them."""
+    _check_sign_rule(frame_signs)  # before the model runs
     F = sequence.n_frames
     dilation = fitting_dilation(F, window, dilation)
     if dilation == 1:
@@ -78,15 +92,35 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
         result = {k: _interleave([p[k] for p in parts], F, dilation) for k in parts[0] if k != "window_signs"}
         result["window_signs"] = torch.cat([p["window_signs"] * s for p, s in zip(parts, residue_signs.tolist())])
         result["residue_signs"] = residue_signs
-    per_frame = torch.ones(F, dtype=torch.float64)
-    if frame_signs:
+    result.setdefault("gt", None)
+    return with_frame_signs(result, sequence, frame_signs)
+
+
+def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None) -> dict:
+    """``result`` (reconstruct_sequence's, with ``frame_signs="none"``) with each frame given
+    its depth sign by ``rule`` (reconstruct_sequence); ``margin`` that rule's margin (default
+    its module's: reference_signs.MARGIN, frame_signs.MARGIN)."""
+    _check_sign_rule(rule)
+    options = {} if margin is None else {"margin": margin}
+    per_frame = torch.ones(result["pred"].shape[0], dtype=torch.float64)
+    if rule == "factorisation":
+        reference = factorisation_signs(result["pred"], result["mask"], sequence.W, **options)
+        if reference is None:
+            rule = "mean_shape"
+        else:
+            per_frame = reference.signs
+    if rule == "mean_shape":
         # in the data's units: frames owned by different windows carry different window scales
         in_units = result["pred"].double() * result["scale"].double()[:, None, None]
-        per_frame = consistent_frame_signs(in_units, result["mask"]).signs
-        result = stitching.mirror_where(result, per_frame < 0)
-    result.setdefault("gt", None)
-    result["frame_signs"] = per_frame
-    return result
+        per_frame = consistent_frame_signs(in_units, result["mask"], **options).signs
+    out = stitching.mirror_where(result, per_frame < 0)
+    out["frame_signs"], out["frame_sign_rule"] = per_frame, rule
+    return out
+
+
+def _check_sign_rule(rule) -> None:
+    if rule not in FRAME_SIGN_RULES:
+        raise ValueError(f"reconstruct_sequence: frame_signs must be one of {', '.join(FRAME_SIGN_RULES)}; got {rule!r}")
 
 
 def _reconstruct_consecutive(model, sequence: Sequence, window: int, device, overlap: bool) -> dict:
@@ -182,10 +216,11 @@ def reference_scores(sequence: Sequence) -> dict:
             "akhter_recon_akhter_error": metrics.akhter_error(shat, world)}
 
 
-def evaluate(model, sequences, window: int, device="cpu", frame_signs: bool = True, dilation: int = 1) -> dict:
+def evaluate(model, sequences, window: int, device="cpu", frame_signs: str = DEFAULT_FRAME_SIGNS,
+             dilation: int = 1) -> dict:
     """{sequence name: metrics}, plus "mean" over sequences when there are several.
-    ``frame_signs``, ``dilation``: see reconstruct_sequence (``frame_signs`` off: to measure
-    what the repair changes)."""
+    ``frame_signs``, ``dilation``: see reconstruct_sequence (``"none"``: to measure what the
+    per-frame signs change)."""
     results = {}
     for seq in sequences:
         recon = reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs, dilation=dilation)
@@ -196,9 +231,10 @@ def evaluate(model, sequences, window: int, device="cpu", frame_signs: bool = Tr
     return results
 
 
-def report(model, sequences, window: int, device="cpu", dilation: int = 1) -> dict:
+def report(model, sequences, window: int, device="cpu", dilation: int = 1,
+           frame_signs: str = DEFAULT_FRAME_SIGNS) -> dict:
     """What a run reports: ``per_sequence`` metrics (evaluate) and, where the files have one,
     the ``reference`` scores of Akhter et al.'s own reconstruction."""
     references = {s.name: reference_scores(s) for s in sequences}
-    return {"per_sequence": evaluate(model, sequences, window, device, dilation=dilation),
+    return {"per_sequence": evaluate(model, sequences, window, device, frame_signs, dilation),
             "reference": {name: r for name, r in references.items() if r}}

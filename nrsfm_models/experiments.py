@@ -366,9 +366,11 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-def results_block(development: dict, report: dict, ablation: dict, gpa: dict, minutes: float, workers: int) -> str:
+def results_block(development: dict, signs: dict, report: dict, ablation: dict, gpa: dict, minutes: float,
+                  workers: int) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
+        "### The per-frame depth sign, chosen on the same runs", "", signs["table"], "",
         "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
         "### The GPA layer at the report's budget", "", gpa["table"], "",
@@ -378,11 +380,11 @@ def results_block(development: dict, report: dict, ablation: dict, gpa: dict, mi
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Runs the protocol (protocol.py: development, the seeded report), the seeded ablation and
-    the GPA row at the report's budget (its full-model runs are the report's), and replaces the
-    generated block of ``results_md``; the analysis around it is kept. Finished runs in
-    ``out_dir`` are reused (experiments.run). The unseen setting is its own command (``nrsfm
-    unseen``, about 19 minutes more)."""
+    """Runs the protocol (protocol.py: development, the per-frame sign rule chosen on its runs, the
+    seeded report), the seeded ablation and the GPA row at the report's budget (its full-model
+    runs are the report's), and replaces the generated block of ``results_md``; the analysis
+    around it is kept. Finished runs in ``out_dir`` are reused (experiments.run). The unseen
+    setting is its own command (``nrsfm unseen``, about 19 minutes more)."""
     from . import protocol
 
     started = time.perf_counter()
@@ -391,12 +393,16 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     if not development["defaults_match"]:
         print(f"warning: the development rule chose {development['chosen']!r}, which the TrainConfig defaults do not "
               "match: the report below trains the defaults", flush=True)
+    signs = protocol.sign_rules(str(out / "development"))
+    if not signs["default_matches"]:
+        print(f"warning: the development rule chose the sign rule {signs['chosen']!r}, which the evaluation's default "
+              "does not match: the report below uses the default", flush=True)
     report = protocol.report(str(out / "report"), workers)
     ablation = protocol.seeded_ablation(str(out / "ablation"), workers)
     gpa = protocol.seeded_ablation(str(out / "gpa_3000"), workers, steps=protocol.REPORT_STEPS,
                                    rows=protocol.GPA_AT_REPORT_BUDGET, full_runs=str(out / "report"))
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, results_block(development, report, ablation, gpa, minutes,
-                                                                      workers)))
+    results_md.write_text(replace_generated_block(text, results_block(development, signs, report, ablation, gpa,
+                                                                      minutes, workers)))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

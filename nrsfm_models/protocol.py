@@ -14,7 +14,12 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
    (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
    ``nrsfm train`` and ``nrsfm reconstruct`` use it with no flags. ``development`` names the
    winner and says whether the defaults still match it.
-4. **Report** (``report``): the defaults, with no per-sequence change, on each of the five
+4. **Per-frame depth signs** (``sign_rules``): every development run is re-scored with each
+   rule in ``SIGN_RULES`` (the GPA-mean repair, and the factorisation's signs with each margin
+   of ``SIGN_MARGINS``); the lowest mean Akhter/Dai error over all development runs (ties to
+   the earlier rule) is the evaluation's default (evaluation.reconstruct_sequence,
+   reference_signs.MARGIN). These rules came in session 8, after the report had been seen.
+5. **Report** (``report``): the defaults, with no per-sequence change, on each of the five
    Akhter sequences with seeds 0, 1, 2: mean ± std, beside Dai et al.'s published BMM, our
    BMM measured on the same tracks in the same run, and the zero-depth floor.
 
@@ -54,6 +59,13 @@ CHOSEN = "K = 5 basis shapes"
 DEV_STEPS = REPORT_STEPS = 3000
 SEEDS = (0, 1, 2)
 EVALUATION = ("drink", "pickup", "yoga", "stretch", "dance")  # the five Akhter sequences
+# name: (evaluation.reconstruct_sequence's frame_signs, its margin; None: its module's MARGIN)
+SIGN_MARGINS = (0.0, 0.1, 0.2, 0.4)
+SIGN_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
+              **{f"factorisation signs, margin {m:g}": ("factorisation", m) for m in SIGN_MARGINS}}
+# The rule the last `nrsfm results` run chose (docs/results.md); the evaluation's default is it,
+# and a test checks that the two agree.
+CHOSEN_SIGN_RULE = "factorisation signs, margin 0.2"
 
 
 def dev_sequences(folder: Path) -> dict:
@@ -152,6 +164,48 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
     return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "defaults_match": match}
 
 
+def default_sign_rule() -> str:
+    """The SIGN_RULES entry that the evaluation uses by default now."""
+    from . import reference_signs
+    from .evaluation import DEFAULT_FRAME_SIGNS as rule
+
+    margin = reference_signs.MARGIN if rule == "factorisation" else None
+    return next(name for name, value in SIGN_RULES.items() if value == (rule, margin))
+
+
+def sign_rules(out_dir: str) -> dict:
+    """Every finished development run (``development``'s folder) re-scored with each of
+    SIGN_RULES; returns ``table``, ``scores`` {rule: mean Akhter/Dai over the runs}, ``chosen``
+    and ``default_matches``."""
+    from .evaluation import reconstruct_sequence, score, with_frame_signs
+    from .experiments import _slug
+    from .training import load_run, load_sequence
+
+    root = Path(out_dir)
+    takes = dev_sequences(root / "data")
+    errors = {name: [] for name in SIGN_RULES}
+    for candidate in DEV_CANDIDATES:
+        for take, path in takes.items():
+            cfg, model = load_run(root / _slug(candidate) / take)
+            seq = load_sequence(path)
+            unsigned = reconstruct_sequence(model, seq, min(cfg.window, seq.n_frames), frame_signs="none",
+                                            dilation=cfg.dilation)
+            for name, (rule, margin) in SIGN_RULES.items():
+                errors[name].append(score(with_frame_signs(unsigned, seq, rule, margin), seq)["akhter_error"])
+    scores = {name: float(np.mean(e)) for name, e in errors.items()}
+    chosen = min(SIGN_RULES, key=lambda name: (scores[name], list(SIGN_RULES).index(name)))
+    default = default_sign_rule()
+    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(takes)} takes) re-scored with "
+             "each rule for the per-frame depth sign; Akhter/Dai, mean and worst over the runs. None uses ground "
+             "truth.", "", "| rule | mean | worst |", "|---|---:|---:|"]
+    for name, e in errors.items():
+        mark = "**" if name == chosen else ""
+        lines.append(f"| {mark}{name}{mark} | {mark}{scores[name]:.4f}{mark} | {max(e):.4f} |")
+    lines += ["", f"Chosen by the rule: **{chosen}**. The evaluation's default "
+              + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it.")]
+    return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}
+
+
 def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEEDS) -> dict:
     """The TrainConfig defaults on the five Akhter sequences, ``seeds``; returns ``table`` and
     ``rows`` {sequence: {"runs": [...], "bmm": ..., "zero_depth": ...}}."""
@@ -169,10 +223,11 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
              f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
              "camera frame. BMM measured: `nrsfm_models.baselines.bmm` on the same tracks, K without ground truth. "
              "Zero depth: observed x, y with depth 0. Mirrored: fraction of frames whose depth sign disagrees with the "
-             "sequence's majority, after the per-frame sign repair (frame_signs.py; mean over seeds, max in brackets), "
-             "and before it, with its Akhter/Dai error.", "",
+             "sequence's majority, after the per-frame signs (the evaluation's default rule, chosen on the development "
+             "runs below the first table; mean over seeds, max in brackets), and before them, with its Akhter/Dai "
+             "error.", "",
              "| sequence | ours, Akhter/Dai | per seed | e3D (orth.) | mirrored | BMM published | BMM measured "
-             "| zero depth | ≤ BMM published | ≤ BMM measured | < zero depth | before the sign repair: Akhter/Dai, mirrored |",
+             "| zero depth | ≤ BMM published | ≤ BMM measured | < zero depth | before the per-frame signs: Akhter/Dai, mirrored |",
              "|---|---:|---|---:|---:|---:|---:|---:|:---:|:---:|:---:|---:|"]
     for name, row in rows.items():
         errors = [r["akhter_error"] for r in row["runs"]]
@@ -189,13 +244,13 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
 
 
 def without_sign_repair(run_dir: Path, sequence: str) -> dict:
-    """A finished run's metrics on ``sequence`` with the per-frame sign repair off."""
+    """A finished run's metrics on ``sequence`` with the per-frame signs off (the window chain's)."""
     from .evaluation import evaluate
     from .training import load_run, load_sequence
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs=False, dilation=cfg.dilation)[seq.name]
+    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs="none", dilation=cfg.dilation)[seq.name]
 
 
 # The ablation with seeds: the paper's two layers, each removed, at a budget that fits

@@ -133,8 +133,9 @@ class FrameMirroringOracle(MirroringOracle):
 def test_reconstruction_repairs_frames_mirrored_inside_windows():
     seq = _sequence(_body())
     model = FrameMirroringOracle(seq, 16, 8, set(range(20, 29)))
-    before = reconstruct_sequence(model, seq, 16, frame_signs=False)
-    after = reconstruct_sequence(model, seq, 16)
+    before = reconstruct_sequence(model, seq, 16, frame_signs="none")
+    after = reconstruct_sequence(model, seq, 16, frame_signs="mean_shape")
+    assert after["frame_sign_rule"] == "mean_shape"
     assert score(before, seq)["mirrored_fraction"] > 0.1
     assert score(after, seq)["mirrored_fraction"] == 0.0
     assert metrics.akhter_error(after["pred"], after["gt"]) < 1e-5

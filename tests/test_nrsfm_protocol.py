@@ -154,3 +154,30 @@ def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_p
         experiments.run({**TINY, "seed": 1}, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
     with pytest.raises(AssertionError, match="retrained"):
         experiments.run(TINY, "akhter_yoga", 4, tmp_path / "run", progress=False, reuse=True)
+
+
+def test_the_evaluations_sign_rule_is_the_one_the_rule_chose():
+    # protocol.CHOSEN_SIGN_RULE records the last `nrsfm results` run's winner among SIGN_RULES
+    assert protocol.CHOSEN_SIGN_RULE in protocol.SIGN_RULES
+    assert protocol.default_sign_rule() == protocol.CHOSEN_SIGN_RULE
+
+
+def test_sign_rules_rescore_every_development_run_and_take_the_lowest_mean(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from nrsfm_models import evaluation, training
+
+    names = list(protocol.SIGN_RULES)
+    error_of = {value: 0.5 + 0.01 * i for i, value in enumerate(protocol.SIGN_RULES.values())}
+    error_of[protocol.SIGN_RULES[names[2]]] = 0.2
+    loaded = []
+    monkeypatch.setattr(training, "load_run",
+                        lambda run_dir: loaded.append(run_dir) or (SimpleNamespace(window=32, dilation=1), None))
+    monkeypatch.setattr(evaluation, "reconstruct_sequence", lambda model, seq, window, frame_signs, dilation: {})
+    monkeypatch.setattr(evaluation, "with_frame_signs", lambda recon, seq, rule, margin: {"rule": (rule, margin)})
+    monkeypatch.setattr(evaluation, "score", lambda recon, seq: {"akhter_error": error_of[recon["rule"]]})
+    result = protocol.sign_rules(str(tmp_path))
+    _well_formed(result["table"])
+    assert len(loaded) == len(protocol.DEV_CANDIDATES) * len(protocol.DEV_TAKES)
+    assert result["chosen"] == names[2] and f"**{names[2]}**" in result["table"]
+    assert result["default_matches"] == (names[2] == protocol.CHOSEN_SIGN_RULE)

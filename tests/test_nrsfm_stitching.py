@@ -77,9 +77,9 @@ def test_without_overlap_mirrored_windows_stay_mirrored():
     # per-frame signs off, which would repair this too: test_nrsfm_frame_signs.py).
     seq = _sequence()
     model = MirroringOracle(seq, 16, 16, {1})
-    recon = reconstruct_sequence(model, seq, 16, overlap=False, frame_signs=False)
+    recon = reconstruct_sequence(model, seq, 16, overlap=False, frame_signs="none")
     assert score(recon, seq)["mirrored_fraction"] > 0.2
-    fixed = reconstruct_sequence(MirroringOracle(seq, 16, 8, {1, 2}), seq, 16, frame_signs=False)
+    fixed = reconstruct_sequence(MirroringOracle(seq, 16, 8, {1, 2}), seq, 16, frame_signs="none")
     assert score(fixed, seq)["mirrored_fraction"] == 0.0
 
 
@@ -130,7 +130,7 @@ class FrameMatchingOracle(torch.nn.Module):
 def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation, flipped):
     seq = _sequence(F=60)
     model = FrameMatchingOracle(seq, flipped)
-    recon = reconstruct_sequence(model, seq, 8, frame_signs=False, dilation=dilation)
+    recon = reconstruct_sequence(model, seq, 8, frame_signs="none", dilation=dilation)
     assert model.calls == dilation  # one pass over each subsequence of frames r, r + d, ...
     assert recon["pred"].shape == (60, 9, 3) and recon["residue_signs"].shape == (dilation,)
     assert score(recon, seq)["mirrored_fraction"] == 0.0
@@ -140,5 +140,5 @@ def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation
     windows = windows_at(seq, 60, [0])
     torch.testing.assert_close(recon["W"] * recon["scale"][:, None, None], windows.W[0] * windows.scale[0], atol=1e-4, rtol=0)
     # a sequence too short for windows of frames d apart is reconstructed with closer frames
-    short = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 32, frame_signs=False, dilation=dilation)
+    short = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 32, frame_signs="none", dilation=dilation)
     assert short["residue_signs"].shape == (1,) and score(short, seq)["mirrored_fraction"] == 0.0
