@@ -159,6 +159,9 @@ def rescore(folder: Path, metrics: dict) -> dict:
             **scores}
 
 
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _run_job(job: tuple) -> dict:
     torch.set_num_threads(1)  # one core per worker: the workers share the machine
     return run(*job[:4], progress=False, reuse=job[4])
@@ -172,8 +175,19 @@ def run_all(jobs: list, workers: int, reuse: bool = False) -> list:
         return [run(*job, progress=False, reuse=reuse) for job in jobs]
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        return pool.map(_run_job, [(*job, reuse) for job in jobs], chunksize=1)
+    # NumPy's BLAS (BMM, the sign reference) reads its thread count when a worker imports it:
+    # one thread each, or the workers' spinning BLAS threads outnumber the cores
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    os.environ.update({k: "1" for k in BLAS_THREAD_VARIABLES})
+    try:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            return pool.map(_run_job, [(*job, reuse) for job in jobs], chunksize=1)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def metrics_table(per_sequence: dict) -> str:
