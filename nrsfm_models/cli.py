@@ -56,6 +56,9 @@ output (.npz; F frames, P points; input units, camera frame of the input):
   rotations (F, 3, 3)    per-frame camera rotations
   reprojection_error (F) mean distance of the observed points to the model's reprojection
   scale (F), centroid (F, 2)  the per-window normalisation that was undone
+  frame_signs (F), frame_sign_rule  each frame's depth sign after the window chain and the
+                         rule that gave it (--frame-signs; factorisation falls back to
+                         mean_shape where BMM cannot run)
 optional: --csv (frame,point,X,Y,Z,observed), --png (front and side view of one frame),
 --animation (.gif, or .mp4 with ffmpeg; needs matplotlib)
 """
@@ -84,6 +87,15 @@ def _train(args) -> None:
         print(json.dumps({k: v for k, v in result.items() if k not in ("per_sequence",)}, indent=2))
 
 
+def _add_frame_signs(p) -> None:
+    from .evaluation import DEFAULT_FRAME_SIGNS, FRAME_SIGN_RULES
+
+    p.add_argument("--frame-signs", choices=FRAME_SIGN_RULES, default=DEFAULT_FRAME_SIGNS,
+                   help="each frame's depth sign: factorisation = the sign BMM's reconstruction of the same tracks gives "
+                        "it (complete tracks only; otherwise mean_shape), mean_shape = the sign that fits the "
+                        "sequence's GPA mean shape, none = the window chain's (default %(default)s)")
+
+
 def _eval(args) -> None:
     from . import atomic
     from .evaluation import report
@@ -91,7 +103,8 @@ def _eval(args) -> None:
 
     cfg, model = load_run(args.run)
     sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]
-    result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)), dilation=cfg.dilation)
+    result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)), dilation=cfg.dilation,
+                    frame_signs=args.frame_signs)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_json(out / "eval_metrics.json", result)
@@ -130,7 +143,7 @@ def _reconstruct(args) -> None:
     cfg, model = load_run(run_dir)
     if model.predictor.n_points != sequence.n_points:
         raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has {sequence.n_points}")
-    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation)
+    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_reconstruction(out, result, args.tracks, run_dir)
     error = result["reprojection_error"]
@@ -260,6 +273,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--csv", help="also write frame,point,X,Y,Z,observed rows")
     r.add_argument("--png", help="also write a front and side view of the middle frame")
     r.add_argument("--animation", help="also write a .gif (or .mp4) of the moving skeleton")
+    _add_frame_signs(r)
     _add_training_options(r, resume=False)
     _add_common(r)
     b = sub.add_parser("baseline", help="2-D tracks in, a classical (untrained) 3-D reconstruction out",
@@ -285,6 +299,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--sequence", nargs="+", help="sequences to score instead of the run's own")
     e.add_argument("--out", help="folder for eval_metrics.json and the plots (default: the run folder)")
     e.add_argument("--no-plots", action="store_true")
+    _add_frame_signs(e)
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
     d.add_argument("--sequence", default=TrainConfig.sequence, help="a file or a bundled name (default %(default)s)")

@@ -15,6 +15,9 @@ The output ``.npz`` holds (F frames, P points):
 - ``reprojection_error`` (F,) mean distance, input units, between each observed point and the
   model's own reprojection of it
 - ``scale`` (F,), ``centroid`` (F, 2) the normalisation that was undone
+- ``frame_signs`` (F,) the depth sign each frame was given after the window chain, and
+  ``frame_sign_rule`` the rule that gave them (``factorisation``: from BMM on the same tracks;
+  ``mean_shape``: from the sequence's GPA mean, where BMM cannot run; ``none``)
 - ``source``, ``model`` the input file and the run folder that made it
 """
 from __future__ import annotations
@@ -27,15 +30,18 @@ from . import atomic
 from .data import Sequence
 from .errors import ConfigError
 
-KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid")
+KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid", "frame_signs", "frame_sign_rule")
 
 
-def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1) -> dict:
-    """The reconstruction of every frame of ``sequence`` in its own units (module docstring)."""
-    from .evaluation import reconstruct_sequence, reprojection
+def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1,
+                       frame_signs: str = None) -> dict:
+    """The reconstruction of every frame of ``sequence`` in its own units (module docstring);
+    ``frame_signs`` the per-frame sign rule (evaluation.reconstruct_sequence; default its)."""
+    from .evaluation import DEFAULT_FRAME_SIGNS, reconstruct_sequence, reprojection
 
     window = min(window, sequence.n_frames)  # the model takes windows of any length
-    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation)
+    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation,
+                             frame_signs=frame_signs or DEFAULT_FRAME_SIGNS)
     mask = sequence.mask
     counts = mask.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -47,7 +53,8 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
     W = np.where(mask[..., None], sequence.W, np.nan)
     rotations = r["rotation"].double().numpy() if "rotation" in r else np.full((len(S), 3, 3), np.nan)
     return {"S": S, "W": W, "mask": mask, "rotations": rotations,
-            "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid}
+            "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid,
+            "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"])}
 
 
 def save_reconstruction(path, result: dict, source: str, model: str) -> None:

@@ -244,6 +244,12 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan):
     assert (r["reprojection_error"] > 0).all() and np.isfinite(r["reprojection_error"]).all()
     rows = list(csv.DictReader((tmp_path / "r.csv").open()))
     assert len(rows) == F * P and float(rows[1]["Z"]) == pytest.approx(r["S"][0, 1, 2])
+    # with points missing BMM cannot run: the signs come from the sequence's mean shape
+    assert str(r["frame_sign_rule"]) == "mean_shape" and r["frame_signs"].shape == (F,)
+    main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "none.npz"),
+          "--frame-signs", "none"])
+    unsigned = load_reconstruction(tmp_path / "none.npz")
+    assert str(unsigned["frame_sign_rule"]) == "none" and (unsigned["frame_signs"] == 1).all()
     main(["eval", str(run), "--no-plots", "--sequence", str(tmp_path / "tracks.npz")])  # no traceback, a row
 
 
