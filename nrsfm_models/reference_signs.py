@@ -42,6 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .stitching import centred_depth
+
 MARGIN = 0.2  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
 _CACHE_SIZE = 8
 
@@ -97,11 +99,6 @@ def reference_shapes(tracks: np.ndarray):
     return entry
 
 
-def _centred_depth(camera_shape: torch.Tensor) -> torch.Tensor:
-    z = camera_shape[..., 2].to(torch.float64)
-    return z - z.mean(-1, keepdim=True)
-
-
 def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, margin: float = MARGIN) -> tuple:
     """(signs (F,), correlation (F,)): each frame of ``camera_shape`` (F, P, 3) flipped where
     its centred depth correlates with ``reference``'s (F, P, 3; same frames and points, any
@@ -115,7 +112,8 @@ def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, ma
                          f"{tuple(camera_shape.shape)}; got {tuple(reference.shape)}")
     if not 0 <= margin < 1:
         raise ValueError(f"signs_from_reference: margin must lie in [0, 1); got {margin}")
-    a, b = _centred_depth(camera_shape), _centred_depth(torch.as_tensor(reference))
+    every = torch.ones(camera_shape.shape[:2])
+    a, b = centred_depth(camera_shape, every), centred_depth(torch.as_tensor(reference), every)
     correlation = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
     known = torch.isfinite(correlation)
     if correlation[known].sum() < 0:  # BMM's global reflection: the one most frames agree with

@@ -36,7 +36,7 @@ def window_starts(n_frames: int, window: int, stride: int) -> List[int]:
     return starts
 
 
-def _centred_depth(camera_shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def centred_depth(camera_shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(…, F, P) depth minus each frame's mean depth over its visible points; 0 where unseen."""
     m = mask.double()
     z = camera_shape[..., 2].double()
@@ -48,7 +48,7 @@ def chained_signs(camera_shape: torch.Tensor, mask: torch.Tensor, starts: List[i
     """(N,) +1 or -1 per window: the depth signs that make each window agree with the previous
     one over their shared frames. The first window keeps its sign. A window with no shared
     visible depth, or an exact tie, also keeps the previous window's sign."""
-    depth = _centred_depth(camera_shape, mask)
+    depth = centred_depth(camera_shape, mask)
     window = camera_shape.shape[1]
     signs = torch.ones(len(starts), dtype=torch.float64)
     for i in range(1, len(starts)):
@@ -69,7 +69,7 @@ def chained_residue_signs(camera_shapes: List[torch.Tensor], masks: List[torch.T
     anticorrelate with those of the frames just before them (which are residue r - 1's).
     Neighbouring frames are nearly the same shape, so this is the overlap rule of
     ``chained_signs`` with frame pairs in place of shared frames."""
-    depths = [_centred_depth(shape, mask) for shape, mask in zip(camera_shapes, masks)]
+    depths = [centred_depth(shape, mask) for shape, mask in zip(camera_shapes, masks)]
     signs = torch.ones(len(depths), dtype=torch.float64)
     for r in range(1, len(depths)):
         n = depths[r].shape[0]  # residue r never has more frames than residue r - 1
