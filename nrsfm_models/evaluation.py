@@ -67,7 +67,8 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     subsequences (frames r, r + d, ...), each as above, and the subsequences are then given one
     sign through their neighbouring frames (stitching.chained_residue_signs; ``residue_signs``
     (d,) in the result). d is lowered where the sequence is too short for windows of
-    ``window`` frames d apart.
+    ``window`` frames d apart, and ``window`` itself where the sequence is shorter than it (the
+    model takes windows of any length).
 
     ``frame_signs`` then gives every frame its own depth sign, without ground truth:
     ``"factorisation"`` (the default) the sign BMM's reconstruction of the same tracks gives it
@@ -79,6 +80,7 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     ``frame_sign_rule`` the rule that gave them."""
     _check_sign_rule(frame_signs)  # before the model runs
     F = sequence.n_frames
+    window = min(window, F)
     dilation = fitting_dilation(F, window, dilation)
     if dilation == 1:
         result = _reconstruct_consecutive(model, sequence, window, device, overlap)

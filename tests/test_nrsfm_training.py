@@ -190,6 +190,21 @@ def test_sequence_reconstruction_scores_every_frame_once(overlap):
     np.testing.assert_allclose(unscaled.numpy(), centred, atol=1e-5)
 
 
+def test_a_window_longer_than_the_sequence_is_shortened_to_it():
+    rng = np.random.default_rng(1)
+    S = rng.normal(size=(12, 6, 3))
+    seq = Sequence("short", S[..., :2].copy(), np.ones((12, 6), bool), S)
+    seen = []
+
+    class Oracle(torch.nn.Module):
+        def forward(self, W, mask, with_gpa=None):
+            seen.append(tuple(W.shape))
+            return {"camera_shape": torch.cat([W, torch.zeros_like(W[..., :1])], -1)}
+
+    recon = reconstruct_sequence(Oracle(), seq, 32, frame_signs="none")
+    assert seen == [(1, 12, 6, 2)] and recon["pred"].shape == (12, 6, 3)
+
+
 def test_windows_of_different_point_counts_cannot_train_together():
     a = Sequence("a", np.zeros((40, 5, 2)), np.ones((40, 5), bool))
     b = Sequence("b", np.zeros((40, 6, 2)), np.ones((40, 6), bool))
