@@ -67,8 +67,9 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     subsequences (frames r, r + d, ...), each as above, and the subsequences are then given one
     sign through their neighbouring frames (stitching.chained_residue_signs; ``residue_signs``
     (d,) in the result). d is lowered where the sequence is too short for windows of
-    ``window`` frames d apart, and ``window`` itself where the sequence is shorter than it (the
-    model takes windows of any length).
+    ``window`` frames d apart, or to 1 where one of the subsequences has no observed point;
+    ``window`` itself is shortened where the sequence is shorter than it (the model takes
+    windows of any length).
 
     ``frame_signs`` then gives every frame its own depth sign, without ground truth:
     ``"factorisation"`` (the default) the sign BMM's reconstruction of the same tracks gives it
@@ -82,6 +83,8 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     F = sequence.n_frames
     window = min(window, F)
     dilation = fitting_dilation(F, window, dilation)
+    if not all(sequence.mask[r::dilation].any() for r in range(dilation)):
+        dilation = 1  # a subsequence with nothing observed has no shape to chain a sign through
     if dilation == 1:
         result = _reconstruct_consecutive(model, sequence, window, device, overlap)
         result["residue_signs"] = torch.ones(1, dtype=torch.float64)

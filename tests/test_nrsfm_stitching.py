@@ -142,3 +142,10 @@ def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation
     # a sequence too short for windows of frames d apart is reconstructed with closer frames
     short = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 32, frame_signs="none", dilation=dilation)
     assert short["residue_signs"].shape == (1,) and score(short, seq)["mirrored_fraction"] == 0.0
+
+
+def test_a_dilated_subsequence_with_nothing_observed_falls_back_to_consecutive_frames():
+    seq = _sequence(F=60)
+    seq.mask[1::2] = False  # every odd frame unobserved: the second subsequence at d = 2 is empty
+    recon = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 8, frame_signs="none", dilation=2)
+    assert recon["residue_signs"].shape == (1,) and recon["pred"].shape == (60, 9, 3)
