@@ -149,6 +149,7 @@ def _reconstruct(args) -> None:
     error = result["reprojection_error"]
     print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
           f"(input units), {time.perf_counter() - started:.0f} s")
+    print(result["frame_signs_summary"])
     edges = sequence_edges(sequence)
     if args.csv:
         export.write_csv(args.csv, result["S"], result["mask"])

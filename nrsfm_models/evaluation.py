@@ -107,7 +107,7 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
     its module's: reference_signs.MARGIN, frame_signs.MARGIN)."""
     _check_sign_rule(rule)
     options = {} if margin is None else {"margin": margin}
-    per_frame = torch.ones(result["pred"].shape[0], dtype=torch.float64)
+    per_frame, reference = torch.ones(result["pred"].shape[0], dtype=torch.float64), None
     if rule == "factorisation":
         reference = factorisation_signs(result["pred"], result["mask"], sequence.W, **options)
         if reference is None:
@@ -119,8 +119,27 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
         in_units = result["pred"].double() * result["scale"].double()[:, None, None]
         per_frame = consistent_frame_signs(in_units, result["mask"], **options).signs
     out = stitching.mirror_where(result, per_frame < 0)
-    out["frame_signs"], out["frame_sign_rule"] = per_frame, rule
+    out["frame_signs"], out["frame_sign_rule"], out["frame_sign_reference"] = per_frame, rule, reference
     return out
+
+
+def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> str:
+    """One line on how ``result`` (reconstruct_sequence's) got its per-frame depth signs: the
+    rule, BMM's basis size, convergence and agreement with the model where it was the
+    reference, and why it was not where the rule fell back."""
+    rule, signs = result["frame_sign_rule"], result["frame_signs"]
+    flipped = f"{int((signs < 0).sum())} of {len(signs)} frames flipped"
+    if rule == "none":
+        return "depth signs: the window chain's (--frame-signs none)"
+    if rule == "mean_shape":
+        why = (" (BMM gave no reference: fewer than four points seen in every frame, too few frames, or no basis "
+               "fits)") if requested == "factorisation" else ""
+        return f"depth signs: from the sequence's GPA mean shape{why}; {flipped}"
+    ref = result["frame_sign_reference"]
+    agreement = float(ref.correlation.abs().nanmedian())
+    converged = "converged" if ref.converged else "did NOT converge, so its signs may be wrong (--frame-signs mean_shape)"
+    return (f"depth signs: from BMM on {int(ref.points.sum())} points seen in every frame (K = {ref.K}, {converged}; "
+            f"median |depth correlation| with the model {agreement:.2f}); {flipped}")
 
 
 def _check_sign_rule(rule) -> None:

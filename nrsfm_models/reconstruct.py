@@ -36,12 +36,13 @@ KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid"
 def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1,
                        frame_signs: str = None) -> dict:
     """The reconstruction of every frame of ``sequence`` in its own units (module docstring);
-    ``frame_signs`` the per-frame sign rule (evaluation.reconstruct_sequence; default its)."""
-    from .evaluation import DEFAULT_FRAME_SIGNS, reconstruct_sequence, reprojection
+    ``frame_signs`` the per-frame sign rule (evaluation.reconstruct_sequence; default its),
+    described in one line by ``frame_signs_summary`` (not saved)."""
+    from .evaluation import DEFAULT_FRAME_SIGNS, frame_signs_summary, reconstruct_sequence, reprojection
 
     window = min(window, sequence.n_frames)  # the model takes windows of any length
-    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation,
-                             frame_signs=frame_signs or DEFAULT_FRAME_SIGNS)
+    frame_signs = frame_signs or DEFAULT_FRAME_SIGNS
+    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation, frame_signs=frame_signs)
     mask = sequence.mask
     counts = mask.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -54,7 +55,8 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
     rotations = r["rotation"].double().numpy() if "rotation" in r else np.full((len(S), 3, 3), np.nan)
     return {"S": S, "W": W, "mask": mask, "rotations": rotations,
             "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid,
-            "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"])}
+            "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"]),
+            "frame_signs_summary": frame_signs_summary(r, frame_signs)}
 
 
 def save_reconstruction(path, result: dict, source: str, model: str) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 
 from nrsfm_models import metrics
 from nrsfm_models.data import Sequence
-from nrsfm_models.evaluation import reconstruct_sequence, score
+from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, score
 from nrsfm_models.frame_signs import MIRROR
 from nrsfm_models.reference_signs import factorisation_signs, signs_from_reference
 from test_nrsfm_frame_signs import FrameMirroringOracle, _body, _flip_pattern, _mirror
@@ -140,6 +141,8 @@ def test_reconstruction_takes_each_frames_sign_from_the_factorisation():
     seq = _sequence(S)
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "factorisation"
+    assert re.fullmatch(r"depth signs: from BMM on 12 points seen in every frame \(K = 2, converged; median "
+                        r"\|depth correlation\| with the model 0\.9\d\); 9 of 60 frames flipped", frame_signs_summary(after))
     assert score(after, seq)["mirrored_fraction"] == 0.0
     assert metrics.akhter_error(after["pred"], after["gt"]) < 1e-5
     assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
@@ -153,6 +156,8 @@ def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_through
     seq.mask[np.arange(60), np.arange(60) % 12] = False
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "mean_shape"
+    assert frame_signs_summary(after).startswith("depth signs: from the sequence's GPA mean shape (BMM gave no")
+    assert frame_signs_summary(after, "mean_shape").endswith("mean shape; 9 of 60 frames flipped")
     assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
     with pytest.raises(ValueError, match="frame_signs must be one of"):
         reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, ()), seq, 16, frame_signs=True)

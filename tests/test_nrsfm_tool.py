@@ -222,7 +222,7 @@ def _tracks_with_holes(tmp_path, nan: bool):
 
 
 @pytest.mark.parametrize("nan", [True, False])
-def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan):
+def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan, capsys):
     seq, W, hidden = _tracks_with_holes(tmp_path, nan)
     loaded = load_sequence(tmp_path / "tracks.npz")
     assert np.array_equal(loaded.mask, ~hidden) and np.isfinite(loaded.W).all() and loaded.S is None
@@ -232,6 +232,7 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan):
     assert json.loads((run / "metrics.json").read_text())["reprojection"] == result["reprojection"]
     main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "r.npz"),
           "--csv", str(tmp_path / "r.csv")])
+    assert "depth signs: from the sequence's GPA mean shape (BMM gave no reference" in capsys.readouterr().out
     r = load_reconstruction(tmp_path / "r.npz")
     F, P = seq.mask.shape
     assert r["S"].shape == (F, P, 3) and r["rotations"].shape == (F, 3, 3) and r["reprojection_error"].shape == (F,)
