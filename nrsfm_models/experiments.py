@@ -307,7 +307,7 @@ def score_run(run_dir: Path, sequence: str) -> dict:
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], min(cfg.window, seq.n_frames), dilation=cfg.dilation)[seq.name]
+    return evaluate(model, [seq], cfg.window, dilation=cfg.dilation)[seq.name]
 
 
 def unseen_table(rows: list, steps: int, workers: int, windows: dict) -> str:

@@ -188,8 +188,7 @@ def sign_rules(out_dir: str) -> dict:
         for take, path in takes.items():
             cfg, model = load_run(root / _slug(candidate) / take)
             seq = load_sequence(path)
-            unsigned = reconstruct_sequence(model, seq, min(cfg.window, seq.n_frames), frame_signs="none",
-                                            dilation=cfg.dilation)
+            unsigned = reconstruct_sequence(model, seq, cfg.window, frame_signs="none", dilation=cfg.dilation)
             for name, (rule, margin) in SIGN_RULES.items():
                 errors[name].append(score(with_frame_signs(unsigned, seq, rule, margin), seq)["akhter_error"])
     scores = {name: float(np.mean(e)) for name, e in errors.items()}
@@ -250,7 +249,7 @@ def without_sign_repair(run_dir: Path, sequence: str) -> dict:
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], min(cfg.window, seq.n_frames), frame_signs="none", dilation=cfg.dilation)[seq.name]
+    return evaluate(model, [seq], cfg.window, frame_signs="none", dilation=cfg.dilation)[seq.name]
 
 
 # The ablation with seeds: the paper's two layers, each removed, at a budget that fits

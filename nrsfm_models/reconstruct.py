@@ -40,7 +40,6 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
     described in one line by ``frame_signs_summary`` (not saved)."""
     from .evaluation import DEFAULT_FRAME_SIGNS, frame_signs_summary, reconstruct_sequence, reprojection
 
-    window = min(window, sequence.n_frames)  # the model takes windows of any length
     frame_signs = frame_signs or DEFAULT_FRAME_SIGNS
     r = reconstruct_sequence(model, sequence, window, device, dilation=dilation, frame_signs=frame_signs)
     mask = sequence.mask

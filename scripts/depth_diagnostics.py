@@ -44,7 +44,7 @@ def diagnose(run_dir: str) -> None:
     torch.set_num_threads(1)
     cfg, model = load_run(run_dir)
     seq = load_sequence(cfg.sequence_paths()[0])
-    recon = reconstruct_sequence(model, seq, min(cfg.window, seq.n_frames), dilation=cfg.dilation)
+    recon = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation)
     corr, spread = depth_agreement(recon["pred"], recon["gt"])
     scores = score(recon, seq)
     print(f"{run_dir}: Akhter/Dai {scores['akhter_error']:.4f} (zero depth {zero_depth_error(seq):.4f}), "

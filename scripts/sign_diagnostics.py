@@ -31,7 +31,7 @@ def diagnose(run_dir: str) -> None:
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(cfg.sequence_paths()[0])
-    recon = reconstruct_sequence(model, seq, min(cfg.window, seq.n_frames), frame_signs="none", dilation=cfg.dilation)
+    recon = reconstruct_sequence(model, seq, cfg.window, frame_signs="none", dilation=cfg.dilation)
     in_units = recon["pred"].double() * recon["scale"].double()[:, None, None]
     shipped = consistent_frame_signs(in_units, recon["mask"])
     searched = consistent_frame_signs(in_units, recon["mask"], margin=0.0)
