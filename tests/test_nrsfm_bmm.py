@@ -116,6 +116,18 @@ def test_runs_are_deterministic():
     assert np.array_equal(a.S, b.S) and np.array_equal(a.rotations, b.rotations)
 
 
+def test_equal_tracks_in_another_memory_layout_give_the_same_answer():
+    # what W[:, keep] returns: the same numbers, other strides. BLAS rounds differently there,
+    # and on this slow-camera take the ADMM steps carried it to 1e-2 in S.
+    from nrsfm_models.data.mocap import mocap_sequence
+    from nrsfm_models.resources import sequence_path
+
+    W = mocap_sequence(sequence_path("cmu_mocap_bvh/scaled_131_01.bvh"), every=4, seed=0, degrees_per_frame=1.0).W
+    strided = W[:, np.ones(W.shape[1], bool)]
+    assert np.array_equal(W, strided) and W.strides != strided.strides
+    assert np.array_equal(bmm(W).S, bmm(strided).S)
+
+
 def test_the_default_rank_needs_no_ground_truth_and_finds_the_true_one():
     for K in (1, 2, 3):
         W, _, _ = k_basis_sequence(60, 20, K, seed=K)

@@ -113,7 +113,9 @@ def _tracks(W_or_tracks) -> np.ndarray:
         bad = int((~np.isfinite(W)).sum())
         raise DataError(f"bmm: W_or_tracks has {bad} non-finite value(s); BMM needs every point in every frame "
                         "(complete tracks)")
-    return W
+    # BLAS rounds differently for other memory layouts, and the ADMM steps carry that into the
+    # result (up to 1e-2 on a slow-camera take): one layout keeps equal tracks to one answer
+    return np.ascontiguousarray(W)
 
 
 def _paper_layout(W: np.ndarray) -> np.ndarray:
