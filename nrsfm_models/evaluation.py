@@ -6,7 +6,7 @@ sequence is cut into windows that overlap by half and are given one depth sign, 
 their shared frames without ground truth (stitching.py); each frame is taken from the window
 where it is most central, so every frame is scored exactly once. Then each frame takes the
 depth sign that a whole-sequence factorisation of the same tracks (BMM) gives it
-(reference_signs.py). Where BMM cannot give one (too few points seen in every frame), each
+(reference_signs.py). Where BMM cannot give one (too few points or frames), each
 frame whose mirror image fits the sequence's GPA mean shape clearly better than itself is
 mirrored instead (frame_signs.py). Neither uses ground truth.
 
@@ -73,9 +73,9 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
 
     ``frame_signs`` then gives every frame its own depth sign, without ground truth:
     ``"factorisation"`` (the default) the sign BMM's reconstruction of the same tracks gives it
-    (reference_signs.factorisation_signs; with points missing, BMM sees those observed in
-    every frame), falling back to ``"mean_shape"`` where BMM cannot give one (fewer than four
-    such points, too few frames, tracks no basis fits); ``"mean_shape"`` the sign that makes it fit
+    (reference_signs.factorisation_signs; with points missing, BMM sees each at the model's
+    reprojection, reference_signs.MISSING), falling back to ``"mean_shape"`` where BMM cannot
+    give one (too few points or frames, tracks no basis fits); ``"mean_shape"`` the sign that makes it fit
     the sequence's GPA mean shape (frame_signs.consistent_frame_signs); ``"none"`` the window
     chain's sign. ``frame_signs`` (F,) in the result holds the signs (all +1 for ``"none"``),
     ``frame_sign_rule`` the rule that gave them."""
@@ -101,15 +101,17 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     return with_frame_signs(result, sequence, frame_signs)
 
 
-def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None) -> dict:
+def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None, missing: str = None) -> dict:
     """``result`` (reconstruct_sequence's, with ``frame_signs="none"``) with each frame given
     its depth sign by ``rule`` (reconstruct_sequence); ``margin`` that rule's margin (default
-    its module's: reference_signs.MARGIN, frame_signs.MARGIN)."""
+    its module's: reference_signs.MARGIN, frame_signs.MARGIN); ``missing`` what BMM sees
+    where points are missing (reference_signs.MISSING_POLICIES; default reference_signs.MISSING)."""
     _check_sign_rule(rule)
     options = {} if margin is None else {"margin": margin}
     per_frame, reference = torch.ones(result["pred"].shape[0], dtype=torch.float64), None
     if rule == "factorisation":
-        reference = factorisation_signs(result["pred"], result["mask"], sequence.W, **options)
+        reference = factorisation_signs(result["pred"], result["mask"], sequence.W, missing=missing,
+                                        reprojection=reprojection_in_units(result, sequence), **options)
         if reference is None:
             rule = "mean_shape"
         else:
@@ -123,6 +125,18 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
     return out
 
 
+def reprojection_in_units(result: dict, sequence: Sequence) -> np.ndarray:
+    """(F, P, 2) the model's reprojection of every point (``result``: reconstruct_sequence's) in
+    the units of ``sequence.W``: the window normalisation undone with each frame's scale and
+    visible 2-D centroid (a frame with no visible point keeps centroid 0; BMM centres every
+    frame anyway)."""
+    W = torch.as_tensor(np.asarray(sequence.W), dtype=torch.float64)
+    visible = torch.as_tensor(np.asarray(sequence.mask)).double()
+    centroid = (W * visible[..., None]).sum(1) / visible.sum(1).clamp_min(1.0)[:, None]
+    xy = result["camera_shape"][..., :2].double() * result["scale"].double()[:, None, None]
+    return (xy + centroid[:, None]).numpy()
+
+
 def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> str:
     """One line on how ``result`` (reconstruct_sequence's) got its per-frame depth signs: the
     rule, BMM's basis size, convergence and agreement with the model where it was the
@@ -132,13 +146,19 @@ def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> s
     if rule == "none":
         return "depth signs: the window chain's (--frame-signs none)"
     if rule == "mean_shape":
-        why = (" (BMM gave no reference: fewer than four points seen in every frame, too few frames, or no basis "
-               "fits)") if requested == "factorisation" else ""
+        why = (" (BMM gave no reference: too few points or frames, or no basis fits)"
+               if requested == "factorisation" else "")
         return f"depth signs: from the sequence's GPA mean shape{why}; {flipped}"
     ref = result["frame_sign_reference"]
     agreement = float(ref.correlation.abs().nanmedian())
     converged = "converged" if ref.converged else "did NOT converge, so its signs may be wrong (--frame-signs mean_shape)"
-    return (f"depth signs: from BMM on {int(ref.points.sum())} points seen in every frame (K = {ref.K}, {converged}; "
+    if ref.filled:
+        points = f"{int(ref.points.sum())} points, {ref.filled} missing positions at the model's reprojection"
+    elif ref.missing == "common":
+        points = f"the {int(ref.points.sum())} points seen in every frame"
+    else:
+        points = f"{int(ref.points.sum())} points"
+    return (f"depth signs: from BMM on {points} (K = {ref.K}, {converged}; "
             f"median |depth correlation| with the model {agreement:.2f}); {flipped}")
 
 

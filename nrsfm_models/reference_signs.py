@@ -25,11 +25,18 @@ sequence's mean shape no preference, while BMM's cameras still carry one sign th
 turn. The margin was chosen on the development takes (protocol.SIGN_MARGINS), not on a
 reported sequence.
 
-BMM needs complete tracks: where points are missing it runs on the points observed in every
-frame, and the depths are compared over those. It also needs enough frames and such points
+BMM needs complete tracks. Where points are missing, three policies (``MISSING_POLICIES``):
+``"common"`` runs BMM on the points observed in every frame and compares the depths over
+those; ``"fill"`` gives BMM every point, each missing one at the model's own reprojection of
+it, and compares each frame over the points it observed; ``"common, else fill"`` (the
+default, ``MISSING``) is ``"common"`` where BMM can run on those points and ``"fill"`` where
+it cannot. Occlusion that moves about leaves few or no points seen in every frame, so
+``"common"`` alone often has nothing to run on; but where a group of points stays hidden for
+long, the model's guesses at them mislead BMM's cameras, so observed points come first. The
+choice was made on occluded development takes (protocol.missing_point_rules). BMM also needs enough frames and points
 (baselines/bmm.max_rank), and tracks that some basis of shapes under an orthographic camera
-fits. Where it cannot give a reference, :func:`factorisation_signs` returns None and the caller falls back to the
-GPA-mean repair. BMM is deterministic, so its result is cached per set of tracks: evaluation
+fits. Where it cannot give a reference, :func:`factorisation_signs` returns None and the
+caller falls back to the GPA-mean repair. BMM is deterministic, so its result is cached per set of tracks: evaluation
 during training asks for the same sequence many times.
 """
 from __future__ import annotations
@@ -45,6 +52,8 @@ import torch
 from .stitching import centred_depth
 
 MARGIN = 0.2  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
+MISSING_POLICIES = ("common", "fill", "common, else fill")  # what BMM sees where points are missing (module docstring)
+MISSING = "common, else fill"  # chosen on occluded development takes: protocol.missing_point_rules, docs/results.md
 _CACHE_SIZE = 8
 
 
@@ -54,13 +63,18 @@ class ReferenceSigns:
     (as the model gave it) with the reference's, after the reference's global reflection (NaN
     where a frame has no depth spread or a non-finite point); ``K`` the reference's basis size;
     ``converged`` whether every iterative step of BMM met its tolerance; ``points`` (P,) the
-    points BMM saw and the correlation is taken over (those observed in every frame)."""
+    points BMM saw (all of them when it was given the missing ones, else those observed in
+    every frame); ``missing`` how they were chosen (``"none"``: no point was missing;
+    ``"common"`` or ``"fill"``: the policy as it was applied), ``filled`` how many missing point positions BMM was given at the model's
+    reprojection."""
 
     signs: torch.Tensor
     correlation: torch.Tensor
     K: int
     converged: bool
     points: torch.Tensor
+    missing: str = "none"
+    filled: int = 0
 
 
 _cache: "OrderedDict[str, tuple]" = OrderedDict()
@@ -99,21 +113,26 @@ def reference_shapes(tracks: np.ndarray):
     return entry
 
 
-def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, margin: float = MARGIN) -> tuple:
+def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, margin: float = MARGIN,
+                         mask: torch.Tensor = None) -> tuple:
     """(signs (F,), correlation (F,)): each frame of ``camera_shape`` (F, P, 3) flipped where
     its centred depth correlates with ``reference``'s (F, P, 3; same frames and points, any
     global depth reflection) below ``-margin``, after choosing the reference's reflection that
-    agrees with most of the frames (module docstring)."""
+    agrees with most of the frames (module docstring). With ``mask`` (F, P) each frame's depths
+    are centred and compared over its visible points only."""
     if camera_shape.ndim != 3 or camera_shape.shape[-1] != 3:
         raise ValueError(f"signs_from_reference: camera_shape must have shape (F, P, 3); got "
                          f"{tuple(camera_shape.shape)}")
     if reference.shape != camera_shape.shape:
         raise ValueError(f"signs_from_reference: reference must have camera_shape's shape "
                          f"{tuple(camera_shape.shape)}; got {tuple(reference.shape)}")
+    if mask is not None and tuple(mask.shape) != tuple(camera_shape.shape[:2]):
+        raise ValueError(f"signs_from_reference: mask must have shape (F, P) = {tuple(camera_shape.shape[:2])}; "
+                         f"got {tuple(mask.shape)}")
     if not 0 <= margin < 1:
         raise ValueError(f"signs_from_reference: margin must lie in [0, 1); got {margin}")
-    every = torch.ones(camera_shape.shape[:2])
-    a, b = centred_depth(camera_shape, every), centred_depth(torch.as_tensor(reference), every)
+    seen = torch.ones(camera_shape.shape[:2]) if mask is None else torch.as_tensor(mask).double()
+    a, b = centred_depth(camera_shape, seen), centred_depth(torch.as_tensor(reference), seen)
     correlation = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
     known = torch.isfinite(correlation)
     if correlation[known].sum() < 0:  # BMM's global reflection: the one most frames agree with
@@ -122,26 +141,60 @@ def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, ma
     return signs, correlation
 
 
-def factorisation_signs(camera_shape: torch.Tensor, mask: torch.Tensor, tracks, margin: float = MARGIN):
+def factorisation_signs(camera_shape: torch.Tensor, mask: torch.Tensor, tracks, margin: float = MARGIN,
+                        reprojection=None, missing: str = None):
     """:class:`ReferenceSigns` for a reconstruction ``camera_shape`` (F, P, 3) of the tracks
     ``tracks`` (F, P, 2, the sequence's own image coordinates, frames in temporal order), with
-    BMM as the reference. BMM needs complete tracks, so with points missing (``mask`` (F, P))
-    it runs on the points observed in every frame, and each frame's depth is compared over
-    those points only (``points`` in the result). None where BMM cannot give a reference: too
-    few such points or frames, or tracks no basis fits."""
+    BMM as the reference. Where points are missing (``mask`` (F, P)), ``missing`` (one of
+    MISSING_POLICIES, None: the module's ``MISSING``) decides what BMM sees (module docstring);
+    filling takes ``reprojection`` (F, P, 2: the model's reprojection of every point, in the
+    tracks' units), and without it nothing is filled. None where BMM cannot give a reference:
+    too few points or frames, or tracks no basis fits."""
+    missing = MISSING if missing is None else missing
+    if missing not in MISSING_POLICIES:
+        raise ValueError(f"factorisation_signs: missing must be one of {', '.join(MISSING_POLICIES)}; got {missing!r}")
     tracks = np.asarray(tracks, dtype=np.float64)
     if tracks.shape != tuple(camera_shape.shape[:2]) + (2,):
         raise ValueError(f"factorisation_signs: tracks must have shape (F, P, 2) = "
                          f"{tuple(camera_shape.shape[:2]) + (2,)}; got {tracks.shape}")
-    if tuple(torch.as_tensor(mask).shape) != tracks.shape[:2]:
+    visible = torch.as_tensor(mask).bool()
+    if tuple(visible.shape) != tracks.shape[:2]:
         raise ValueError(f"factorisation_signs: mask must have shape (F, P) = {tracks.shape[:2]}; got "
-                         f"{tuple(torch.as_tensor(mask).shape)}")
-    always = torch.as_tensor(mask).bool().all(0).numpy()
-    if always.sum() < 4:  # BMM's minimum (baselines/bmm.max_rank); fewer are planar anyway
+                         f"{tuple(visible.shape)}")
+    if reprojection is not None:
+        reprojection = np.asarray(reprojection, dtype=np.float64)
+        if reprojection.shape != tracks.shape:
+            raise ValueError(f"factorisation_signs: reprojection must have the tracks' shape {tracks.shape}; got "
+                             f"{reprojection.shape}")
+    if missing != "fill" or bool(visible.all()):
+        result = _on_common_points(camera_shape, visible, tracks, margin)
+        if result is not None or missing == "common" or bool(visible.all()):
+            return result
+    if reprojection is None:
         return None
-    reference = reference_shapes(tracks[:, always])
+    return _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin)
+
+
+def _on_common_points(camera_shape, visible, tracks, margin):
+    """BMM on the points observed in every frame, compared over those (None: BMM cannot run)."""
+    points = visible.all(0)
+    if points.sum() < 4:  # BMM's minimum (baselines/bmm.max_rank); fewer are planar anyway
+        return None
+    reference = reference_shapes(tracks[:, points.numpy()])
     if reference is None:
         return None
     S, K, converged = reference
-    signs, correlation = signs_from_reference(camera_shape[:, torch.as_tensor(always)], torch.as_tensor(S), margin)
-    return ReferenceSigns(signs, correlation, K, converged, torch.as_tensor(always))
+    signs, correlation = signs_from_reference(camera_shape[:, points], torch.as_tensor(S), margin)
+    return ReferenceSigns(signs, correlation, K, converged, points, "none" if bool(visible.all()) else "common", 0)
+
+
+def _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin):
+    """BMM on every point, each missing one at ``reprojection``; each frame compared over its
+    visible points (None: BMM cannot run)."""
+    reference = reference_shapes(np.where(visible.numpy()[..., None], tracks, reprojection))
+    if reference is None:
+        return None
+    S, K, converged = reference
+    signs, correlation = signs_from_reference(camera_shape, torch.as_tensor(S), margin, visible)
+    points = torch.ones(tracks.shape[1], dtype=torch.bool)
+    return ReferenceSigns(signs, correlation, K, converged, points, "fill", int((~visible).sum()))

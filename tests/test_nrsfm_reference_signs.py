@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from nrsfm_models import metrics
 from nrsfm_models.data import Sequence
-from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, score
+from nrsfm_models.data.occlusion import occluded
+from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, reprojection_in_units, score
 from nrsfm_models.frame_signs import MIRROR
 from nrsfm_models.reference_signs import factorisation_signs, signs_from_reference
 from test_nrsfm_frame_signs import FrameMirroringOracle, _body, _flip_pattern, _mirror
@@ -86,8 +87,50 @@ def test_with_points_missing_the_points_seen_in_every_frame_decide():
     given_shapes = _mirror(S, flip).clone()
     given_shapes[mask == 0] = float("nan")
     result = factorisation_signs(given_shapes, mask, tracks)
+    assert result.missing == "common" and result.filled == 0
     assert torch.equal(result.points, mask.bool().all(0)) and int(result.points.sum()) == S.shape[1] - 2
     assert torch.equal(result.signs < 0, torch.as_tensor(flip))
+
+
+def test_where_every_point_is_missing_somewhere_the_filled_tracks_decide():
+    # moving occlusion leaves no point seen in every frame: BMM gets each missing point at the
+    # model's reprojection (here the true one) and each frame is compared over its visible points
+    S = _body()
+    flip = _flip_pattern(len(S), [(12, 10), (40, 5)])
+    mask = torch.ones(S.shape[:2])
+    mask[torch.arange(60), torch.arange(60) % 12] = 0
+    tracks = _tracks(S)
+    tracks[mask == 0] = 0.0
+    given_shapes = _mirror(S, flip)
+    for missing in ("fill", "common, else fill"):
+        result = factorisation_signs(given_shapes, mask, tracks, reprojection=_tracks(S), missing=missing)
+        assert result.missing == "fill" and result.filled == 60 and bool(result.points.all())
+        assert torch.equal(result.signs < 0, torch.as_tensor(flip))
+    assert factorisation_signs(given_shapes, mask, tracks, reprojection=_tracks(S), missing="common") is None
+    assert factorisation_signs(given_shapes, mask, tracks) is None  # no reprojection: nothing to fill with
+
+
+def test_points_seen_in_every_frame_come_before_filled_ones():
+    S = _body()
+    mask = torch.ones(S.shape[:2])
+    mask[10:40, :3] = 0  # a group hidden for long: the other nine points are seen throughout
+    misleading = _tracks(S) + 5.0  # a model's wild guesses at the hidden points
+    by_default = factorisation_signs(S, mask, _tracks(S), reprojection=misleading)
+    assert by_default.missing == "common" and int(by_default.points.sum()) == 9 and by_default.filled == 0
+    filled = factorisation_signs(S, mask, _tracks(S), reprojection=misleading, missing="fill")
+    assert filled.missing == "fill" and filled.filled == 90
+    complete = factorisation_signs(S, torch.ones(S.shape[:2]), _tracks(S), reprojection=misleading, missing="fill")
+    assert complete.missing == "none" and complete.filled == 0
+
+
+def test_filling_never_touches_a_visible_point():
+    S = _body()
+    mask = torch.ones(S.shape[:2])
+    mask[5:9, 3] = 0
+    wrong_everywhere_visible = _tracks(S) + 100.0 * (mask[..., None] > 0).numpy()
+    a = factorisation_signs(S, mask, _tracks(S), reprojection=wrong_everywhere_visible, missing="fill")
+    b = factorisation_signs(S, mask, _tracks(S), reprojection=_tracks(S), missing="fill")
+    assert torch.equal(a.signs, b.signs) and torch.allclose(a.correlation, b.correlation, equal_nan=True)
 
 
 def test_no_reference_where_bmm_cannot_run():
@@ -129,6 +172,12 @@ def test_bad_input_names_the_argument(args, message):
         factorisation_signs(torch.zeros(5, 4, 3), torch.ones(5, 4), np.zeros((5, 4, 3)))
     with pytest.raises(ValueError, match="mask must have shape"):
         factorisation_signs(torch.zeros(5, 4, 3), torch.ones(5, 3), np.zeros((5, 4, 2)))
+    with pytest.raises(ValueError, match="missing must be one of"):
+        factorisation_signs(torch.zeros(5, 4, 3), torch.ones(5, 4), np.zeros((5, 4, 2)), missing="drop")
+    with pytest.raises(ValueError, match="reprojection must have"):
+        factorisation_signs(torch.zeros(5, 4, 3), torch.zeros(5, 4), np.zeros((5, 4, 2)), reprojection=np.zeros((5, 4)))
+    with pytest.raises(ValueError, match="mask must have shape"):
+        signs_from_reference(torch.zeros(5, 4, 3), torch.zeros(5, 4, 3), mask=torch.ones(5, 3))
 
 
 def _sequence(S):
@@ -141,7 +190,7 @@ def test_reconstruction_takes_each_frames_sign_from_the_factorisation():
     seq = _sequence(S)
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "factorisation"
-    assert re.fullmatch(r"depth signs: from BMM on 12 points seen in every frame \(K = 2, converged; median "
+    assert re.fullmatch(r"depth signs: from BMM on 12 points \(K = 2, converged; median "
                         r"\|depth correlation\| with the model 0\.9\d\); 9 of 60 frames flipped", frame_signs_summary(after))
     assert score(after, seq)["mirrored_fraction"] == 0.0
     assert metrics.akhter_error(after["pred"], after["gt"]) < 1e-5
@@ -150,7 +199,9 @@ def test_reconstruction_takes_each_frames_sign_from_the_factorisation():
     assert torch.allclose(torch.linalg.det(after["rotation"]), torch.ones(60))
 
 
-def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_throughout():
+def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_throughout(monkeypatch):
+    # with BMM restricted to the points seen in every frame, moving occlusion leaves it nothing
+    monkeypatch.setattr(importlib.import_module("nrsfm_models.reference_signs"), "MISSING", "common")
     S = _body()
     seq = _sequence(S)
     seq.mask[np.arange(60), np.arange(60) % 12] = False
@@ -161,3 +212,58 @@ def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_through
     assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
     with pytest.raises(ValueError, match="frame_signs must be one of"):
         reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, ()), seq, 16, frame_signs=True)
+
+
+class SeeingOracle(FrameMirroringOracle):
+    """FrameMirroringOracle that also knows where the hidden points are: each window's ground
+    truth, normalised as the windows are (visible centroid, window scale), for every point."""
+
+    def __init__(self, sequence, window, stride, frames):
+        super().__init__(sequence, window, stride, frames)
+        from nrsfm_models import stitching
+        from nrsfm_models.data import windows_at
+
+        starts = stitching.window_starts(sequence.n_frames, window, stride)
+        scale = windows_at(sequence, window, starts).scale
+        for i, start in enumerate(starts):
+            S, seen = sequence.S[start:start + window], sequence.mask[start:start + window, :, None]
+            centroid = (S * seen).sum(1, keepdims=True) / seen.sum(1, keepdims=True)
+            truth = torch.as_tensor((S - centroid) / float(scale[i]), dtype=self.truth.dtype)
+            mirrored = [f - start for f in frames if start <= f < start + window]
+            truth[mirrored, :, 2] *= -1
+            self.truth[i] = truth
+
+
+@pytest.mark.parametrize("pattern", ["random10", "block"])
+def test_an_occluded_sequence_takes_its_signs_from_bmm_on_the_filled_tracks(pattern):
+    S = _body()
+    seq = occluded(_sequence(S), pattern)
+    assert not seq.mask.all(0).all()
+    model = SeeingOracle(seq, 16, 8, set(range(20, 29)))
+    after = reconstruct_sequence(model, seq, 16)
+    # undoing the windows' normalisation must give back the true tracks, hidden points included
+    assert np.allclose(reprojection_in_units(after, seq), _tracks(S), atol=1e-6)
+    hidden = int((~seq.mask).sum())
+    assert after["frame_sign_rule"] == "factorisation"
+    if pattern == "block":  # half the points stay seen throughout: BMM runs on those
+        assert "from BMM on the 6 points seen in every frame" in frame_signs_summary(after)
+    else:  # none is: the hidden ones are filled in
+        assert f"{hidden} missing positions at the model's reprojection" in frame_signs_summary(after)
+    assert score(after, seq)["mirrored_fraction"] == 0.0
+
+
+@pytest.mark.parametrize("missing", ["common", "fill", "common, else fill"])
+def test_a_missing_point_policy_reaches_the_fallback_too(missing):
+    # the policy belongs to the factorisation: the mean-shape rule, asked for directly or as the
+    # fallback where BMM gives nothing, must not trip over it
+    from nrsfm_models.evaluation import with_frame_signs
+
+    S = _body()
+    seq = _sequence(S)
+    seq.mask[np.arange(60), np.arange(60) % 12] = False
+    unsigned = reconstruct_sequence(SeeingOracle(seq, 16, 8, set(range(20, 29))), seq, 16, frame_signs="none")
+    direct = with_frame_signs(unsigned, seq, "mean_shape", missing=missing)
+    assert direct["frame_sign_rule"] == "mean_shape"
+    via = with_frame_signs(unsigned, seq, "factorisation", missing=missing)
+    assert via["frame_sign_rule"] == ("mean_shape" if missing == "common" else "factorisation")
+    assert torch.equal(via["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))

@@ -232,7 +232,10 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan, 
     assert json.loads((run / "metrics.json").read_text())["reprojection"] == result["reprojection"]
     main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "r.npz"),
           "--csv", str(tmp_path / "r.csv")])
-    assert "depth signs: from the sequence's GPA mean shape (BMM gave no reference" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    hidden_count = int(hidden.sum())
+    assert f"depth signs: from BMM on 41 points, {hidden_count} missing positions at the model's reprojection" in printed.out
+    assert "warning" not in printed.err  # trained on these very tracks, gaps included
     r = load_reconstruction(tmp_path / "r.npz")
     F, P = seq.mask.shape
     assert r["S"].shape == (F, P, 3) and r["rotations"].shape == (F, 3, 3) and r["reprojection_error"].shape == (F,)
@@ -245,8 +248,8 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan, 
     assert (r["reprojection_error"] > 0).all() and np.isfinite(r["reprojection_error"]).all()
     rows = list(csv.DictReader((tmp_path / "r.csv").open()))
     assert len(rows) == F * P and float(rows[1]["Z"]) == pytest.approx(r["S"][0, 1, 2])
-    # with points missing BMM cannot run: the signs come from the sequence's mean shape
-    assert str(r["frame_sign_rule"]) == "mean_shape" and r["frame_signs"].shape == (F,)
+    # no point is seen in every frame: BMM sees the missing ones at the model's reprojection
+    assert str(r["frame_sign_rule"]) == "factorisation" and r["frame_signs"].shape == (F,)
     main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "none.npz"),
           "--frame-signs", "none"])
     unsigned = load_reconstruction(tmp_path / "none.npz")
