@@ -19,6 +19,10 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
    of ``SIGN_MARGINS``); the lowest mean Akhter/Dai error over all development runs (ties to
    the earlier rule) is the evaluation's default (evaluation.reconstruct_sequence,
    reference_signs.MARGIN). These rules came in session 8, after the report had been seen.
+   **Missing points** (``missing_point_rules``): the defaults trained on the development takes
+   with points hidden (data/occlusion.py), each run re-scored with each of ``MISSING_RULES``;
+   the lowest mean mirrored fraction decides what BMM sees where points are missing
+   (reference_signs.MISSING). Added in session 9; the Akhter sequences have no missing points.
 5. **Report** (``report``): the defaults, with no per-sequence change, on each of the five
    Akhter sequences with seeds 0, 1, 2: mean ± std, beside Dai et al.'s published BMM, our
    BMM measured on the same tracks in the same run, and the zero-depth floor.
@@ -66,6 +70,16 @@ SIGN_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
 # The rule the last `nrsfm results` run chose (docs/results.md); the evaluation's default is it,
 # and a test checks that the two agree.
 CHOSEN_SIGN_RULE = "factorisation signs, margin 0.2"
+# What BMM sees where points are missing (reference_signs.MISSING_POLICIES), chosen on the
+# development takes with points hidden (data/occlusion.py); name: (frame_signs, missing policy)
+MISSING_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
+                 "factorisation, points seen in every frame": ("factorisation", "common"),
+                 "factorisation, missing points at the model's reprojection": ("factorisation", "fill"),
+                 # added after the two above had been scored on these runs: their failures were
+                 # in different takes (fill on long-hidden groups, common where none is seen throughout)
+                 "factorisation, points seen in every frame, else filled": ("factorisation", "common, else fill")}
+# The rule the last `nrsfm results` run chose; reference_signs.MISSING is it, and a test checks it.
+CHOSEN_MISSING_RULE = "factorisation, points seen in every frame, else filled"
 
 
 def dev_sequences(folder: Path) -> dict:
@@ -200,6 +214,74 @@ def sign_rules(out_dir: str) -> dict:
     for name, e in errors.items():
         mark = "**" if name == chosen else ""
         lines.append(f"| {mark}{name}{mark} | {mark}{scores[name]:.4f}{mark} | {max(e):.4f} |")
+    lines += ["", f"Chosen by the rule: **{chosen}**. The evaluation's default "
+              + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it.")]
+    return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}
+
+
+def occluded_dev_sequences(folder: Path) -> dict:
+    """{(take, pattern): .npz path}: each development take with the points of each occlusion
+    pattern (data/occlusion.py, seed 0) hidden, written into ``folder``."""
+    from .data.occlusion import OCCLUSIONS, occluded
+    from .data.tracks import load_sequence
+
+    paths = {}
+    for take, path in dev_sequences(folder).items():
+        for pattern in OCCLUSIONS:
+            target = folder / f"{take}_{pattern}.npz"
+            if not target.is_file():
+                seq = occluded(load_sequence(path), pattern)
+                atomic.save_npz(target, W=seq.W, mask=seq.mask, S=seq.S)
+            paths[(take, pattern)] = str(target)
+    return paths
+
+
+def default_missing_rule() -> str:
+    """The MISSING_RULES entry that the evaluation uses by default now."""
+    from . import reference_signs
+    from .evaluation import DEFAULT_FRAME_SIGNS as rule
+
+    policy = reference_signs.MISSING if rule == "factorisation" else None
+    return next(name for name, value in MISSING_RULES.items() if value == (rule, policy))
+
+
+def missing_point_rules(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
+    """The TrainConfig defaults trained (seed 0) on every development take with points hidden
+    (``occluded_dev_sequences``), each run re-scored with each of MISSING_RULES; returns
+    ``table``, ``scores`` {rule: mean mirrored fraction over the runs}, ``chosen`` and
+    ``default_matches``. The mirrored fraction decides: the Akhter/Dai metric has no notion of
+    missing points, and the per-frame e3D does not see a frame's sign."""
+    from .evaluation import reconstruct_sequence, score, with_frame_signs
+    from .experiments import run_all
+    from .training import load_run, load_sequence
+
+    root = Path(out_dir)
+    takes = occluded_dev_sequences(root / "data")
+    folders = {key: root / "occluded" / f"{key[0]}_{key[1]}" for key in takes}
+    jobs = [({"seed": 0}, path, steps, folders[key]) for key, path in takes.items()]
+    print(f"missing points: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
+    run_all(jobs, workers, reuse=True)
+    mirrored = {name: {} for name in MISSING_RULES}
+    for key, path in takes.items():
+        cfg, model = load_run(folders[key])
+        seq = load_sequence(path)
+        unsigned = reconstruct_sequence(model, seq, cfg.window, frame_signs="none", dilation=cfg.dilation)
+        for name, (rule, policy) in MISSING_RULES.items():
+            mirrored[name][key] = score(with_frame_signs(unsigned, seq, rule, missing=policy), seq)["mirrored_fraction"]
+    scores = {name: float(np.mean(list(m.values()))) for name, m in mirrored.items()}
+    chosen = min(MISSING_RULES, key=lambda name: (scores[name], list(MISSING_RULES).index(name)))
+    default = default_missing_rule()
+    header = " | ".join(f"{take}, {pattern}" for take, pattern in takes)
+    lines = [f"The TrainConfig defaults trained ({steps} steps, seed 0) on each development take with points hidden "
+             "(`data/occlusion.py`: random10, each point of each frame hidden with probability 0.1; block, a quarter "
+             "of the points hidden over the middle half of the frames and another quarter over the first half), "
+             "each run re-scored with each rule for the per-frame depth sign. Mirrored fraction (the Akhter/Dai "
+             "metric has no notion of missing points); none uses ground truth.", "",
+             f"| rule | {header} | mean |", "|---|" + "---:|" * (len(takes) + 1)]
+    for name, per in mirrored.items():
+        mark = "**" if name == chosen else ""
+        lines.append(f"| {mark}{name}{mark} | " + " | ".join(f"{v:.3f}" for v in per.values())
+                     + f" | {mark}{scores[name]:.3f}{mark} |")
     lines += ["", f"Chosen by the rule: **{chosen}**. The evaluation's default "
               + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it.")]
     return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}

@@ -181,3 +181,44 @@ def test_sign_rules_rescore_every_development_run_and_take_the_lowest_mean(monke
     assert len(loaded) == len(protocol.DEV_CANDIDATES) * len(protocol.DEV_TAKES)
     assert result["chosen"] == names[2] and f"**{names[2]}**" in result["table"]
     assert result["default_matches"] == (names[2] == protocol.CHOSEN_SIGN_RULE)
+
+
+def test_the_evaluations_missing_point_policy_is_the_one_the_rule_chose():
+    # protocol.CHOSEN_MISSING_RULE records the last `nrsfm results` run's winner among MISSING_RULES
+    assert protocol.CHOSEN_MISSING_RULE in protocol.MISSING_RULES
+    assert protocol.default_missing_rule() == protocol.CHOSEN_MISSING_RULE
+
+
+def test_occluded_development_takes_hide_points_of_the_takes_and_keep_the_truth(tmp_path):
+    from nrsfm_models.data.occlusion import OCCLUSIONS
+
+    paths = protocol.occluded_dev_sequences(tmp_path)
+    assert set(paths) == {(take, p) for take in protocol.DEV_TAKES for p in OCCLUSIONS}
+    whole = protocol.dev_sequences(tmp_path)
+    for (take, pattern), path in paths.items():
+        seq, full = load_sequence(path), load_sequence(whole[take])
+        assert 0 < (~seq.mask).mean() < 0.3 and not seq.mask.all(0).all()
+        np.testing.assert_array_equal(seq.W[seq.mask], full.W[seq.mask])
+        np.testing.assert_array_equal(seq.S, full.S)
+
+
+def test_missing_point_rules_train_each_occluded_take_and_take_the_lowest_mean(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from nrsfm_models import evaluation, training
+
+    names = list(protocol.MISSING_RULES)
+    mirrored_of = {value: 0.3 + 0.01 * i for i, value in enumerate(protocol.MISSING_RULES.values())}
+    mirrored_of[protocol.MISSING_RULES[names[1]]] = 0.05
+    trained = []
+    monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse: trained.extend(jobs) or [])
+    monkeypatch.setattr(training, "load_run", lambda run_dir: (SimpleNamespace(window=32, dilation=1), None))
+    monkeypatch.setattr(evaluation, "reconstruct_sequence", lambda model, seq, window, frame_signs, dilation: {})
+    monkeypatch.setattr(evaluation, "with_frame_signs",
+                        lambda recon, seq, rule, missing: {"rule": (rule, missing)})
+    monkeypatch.setattr(evaluation, "score", lambda recon, seq: {"mirrored_fraction": mirrored_of[recon["rule"]]})
+    result = protocol.missing_point_rules(str(tmp_path))
+    _well_formed(result["table"])
+    assert len(trained) == 2 * len(protocol.DEV_TAKES) and all(job[0] == {"seed": 0} for job in trained)
+    assert result["chosen"] == names[1] and f"**{names[1]}**" in result["table"]
+    assert result["default_matches"] == (names[1] == protocol.CHOSEN_MISSING_RULE)
