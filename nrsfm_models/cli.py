@@ -17,7 +17,7 @@
   unseen   the paper's "all" and "unseen" rows (Table 2): Akhter leave-one-out, CMU 131_01 -> 131_02
   results  the accuracy protocol (protocol.py: the default configuration chosen on development
            data, then three seeds on the Akhter sequences against BMM and zero depth) and the
-           seeded ablation, written to docs/results.md (about 2 hours on 2 cores; finished
+           seeded ablation, written to docs/results.md (about 2.3 hours on 2 cores; finished
            runs in --out-dir are reused)
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
@@ -118,7 +118,7 @@ def _reconstruct(args) -> None:
 
     from . import export
     from .plots import sequence_edges
-    from .reconstruct import auto_window, reconstruct_tracks, save_reconstruction
+    from .reconstruct import auto_window, missing_points_warning, reconstruct_tracks, save_reconstruction
     from .training import load_run, load_sequence, train
 
     out = Path(args.out)
@@ -143,6 +143,9 @@ def _reconstruct(args) -> None:
     cfg, model = load_run(run_dir)
     if model.predictor.n_points != sequence.n_points:
         raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has {sequence.n_points}")
+    warning = missing_points_warning(cfg, sequence) if args.model else None
+    if warning:
+        print(warning, file=sys.stderr)
     result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_reconstruction(out, result, args.tracks, run_dir)

@@ -16,8 +16,10 @@ The output ``.npz`` holds (F frames, P points):
   model's own reprojection of it
 - ``scale`` (F,), ``centroid`` (F, 2) the normalisation that was undone
 - ``frame_signs`` (F,) the depth sign each frame was given after the window chain, and
-  ``frame_sign_rule`` the rule that gave them (``factorisation``: from BMM on the same tracks;
-  ``mean_shape``: from the sequence's GPA mean, where BMM cannot run; ``none``)
+  ``frame_sign_rule`` the rule that gave them (``factorisation``: from BMM on the same tracks,
+  with points missing on those seen in every frame or else with the missing ones at the model's
+  reprojection, reference_signs.MISSING; ``mean_shape``: from the sequence's GPA mean, where
+  BMM cannot run; ``none``)
 - ``source``, ``model`` the input file and the run folder that made it
 """
 from __future__ import annotations
@@ -77,6 +79,29 @@ def auto_window(cfg, n_frames: int):
     if n_frames >= cfg.window:
         return cfg
     return replace(cfg, window=n_frames, stride=max(1, min(cfg.stride, n_frames // 4)))
+
+
+def missing_points_warning(cfg, sequence: Sequence):
+    """A warning (str) where ``sequence`` has missing points but every sequence the run of
+    ``cfg`` was trained on had none, else None. Such a model never saw a missing point: its
+    input then lies outside what it learned, and its frames go wrong silently (docs/results.md,
+    "Where points are missing": pickup's e3D (orthogonal) 0.023 on its complete tracks, 0.14
+    with a tenth of the points hidden at random, 5.1 with two groups hidden for long). Training on the tracks themselves, with their gaps, does not have
+    this problem. A training sequence that cannot be read back is taken to have had gaps."""
+    from .training import load_sequence
+
+    hidden = float((~sequence.mask).mean())
+    if hidden == 0.0:
+        return None
+    for path in cfg.sequence_paths():
+        try:
+            if not load_sequence(path).mask.all():
+                return None
+        except Exception:  # moved or deleted since training: nothing to say
+            return None
+    return (f"warning: {hidden:.1%} of this sequence's points are missing, but the model was trained on tracks with "
+            "every point observed: its reconstruction of frames with missing points can be far off. Train on these "
+            "tracks instead (nrsfm reconstruct without --model).")
 
 
 def scored(result: dict, sequence_with_truth: Sequence) -> dict:

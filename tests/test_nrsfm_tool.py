@@ -5,6 +5,7 @@ import csv
 import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -255,6 +256,18 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan, 
     unsigned = load_reconstruction(tmp_path / "none.npz")
     assert str(unsigned["frame_sign_rule"]) == "none" and (unsigned["frame_signs"] == 1).all()
     main(["eval", str(run), "--no-plots", "--sequence", str(tmp_path / "tracks.npz")])  # no traceback, a row
+
+
+def test_a_model_that_never_saw_a_missing_point_warns_on_tracks_with_gaps(tmp_path, capsys):
+    _tracks_with_holes(tmp_path, nan=True)
+    run = tmp_path / "run"
+    train(TrainConfig(**{**TINY, "steps": 2, "sequence": "akhter_yoga"}, out_dir=str(run)), progress=False)
+    main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "r.npz")])
+    err = capsys.readouterr().err
+    assert re.search(r"warning: 10\.\d% of this sequence's points are missing, but the model was trained on tracks "
+                     r"with every point observed", err)
+    main(["reconstruct", "akhter_yoga", "--model", str(run), "--out", str(tmp_path / "whole.npz")])
+    assert "warning" not in capsys.readouterr().err
 
 
 def math_finite(x) -> bool:
