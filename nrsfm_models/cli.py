@@ -101,8 +101,14 @@ def _eval(args) -> None:
     from .evaluation import report
     from .training import load_run, load_sequence, write_plots
 
+    from .reconstruct import missing_points_warning
+
     cfg, model = load_run(args.run)
     sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]
+    for seq in sequences if args.sequence else ():
+        warning = missing_points_warning(cfg, seq)
+        if warning:
+            print(f"{seq.name}: {warning}", file=sys.stderr)
     result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)), dilation=cfg.dilation,
                     frame_signs=args.frame_signs)
     out = Path(args.out or args.run)
@@ -152,7 +158,7 @@ def _reconstruct(args) -> None:
     error = result["reprojection_error"]
     print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
           f"(input units), {time.perf_counter() - started:.0f} s")
-    print(result["frame_signs_summary"])
+    print(str(result["frame_signs_summary"]))
     edges = sequence_edges(sequence)
     if args.csv:
         export.write_csv(args.csv, result["S"], result["mask"])

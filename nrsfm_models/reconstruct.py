@@ -19,7 +19,10 @@ The output ``.npz`` holds (F frames, P points):
   ``frame_sign_rule`` the rule that gave them (``factorisation``: from BMM on the same tracks,
   with points missing on those seen in every frame or else with the missing ones at the model's
   reprojection, reference_signs.MISSING; ``mean_shape``: from the sequence's GPA mean, where
-  BMM cannot run; ``none``)
+  BMM cannot run; ``none``); ``frame_sign_correlation`` (F,) where BMM gave them, each frame's
+  depth correlation with BMM's before its sign was set (near 0: BMM barely tells the two signs
+  apart there, and the frame kept the window chain's; NaN otherwise); ``frame_signs_summary``
+  the one line ``nrsfm reconstruct`` prints about them
 - ``source``, ``model`` the input file and the run folder that made it
 """
 from __future__ import annotations
@@ -32,14 +35,15 @@ from . import atomic
 from .data import Sequence
 from .errors import ConfigError
 
-KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid", "frame_signs", "frame_sign_rule")
+KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid", "frame_signs", "frame_sign_rule",
+        "frame_sign_correlation", "frame_signs_summary")
 
 
 def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1,
                        frame_signs: str = None) -> dict:
     """The reconstruction of every frame of ``sequence`` in its own units (module docstring);
     ``frame_signs`` the per-frame sign rule (evaluation.reconstruct_sequence; default its),
-    described in one line by ``frame_signs_summary`` (not saved)."""
+    described in one line by ``frame_signs_summary``."""
     from .evaluation import DEFAULT_FRAME_SIGNS, frame_signs_summary, reconstruct_sequence, reprojection
 
     frame_signs = frame_signs or DEFAULT_FRAME_SIGNS
@@ -54,10 +58,12 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
     S[mask] = np.concatenate([sequence.W[mask], S[mask][:, 2:]], 1)  # exact input xy, no float32 round trip
     W = np.where(mask[..., None], sequence.W, np.nan)
     rotations = r["rotation"].double().numpy() if "rotation" in r else np.full((len(S), 3, 3), np.nan)
+    reference = r["frame_sign_reference"]
+    correlation = np.full(len(S), np.nan) if reference is None else reference.correlation.double().numpy()
     return {"S": S, "W": W, "mask": mask, "rotations": rotations,
             "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid,
             "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"]),
-            "frame_signs_summary": frame_signs_summary(r, frame_signs)}
+            "frame_sign_correlation": correlation, "frame_signs_summary": np.array(frame_signs_summary(r, frame_signs))}
 
 
 def save_reconstruction(path, result: dict, source: str, model: str) -> None:

@@ -251,10 +251,14 @@ def test_missing_points_train_and_reconstruct_in_the_input_units(tmp_path, nan, 
     assert len(rows) == F * P and float(rows[1]["Z"]) == pytest.approx(r["S"][0, 1, 2])
     # no point is seen in every frame: BMM sees the missing ones at the model's reprojection
     assert str(r["frame_sign_rule"]) == "factorisation" and r["frame_signs"].shape == (F,)
+    correlation = r["frame_sign_correlation"]
+    assert correlation.shape == (F,) and np.isfinite(correlation).mean() > 0.9 and (np.abs(correlation) <= 1 + 1e-9).all()
+    assert str(r["frame_signs_summary"]).startswith("depth signs: from BMM on 41 points")
     main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(run), "--out", str(tmp_path / "none.npz"),
           "--frame-signs", "none"])
     unsigned = load_reconstruction(tmp_path / "none.npz")
     assert str(unsigned["frame_sign_rule"]) == "none" and (unsigned["frame_signs"] == 1).all()
+    assert np.isnan(unsigned["frame_sign_correlation"]).all()
     main(["eval", str(run), "--no-plots", "--sequence", str(tmp_path / "tracks.npz")])  # no traceback, a row
 
 
@@ -268,6 +272,8 @@ def test_a_model_that_never_saw_a_missing_point_warns_on_tracks_with_gaps(tmp_pa
                      r"with every point observed", err)
     main(["reconstruct", "akhter_yoga", "--model", str(run), "--out", str(tmp_path / "whole.npz")])
     assert "warning" not in capsys.readouterr().err
+    main(["eval", str(run), "--no-plots", "--sequence", str(tmp_path / "tracks.npz")])
+    assert "tracks: warning: 10." in capsys.readouterr().err
 
 
 def math_finite(x) -> bool:
