@@ -35,6 +35,9 @@ class TrainConfig:
     stride: int = 8
     dilation: int = 1  # frames of a window this many apart (data/windows.py)
     augment_inplane: float = 0.0  # C3DPO's in-plane rotation augmentation: max angle, radians
+    # each visible point of each training window hidden with this probability (0: off), for a
+    # model that will meet tracks with gaps it was not trained on (docs/results.md)
+    hide_points: float = 0.0
     # optimisation
     steps: int = 3000
     batch: int = 16  # windows per step, over all processes together
@@ -84,6 +87,7 @@ FIELD_HELP = {
     "window": "frames per training window", "stride": "frames between window starts",
     "dilation": "frames of a window this many apart (1: consecutive; lowered for short sequences)",
     "augment_inplane": "max in-plane rotation augmentation, radians (C3DPO)",
+    "hide_points": "probability of hiding each visible point of a training window (0: off)",
     "steps": "training steps", "batch": "windows per step (over all processes)", "lr": "Adam learning rate",
     "lr_milestones": "fractions of the run where lr *= lr_gamma", "lr_gamma": "lr decay factor",
     "weight_decay": "Adam weight decay", "seed": "random seed (same seed, same run on CPU)",
@@ -116,6 +120,8 @@ def _check(cfg, name: str):
         return None if _is_int(v) and v >= 1 else f"{name} must be a positive integer (got {v!r})"
     if name in ("seed", "eval_every", "checkpoint_every"):
         return None if _is_int(v) and v >= 0 else f"{name} must be an integer >= 0 (got {v!r})"
+    if name == "hide_points":
+        return None if _is_number(v) and 0 <= v < 1 else f"hide_points must be a probability in [0, 1) (got {v!r})"
     if name in ("lr", "lr_gamma"):
         return None if _is_number(v) and v > 0 else f"{name} must be a number > 0 (got {v!r})"
     if name in ("augment_inplane", "weight_decay", "alpha", "beta", "mean_loss_weight", "checkpoint_seconds"):
@@ -150,7 +156,7 @@ def help_text() -> str:
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 # Keys added after run folders had been saved, with the value every run saved before them used.
 # A saved run's config.json lacks them, and must not pick up today's default instead.
-ADDED_LATER = {"dilation": 1}
+ADDED_LATER = {"dilation": 1, "hide_points": 0.0}
 
 
 def saved_run_values(values: dict) -> dict:

@@ -81,12 +81,26 @@ def rotate_inplane(W: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     return torch.stack((c * x - s * y, s * x + c * y), -1)
 
 
+def hide_points(W: torch.Tensor, mask: torch.Tensor, probability: float, generator: torch.Generator) -> tuple:
+    """(W, mask) of (N, F, P, 2) windows with each visible point hidden with ``probability``,
+    and the windows normalised again over the points left (each frame centred on its visible
+    centroid, each window's visible RMS 1: data/windows.py), as a window with those gaps in
+    the data would be."""
+    mask = mask * (torch.rand(mask.shape, generator=generator, dtype=mask.dtype) >= probability)
+    m = mask[..., None]
+    centred = (W - (W * m).sum(-2, keepdim=True) / m.sum(-2, keepdim=True).clamp_min(1.0)) * m
+    rms = ((centred ** 2).sum((-3, -2, -1)) / mask.sum((-2, -1)).clamp_min(1.0)).sqrt()
+    return centred / torch.where(rms > 0, rms, torch.ones_like(rms))[:, None, None, None], mask
+
+
 def draw_batch(windows, cfg: TrainConfig, generator: torch.Generator, n_rotations: int) -> dict:
     """Every random number of one step, for the whole global batch, from one generator: the
-    window indices, the augmentation angles and the canonicalisation rotations. Every rank draws
-    the same and keeps its own slice."""
+    window indices, the hidden points, the augmentation angles and the canonicalisation
+    rotations. Every rank draws the same and keeps its own slice."""
     idx = torch.randint(len(windows), (cfg.batch,), generator=generator)
     W, mask = windows.W[idx], windows.mask[idx]
+    if cfg.hide_points > 0:  # drawn only when on, so runs without it stay bit-identical
+        W, mask = hide_points(W, mask, cfg.hide_points, generator)
     if cfg.augment_inplane > 0:
         angles = (torch.rand(W.shape[:2], generator=generator, dtype=W.dtype) * 2 - 1) * cfg.augment_inplane
         W = rotate_inplane(W, angles)

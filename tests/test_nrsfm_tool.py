@@ -161,6 +161,7 @@ def test_without_matplotlib_training_keeps_its_metrics(tmp_path, monkeypatch, ca
     ("lr_milestones", 0.5, "lr_milestones must be a list"), ("sequence", 3, "sequence must be"),
     ("sequence", [], "sequence must be"), ("use_gpa", "yes", "use_gpa must be true or false"),
     ("checkpoint_seconds", -1, "checkpoint_seconds must be"), ("device", "tpu", "device must be"),
+    ("hide_points", 1.0, r"hide_points must be a probability in \[0, 1\)"), ("hide_points", -0.1, "hide_points must be"),
 ])
 def test_every_config_field_is_typed_and_range_checked(key, value, message):
     with pytest.raises(ConfigError, match=message):

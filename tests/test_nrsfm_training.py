@@ -20,7 +20,7 @@ from nrsfm_models.evaluation import reconstruct_sequence
 from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
 from nrsfm_models.progress import ProgressBar
 from nrsfm_models.resources import list_configs, list_sequences, sequence_path
-from nrsfm_models.training import learning_rate, load_run, load_sequence, rotate_inplane, train
+from nrsfm_models.training import draw_batch, hide_points, learning_rate, load_run, load_sequence, rotate_inplane, train
 
 ROOT = Path(__file__).resolve().parents[1]  # on PYTHONPATH for the subprocesses
 YOGA = "akhter_yoga"  # a bundled name (resources.py), as configs use
@@ -103,7 +103,7 @@ def test_global_batchnorm_is_plain_batchnorm_in_one_process():
 
 
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
-    cfg = TrainConfig(**TINY, checkpoint_every=3, use_canonicalization=True, augment_inplane=0.39,
+    cfg = TrainConfig(**TINY, checkpoint_every=3, use_canonicalization=True, augment_inplane=0.39, hide_points=0.2,
                       lr_milestones=[0.5], out_dir=str(tmp_path / "whole"))
     whole = train(cfg, progress=False)
     split = replace(cfg, out_dir=str(tmp_path / "split"))
@@ -328,3 +328,28 @@ def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting
     rng = np.random.default_rng(0)
     shuffled = S("akhter_pickup")[:, rng.permutation(41)]
     assert e.marker_layout_correlation(S("akhter_pickup"), shuffled) < 0.5
+
+
+def test_hidden_points_leave_windows_normalised_as_windows_with_those_gaps_would_be():
+    from nrsfm_models.data import windows_at
+
+    seq = load_sequence(YOGA)
+    seq.mask[::3, 5] = False  # a gap in the data stays a gap
+    windows = windows_at(seq, 16, [0, 50, 200])
+    W, mask = hide_points(windows.W, windows.mask, 0.3, torch.Generator().manual_seed(0))
+    assert (mask <= windows.mask).all() and abs(float(1 - mask.sum() / windows.mask.sum()) - 0.3) < 0.05
+    # the same windows cut from the sequence with those points missing
+    for i, start in enumerate([0, 50, 200]):
+        gappy = Sequence("gappy", seq.W[start:start + 16], mask[i].bool().numpy(), None)
+        again = windows_at(gappy, 16, [0])
+        torch.testing.assert_close(W[i] * mask[i, ..., None], again.W[0], rtol=0, atol=1e-5)
+
+
+def test_hiding_no_points_draws_nothing_so_earlier_runs_stay_bit_identical():
+    cfg = TrainConfig(**TINY)
+    windows = make_windows(load_sequence(YOGA), cfg.window, cfg.stride)
+    a, b = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    batch = draw_batch(windows, cfg, a, 0)
+    torch.randint(len(windows), (cfg.batch,), generator=b)
+    assert torch.equal(a.get_state(), b.get_state())
+    assert bool(batch["mask"].all())  # yoga has every point: none was hidden
