@@ -99,9 +99,8 @@ def _add_frame_signs(p) -> None:
 def _eval(args) -> None:
     from . import atomic
     from .evaluation import report
-    from .training import load_run, load_sequence, write_plots
-
     from .reconstruct import missing_points_warning
+    from .training import load_run, load_sequence, write_plots
 
     cfg, model = load_run(args.run)
     sequences = [load_sequence(p) for p in args.sequence or cfg.sequence_paths()]

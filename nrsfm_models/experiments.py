@@ -395,9 +395,10 @@ def results_block(development: dict, signs: dict, missing: dict, report: dict, a
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Runs the protocol (protocol.py: development, the per-frame sign rule chosen on its runs, the
-    rule for missing points chosen on occluded development takes, the seeded report), the seeded ablation and the GPA row at the report's budget (its full-model
-    runs are the report's), and replaces the generated block of ``results_md``; the analysis
+    """Runs the protocol (protocol.py: development, the per-frame sign rule chosen on its runs,
+    the rule for missing points chosen on occluded development takes, the seeded report), the
+    seeded ablation and the GPA row at the report's budget (its full-model runs are the
+    report's), and replaces the generated block of ``results_md``; the analysis
     around it is kept. Finished runs in ``out_dir`` are reused (experiments.run). The unseen
     setting is its own command (``nrsfm unseen``, about 19 minutes more)."""
     from . import protocol

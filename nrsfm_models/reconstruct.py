@@ -88,26 +88,28 @@ def auto_window(cfg, n_frames: int):
 
 
 def missing_points_warning(cfg, sequence: Sequence):
-    """A warning (str) where ``sequence`` has missing points but every sequence the run of
-    ``cfg`` was trained on had none, else None. Such a model never saw a missing point: its
-    input then lies outside what it learned, and its frames go wrong silently (docs/results.md,
-    "Where points are missing": pickup's e3D (orthogonal) 0.023 on its complete tracks, 0.14
-    with a tenth of the points hidden at random, 5.1 with two groups hidden for long). Training on the tracks themselves, with their gaps, does not have
-    this problem. A training sequence that cannot be read back is taken to have had gaps."""
+    """A warning (str) where ``sequence`` has missing points but the run of ``cfg`` never saw
+    one: every sequence it was trained on was complete, and it was trained without
+    ``hide_points``. Its input then lies outside what it learned, and its frames go wrong
+    silently (docs/results.md, "Where points are missing": pickup's e3D (orthogonal) 0.023 on
+    its complete tracks, 0.14 with a tenth of the points hidden at random, 5.1 with two groups
+    hidden for long). None otherwise, and where a training sequence cannot be read back (moved
+    or deleted since): then nothing is known about it."""
+    from .errors import UserError
     from .training import load_sequence
 
     hidden = float((~sequence.mask).mean())
-    if hidden == 0.0:
+    if hidden == 0.0 or cfg.hide_points > 0:
         return None
     for path in cfg.sequence_paths():
         try:
             if not load_sequence(path).mask.all():
                 return None
-        except Exception:  # moved or deleted since training: nothing to say
+        except (OSError, ValueError, UserError):
             return None
     return (f"warning: {hidden:.1%} of this sequence's points are missing, but the model was trained on tracks with "
             "every point observed: its reconstruction of frames with missing points can be far off. Train on these "
-            "tracks instead (nrsfm reconstruct without --model).")
+            "tracks instead (nrsfm reconstruct without --model), or with --set hide_points=0.1.")
 
 
 def scored(result: dict, sequence_with_truth: Sequence) -> dict:

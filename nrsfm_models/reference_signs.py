@@ -33,11 +33,12 @@ default, ``MISSING``) is ``"common"`` where BMM can run on those points and ``"f
 it cannot. Occlusion that moves about leaves few or no points seen in every frame, so
 ``"common"`` alone often has nothing to run on; but where a group of points stays hidden for
 long, the model's guesses at them mislead BMM's cameras, so observed points come first. The
-choice was made on occluded development takes (protocol.missing_point_rules). BMM also needs enough frames and points
-(baselines/bmm.max_rank), and tracks that some basis of shapes under an orthographic camera
-fits. Where it cannot give a reference, :func:`factorisation_signs` returns None and the
-caller falls back to the GPA-mean repair. BMM is deterministic, so its result is cached per set of tracks: evaluation
-during training asks for the same sequence many times.
+choice was made on occluded development takes (protocol.missing_point_rules). BMM also
+needs enough frames and points (baselines/bmm.max_rank), and tracks that some basis of
+shapes under an orthographic camera fits. Where it cannot give a reference,
+:func:`factorisation_signs` returns None and the caller falls back to the GPA-mean repair.
+BMM is deterministic, so its result is cached per set of tracks: evaluation during training
+asks for the same sequence many times.
 """
 from __future__ import annotations
 
@@ -65,8 +66,8 @@ class ReferenceSigns:
     ``converged`` whether every iterative step of BMM met its tolerance; ``points`` (P,) the
     points BMM saw (all of them when it was given the missing ones, else those observed in
     every frame); ``missing`` how they were chosen (``"none"``: no point was missing;
-    ``"common"`` or ``"fill"``: the policy as it was applied), ``filled`` how many missing point positions BMM was given at the model's
-    reprojection."""
+    ``"common"`` or ``"fill"``: the policy as it was applied); ``filled`` how many missing
+    point positions BMM was given at the model's reprojection."""
 
     signs: torch.Tensor
     correlation: torch.Tensor

@@ -275,6 +275,11 @@ def test_a_model_that_never_saw_a_missing_point_warns_on_tracks_with_gaps(tmp_pa
     assert "warning" not in capsys.readouterr().err
     main(["eval", str(run), "--no-plots", "--sequence", str(tmp_path / "tracks.npz")])
     assert "tracks: warning: 10." in capsys.readouterr().err
+    hiding = tmp_path / "hiding"
+    train(TrainConfig(**{**TINY, "steps": 2, "sequence": "akhter_yoga", "hide_points": 0.1}, out_dir=str(hiding)),
+          progress=False)
+    main(["reconstruct", str(tmp_path / "tracks.npz"), "--model", str(hiding), "--out", str(tmp_path / "h.npz")])
+    assert "warning" not in capsys.readouterr().err  # trained with points hidden: it has seen gaps
 
 
 def math_finite(x) -> bool:
