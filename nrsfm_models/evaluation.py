@@ -127,14 +127,17 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
 
 def reprojection_in_units(result: dict, sequence: Sequence) -> np.ndarray:
     """(F, P, 2) the model's reprojection of every point (``result``: reconstruct_sequence's) in
-    the units of ``sequence.W``: the window normalisation undone with each frame's scale and
-    visible 2-D centroid (a frame with no visible point keeps centroid 0; BMM centres every
-    frame anyway)."""
+    the units of ``sequence.W``: shifted per frame onto the observed points (the network has no
+    translation output, so its reprojection is centred on them only as far as its loss got
+    it), then the window normalisation undone with each frame's scale and visible 2-D centroid
+    (a frame with no visible point keeps centroid 0; BMM centres every frame anyway)."""
     W = torch.as_tensor(np.asarray(sequence.W), dtype=torch.float64)
-    visible = torch.as_tensor(np.asarray(sequence.mask)).double()
-    centroid = (W * visible[..., None]).sum(1) / visible.sum(1).clamp_min(1.0)[:, None]
-    xy = result["camera_shape"][..., :2].double() * result["scale"].double()[:, None, None]
-    return (xy + centroid[:, None]).numpy()
+    visible = torch.as_tensor(np.asarray(sequence.mask)).double()[..., None]
+    seen = visible.sum(1).clamp_min(1.0)
+    centroid = (W * visible).sum(1) / seen
+    xy = result["camera_shape"][..., :2].double()
+    offset = ((result["W"].double() - xy) * visible).sum(1) / seen
+    return ((xy + offset[:, None]) * result["scale"].double()[:, None, None] + centroid[:, None]).numpy()
 
 
 def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> str:

@@ -91,10 +91,9 @@ def missing_points_warning(cfg, sequence: Sequence):
     """A warning (str) where ``sequence`` has missing points but the run of ``cfg`` never saw
     one: every sequence it was trained on was complete, and it was trained without
     ``hide_points``. Its input then lies outside what it learned, and its frames go wrong
-    silently (docs/results.md, "Where points are missing": pickup's e3D (orthogonal) 0.023 on
-    its complete tracks, 0.14 with a tenth of the points hidden at random, 5.1 with two groups
-    hidden for long). None otherwise, and where a training sequence cannot be read back (moved
-    or deleted since): then nothing is known about it."""
+    silently (docs/results.md, "Where points are missing", measures it). None otherwise, and
+    where a training sequence cannot be read back (moved or deleted since): then nothing is
+    known about it."""
     from .errors import UserError
     from .training import load_sequence
 
@@ -105,7 +104,7 @@ def missing_points_warning(cfg, sequence: Sequence):
         try:
             if not load_sequence(path).mask.all():
                 return None
-        except (OSError, ValueError, UserError):
+        except (OSError, UserError):
             return None
     return (f"warning: {hidden:.1%} of this sequence's points are missing, but the model was trained on tracks with "
             "every point observed: its reconstruction of frames with missing points can be far off. Train on these "

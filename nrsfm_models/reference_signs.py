@@ -38,7 +38,8 @@ needs enough frames and points (baselines/bmm.max_rank), and tracks that some ba
 shapes under an orthographic camera fits. Where it cannot give a reference,
 :func:`factorisation_signs` returns None and the caller falls back to the GPA-mean repair.
 BMM is deterministic, so its result is cached per set of tracks: evaluation during training
-asks for the same sequence many times.
+asks for the same sequence many times. Filled tracks hold the model's reprojection, which
+changes as it trains, so they rarely hit the cache.
 """
 from __future__ import annotations
 
@@ -133,7 +134,9 @@ def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, ma
     if not 0 <= margin < 1:
         raise ValueError(f"signs_from_reference: margin must lie in [0, 1); got {margin}")
     seen = torch.ones(camera_shape.shape[:2]) if mask is None else torch.as_tensor(mask).double()
-    a, b = centred_depth(camera_shape, seen), centred_depth(torch.as_tensor(reference), seen)
+    # an unseen point may hold anything, NaN included, and NaN * 0 would spoil its whole frame
+    hide = lambda x: torch.where(seen[..., None] > 0, torch.as_tensor(x).double(), 0.0)  # noqa: E731
+    a, b = centred_depth(hide(camera_shape), seen), centred_depth(hide(reference), seen)
     correlation = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
     known = torch.isfinite(correlation)
     if correlation[known].sum() < 0:  # BMM's global reflection: the one most frames agree with

@@ -123,6 +123,30 @@ def test_points_seen_in_every_frame_come_before_filled_ones():
     assert complete.missing == "none" and complete.filled == 0
 
 
+def test_what_a_hidden_point_holds_never_reaches_its_frame():
+    # NaN at hidden points (what a caller may pass) must not spoil the visible ones' comparison
+    S = _body()
+    flip = _flip_pattern(len(S), [(12, 10)])
+    mask = torch.ones(S.shape[:2])
+    mask[torch.arange(60), torch.arange(60) % 12] = 0
+    given_shapes = _mirror(S, flip).clone()
+    given_shapes[mask == 0] = float("nan")
+    result = factorisation_signs(given_shapes, mask, _tracks(S), reprojection=_tracks(S), missing="fill")
+    assert result.correlation.isfinite().all()
+    assert torch.equal(result.signs < 0, torch.as_tensor(flip))
+
+
+def test_the_reprojection_is_put_onto_the_observed_points_before_it_fills_a_gap():
+    # the network has no translation output: its reprojection is centred on the observed points
+    # only approximately, and a per-frame offset must not carry over to the filled points
+    S = _body()
+    seq = occluded(_sequence(S), "random10")
+    after = reconstruct_sequence(SeeingOracle(seq, 16, 8, ()), seq, 16, frame_signs="none")
+    shifted = dict(after, camera_shape=after["camera_shape"].clone())
+    shifted["camera_shape"][..., :2] += torch.linspace(-0.3, 0.3, 60)[:, None, None]
+    np.testing.assert_allclose(reprojection_in_units(shifted, seq), _tracks(S), atol=1e-5)
+
+
 def test_filling_never_touches_a_visible_point():
     S = _body()
     mask = torch.ones(S.shape[:2])

@@ -61,6 +61,7 @@ def test_a_saved_run_keeps_the_value_of_keys_newer_than_it(tmp_path, monkeypatch
     import nrsfm_models.config as config
 
     assert config.ADDED_LATER["dilation"] == 1
+    assert config.ADDED_LATER["hide_points"] == 0.0  # every run before it hid nothing
     monkeypatch.setattr(config, "ADDED_LATER", {"dilation": 2})
     old = {k: v for k, v in asdict(TrainConfig()).items() if k != "dilation"}
     (tmp_path / "config.json").write_text(json.dumps(old))

@@ -17,7 +17,8 @@ OCCLUSIONS = ("random10", "block")
 def occlusion_mask(n_frames: int, n_points: int, pattern: str, seed: int = 0) -> np.ndarray:
     """(F, P) bool, True where a point stays visible. ``"random10"``: each point of each frame
     hidden with probability 0.1 (seeded); ``"block"``: the first quarter of the points hidden
-    over the middle half of the frames, the second quarter over the first half."""
+    over the middle half of the frames, the second quarter over the first half (nothing with
+    fewer than four points)."""
     if pattern == "random10":
         return np.random.default_rng(seed).random((n_frames, n_points)) >= 0.1
     if pattern == "block":
@@ -34,4 +35,4 @@ def occluded(sequence: Sequence, pattern: str, seed: int = 0) -> Sequence:
     points it already missed stay missing. The ground truth is kept whole."""
     visible = occlusion_mask(*sequence.mask.shape, pattern, seed) & sequence.mask
     W = np.where(visible[..., None], sequence.W, 0.0)
-    return Sequence(f"{sequence.name}[{pattern}]", W, visible, sequence.S, sequence.cameras)
+    return Sequence(f"{sequence.name}[{pattern}]", W, visible, sequence.S, sequence.cameras, dict(sequence.extras))
