@@ -110,8 +110,10 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
     options = {} if margin is None else {"margin": margin}
     per_frame, reference = torch.ones(result["pred"].shape[0], dtype=torch.float64), None
     if rule == "factorisation":
+        complete = bool(result["mask"].bool().all())  # nothing to fill: skip the reprojection's undo
         reference = factorisation_signs(result["pred"], result["mask"], sequence.W, missing=missing,
-                                        reprojection=reprojection_in_units(result, sequence), **options)
+                                        reprojection=None if complete else reprojection_in_units(result, sequence),
+                                        **options)
         if reference is None:
             rule = "mean_shape"
         else:

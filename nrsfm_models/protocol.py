@@ -133,9 +133,20 @@ def defaults_overrides() -> dict:
     return {k: defaults[k] for k in keys}
 
 
+def lowest(scores: dict, names) -> str:
+    """Every choice of the protocol: the name with the lowest score; ties go to the earlier name."""
+    order = list(names)
+    return min(order, key=lambda name: (scores[name], order.index(name)))
+
+
 def chosen_candidate(scores: dict) -> str:
     """The rule: the lowest mean development error; ties go to the earlier candidate."""
-    return min(DEV_CANDIDATES, key=lambda name: (scores[name], list(DEV_CANDIDATES).index(name)))
+    return lowest(scores, DEV_CANDIDATES)
+
+
+def _default_verdict(chosen: str, default: str) -> str:
+    return (f"Chosen by the rule: **{chosen}**. The evaluation's default "
+            + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it."))
 
 
 def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
@@ -206,7 +217,7 @@ def sign_rules(out_dir: str) -> dict:
             for name, (rule, margin) in SIGN_RULES.items():
                 errors[name].append(score(with_frame_signs(unsigned, seq, rule, margin), seq)["akhter_error"])
     scores = {name: float(np.mean(e)) for name, e in errors.items()}
-    chosen = min(SIGN_RULES, key=lambda name: (scores[name], list(SIGN_RULES).index(name)))
+    chosen = lowest(scores, SIGN_RULES)
     default = default_sign_rule()
     lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(takes)} takes) re-scored with "
              "each rule for the per-frame depth sign; Akhter/Dai, mean and worst over the runs. None uses ground "
@@ -214,8 +225,7 @@ def sign_rules(out_dir: str) -> dict:
     for name, e in errors.items():
         mark = "**" if name == chosen else ""
         lines.append(f"| {mark}{name}{mark} | {mark}{scores[name]:.4f}{mark} | {max(e):.4f} |")
-    lines += ["", f"Chosen by the rule: **{chosen}**. The evaluation's default "
-              + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it.")]
+    lines += ["", _default_verdict(chosen, default)]
     return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}
 
 
@@ -269,7 +279,7 @@ def missing_point_rules(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) 
         for name, (rule, policy) in MISSING_RULES.items():
             mirrored[name][key] = score(with_frame_signs(unsigned, seq, rule, missing=policy), seq)["mirrored_fraction"]
     scores = {name: float(np.mean(list(m.values()))) for name, m in mirrored.items()}
-    chosen = min(MISSING_RULES, key=lambda name: (scores[name], list(MISSING_RULES).index(name)))
+    chosen = lowest(scores, MISSING_RULES)
     default = default_missing_rule()
     header = " | ".join(f"{take}, {pattern}" for take, pattern in takes)
     lines = [f"The TrainConfig defaults trained ({steps} steps, seed 0) on each development take with points hidden "
@@ -282,8 +292,7 @@ def missing_point_rules(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) 
         mark = "**" if name == chosen else ""
         lines.append(f"| {mark}{name}{mark} | " + " | ".join(f"{v:.3f}" for v in per.values())
                      + f" | {mark}{scores[name]:.3f}{mark} |")
-    lines += ["", f"Chosen by the rule: **{chosen}**. The evaluation's default "
-              + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it.")]
+    lines += ["", _default_verdict(chosen, default)]
     return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}
 
 
