@@ -84,7 +84,7 @@ def _train(args) -> None:
     _set_threads(args)
     result = train(cfg, progress=not args.quiet, resume=args.resume, until=args.until, overwrite=args.overwrite)
     if result:
-        print(json.dumps({k: v for k, v in result.items() if k not in ("per_sequence",)}, indent=2))
+        print(json.dumps({k: v for k, v in result.items() if k not in ("per_sequence", "tracks_fingerprints")}, indent=2))
 
 
 def _add_frame_signs(p) -> None:

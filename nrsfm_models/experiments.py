@@ -126,11 +126,13 @@ def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: boo
 
 def finished_run(cfg: TrainConfig):
     """The metrics of the finished run of ``cfg`` in ``cfg.out_dir``, or None when the folder
-    holds no finished run or one of another configuration (output-only keys aside)."""
+    holds no finished run, one of another configuration (output-only keys aside), or one
+    trained on other tracks than its sequence files hold now (a regenerated file, a changed
+    loader; a run too old to record them counts as other tracks)."""
     from dataclasses import asdict
 
     from .config import saved_run_values
-    from .training import RESUME_FREE
+    from .training import RESUME_FREE, load_sequence
 
     folder = Path(cfg.out_dir)
     try:
@@ -141,6 +143,8 @@ def finished_run(cfg: TrainConfig):
     wanted = asdict(cfg)
     same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE)
     if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):
+        return None
+    if metrics.get("tracks_fingerprints") != [load_sequence(p).tracks_fingerprint() for p in cfg.sequence_paths()]:
         return None
     return rescore(folder, metrics)
 
@@ -156,7 +160,7 @@ def rescore(folder: Path, metrics: dict) -> dict:
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
     scores = report(model, sequences, cfg.window, dilation=cfg.dilation)
     return {**_summary(scores["per_sequence"]), "train_seconds": metrics.get("train_seconds"), "steps": cfg.steps,
-            **scores}
+            "tracks_fingerprints": metrics.get("tracks_fingerprints"), **scores}
 
 
 BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")

@@ -41,6 +41,7 @@ import numpy as np
 
 from . import atomic
 from .config import TrainConfig
+from .errors import UserError
 
 # name: (bundled BVH take, camera degrees per frame, camera seed)
 DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
@@ -91,11 +92,27 @@ def dev_sequences(folder: Path) -> dict:
     paths = {}
     for name, (take, degrees, seed) in DEV_TAKES.items():
         path = folder / f"{name}.npz"
-        if not path.is_file():
-            seq = mocap_sequence(sequence_path(take), every=4, seed=seed, degrees_per_frame=degrees)
-            atomic.save_npz(path, W=seq.W, mask=seq.mask, S=seq.S)
+        write_if_changed(path, mocap_sequence(sequence_path(take), every=4, seed=seed, degrees_per_frame=degrees))
         paths[name] = str(path)
     return paths
+
+
+def write_if_changed(path: Path, seq) -> None:
+    """Writes ``seq`` (W, mask, S) to ``path`` unless the file already holds exactly that.
+    Generated data is always regenerated (it takes a tenth of a second), so a file left by an
+    older loader or camera never stands in for today's; leaving an identical file alone keeps
+    the runs trained on it reusable (experiments.finished_run checks their tracks)."""
+    from .data.tracks import load_sequence
+
+    if path.is_file():
+        try:
+            old = load_sequence(path)
+        except UserError:
+            old = None  # a torn or foreign file: replaced below
+        if old is not None and old.tracks_fingerprint() == seq.tracks_fingerprint() and \
+                old.S is not None and np.array_equal(old.S, seq.S):
+            return
+    atomic.save_npz(path, W=seq.W, mask=seq.mask, S=seq.S)
 
 
 def classical_scores(sequence_ref) -> dict:
@@ -239,9 +256,7 @@ def occluded_dev_sequences(folder: Path) -> dict:
     for take, path in dev_sequences(folder).items():
         for pattern in OCCLUSIONS:
             target = folder / f"{take}_{pattern}.npz"
-            if not target.is_file():
-                seq = occluded(load_sequence(path), pattern)
-                atomic.save_npz(target, W=seq.W, mask=seq.mask, S=seq.S)
+            write_if_changed(target, occluded(load_sequence(path), pattern))
             paths[(take, pattern)] = str(target)
     return paths
 

@@ -267,7 +267,8 @@ def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dic
     atomic.save_torch(out_dir / "model.pt", model.state_dict())
     scores = report(model, sequences, cfg.window, device, dilation=cfg.dilation)
     summary = _summary(scores["per_sequence"])
-    result = {**summary, "train_seconds": seconds, "steps": cfg.steps, **scores}
+    result = {**summary, "train_seconds": seconds, "steps": cfg.steps,
+              "tracks_fingerprints": [s.tracks_fingerprint() for s in sequences], **scores}
     if summary:
         _append_row(out_dir / "eval.csv", ("step", *summary), {"step": cfg.steps, **summary})
     atomic.write_json(out_dir / "metrics.json", result)  # before the plots: a plotting failure never loses it

@@ -2,6 +2,8 @@
 the tables, the reuse of finished runs, and the zero-depth floor."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -154,6 +156,52 @@ def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_p
         experiments.run({**TINY, "seed": 1}, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
     with pytest.raises(AssertionError, match="retrained"):
         experiments.run(TINY, "akhter_yoga", 4, tmp_path / "run", progress=False, reuse=True)
+
+
+def test_a_run_trained_on_other_tracks_than_its_file_holds_now_is_retrained(monkeypatch, tmp_path):
+    import json
+
+    import nrsfm_models.training as training
+    from nrsfm_models import atomic
+
+    seq = load_sequence("akhter_yoga")
+    data = tmp_path / "tracks.npz"
+    atomic.save_npz(data, W=seq.W[:40], mask=seq.mask[:40], S=seq.S[:40])
+    experiments.run(TINY, str(data), 3, tmp_path / "run", progress=False, reuse=True)
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("retrained")
+
+    monkeypatch.setattr(training, "train", no_training)
+    experiments.run(TINY, str(data), 3, tmp_path / "run", progress=False, reuse=True)  # same tracks: reused
+    moved = seq.W[:40].copy()
+    moved[5, 3] += 1e-9  # one coordinate of one frame: other data all the same
+    atomic.save_npz(data, W=moved, mask=seq.mask[:40], S=seq.S[:40])
+    with pytest.raises(AssertionError, match="retrained"):
+        experiments.run(TINY, str(data), 3, tmp_path / "run", progress=False, reuse=True)
+    atomic.save_npz(data, W=seq.W[:40], mask=seq.mask[:40], S=seq.S[:40])
+    metrics = tmp_path / "run" / "metrics.json"
+    old = json.loads(metrics.read_text())
+    del old["tracks_fingerprints"]  # a run from before runs recorded their tracks
+    metrics.write_text(json.dumps(old))
+    with pytest.raises(AssertionError, match="retrained"):
+        experiments.run(TINY, str(data), 3, tmp_path / "run", progress=False, reuse=True)
+
+
+def test_generated_data_is_rewritten_only_where_it_differs(tmp_path):
+    path = protocol.dev_sequences(tmp_path)["cmu131_02_3deg"]
+    before = open(path, "rb").read()
+    seq = load_sequence(path)
+    protocol.write_if_changed(Path(path), seq)
+    assert open(path, "rb").read() == before  # identical: the file (and the runs on it) stay
+    stale = Sequence(name="old", W=seq.W + 0.5, mask=seq.mask, S=seq.S)
+    protocol.write_if_changed(Path(path), stale)  # what an older loader might have left
+    assert load_sequence(path).tracks_fingerprint() == stale.tracks_fingerprint()
+    protocol.dev_sequences(tmp_path)  # regenerates today's data over it
+    np.testing.assert_array_equal(load_sequence(path).W, seq.W)
+    Path(path).write_bytes(b"torn")
+    protocol.dev_sequences(tmp_path)
+    np.testing.assert_array_equal(load_sequence(path).W, seq.W)
 
 
 def test_the_evaluations_sign_rule_is_the_one_the_rule_chose():
