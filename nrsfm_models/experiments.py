@@ -57,14 +57,13 @@ BMM_ROTATION = {"drink": 0.0071, "pickup": 0.1210, "yoga": 0.0883, "stretch": 0.
 BMM_CAMERA_FRAME = ("dance",)
 # The paper's "unseen" setting (its Table 2): the model is amortised, so a model trained on some
 # sequences of a skeleton reconstructs another one without retraining. That needs the same
-# points in the same order. Of the Akhter sequences with 41 points only pickup and yoga have
-# that: the correlation of their mean inter-point distance matrices is 0.95, while drink and
-# stretch correlate with them and each other at 0.09-0.30 (same count, another marker order;
-# marker_layout_correlation, tests/test_nrsfm_training.py). CMU subject 131's two BVH takes
-# share one skeleton by construction.
-UNSEEN_GROUPS = (("akhter_pickup", "akhter_yoga"),
+# points in the same order. Of the Akhter sequences with 41 points, pickup and yoga share one
+# order and stretch has the same markers in another (data/correspondence.py: it is reordered
+# into pickup's, MARKER_ORDERS); drink matches none consistently. CMU subject 131's two BVH
+# takes share one skeleton by construction. Members of MARKER_ORDERS are trained and scored
+# from a reordered copy (unseen_member).
+UNSEEN_GROUPS = (("akhter_pickup", "akhter_yoga", "akhter_stretch"),
                  ("cmu_mocap_bvh/scaled_131_01.bvh", "cmu_mocap_bvh/scaled_131_02.bvh"))
-SAME_LAYOUT_CORRELATION = 0.9  # below it two sequences are not treated as one skeleton
 
 
 def measured_bmm(name: str, K: int = None, **options) -> dict:
@@ -265,22 +264,6 @@ def ablation_table(results: list, steps: int, workers: int) -> str:
     return "\n".join(sections)
 
 
-def marker_layout_correlation(a, b) -> float:
-    """How alike the point layouts of two 3-D sequences (F, P, 3) are: the correlation of their
-    mean inter-point distance matrices, each scaled to mean 1. Near 1 for the same points in the
-    same order (the poses may differ); low for another order of points."""
-    import numpy as np
-
-    def profile(S):
-        S = np.asarray(S, dtype=np.float64)
-        d = np.linalg.norm(S[:, :, None] - S[:, None, :], axis=-1).mean(0)
-        return (d / d.mean()).ravel()
-
-    if np.shape(a)[1] != np.shape(b)[1]:
-        return 0.0
-    return float(np.corrcoef(profile(a), profile(b))[0, 1])
-
-
 def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:
     """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings, for
     each group of UNSEEN_GROUPS: "all" is one model trained on the whole group and scored on each
@@ -288,20 +271,37 @@ def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> 
     windows = DEFAULT_WINDOWS if windows is None else windows
     root = Path(out_dir)
     jobs, rows = [], []
+    members = {name: unseen_member(name, root / "data") for group in UNSEEN_GROUPS for name in group}
     for group in UNSEEN_GROUPS:
         tag = _slug(Path(group[0]).stem)
-        jobs.append((windows, list(group), steps, root / tag / "all"))
+        jobs.append((windows, [members[s] for s in group], steps, root / tag / "all"))
         for held in group:
-            rest = [s for s in group if s != held]
+            rest = [members[s] for s in group if s != held]
             jobs.append((windows, rest if len(rest) > 1 else rest[0], steps, root / tag / f"without_{_slug(Path(held).stem)}"))
     print(f"unseen: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     run_all(jobs, workers, reuse=True)
     for group in UNSEEN_GROUPS:
         tag = _slug(Path(group[0]).stem)
         for held in group:
-            rows.append((held, score_run(root / tag / "all", held),
-                         score_run(root / tag / f"without_{_slug(Path(held).stem)}", held)))
+            rows.append((members[held], score_run(root / tag / "all", members[held]),
+                         score_run(root / tag / f"without_{_slug(Path(held).stem)}", members[held])))
     return unseen_table(rows, steps, workers, windows)
+
+
+def unseen_member(name: str, folder: Path) -> str:
+    """What an unseen group trains on and scores for the sequence ``name``: the name itself,
+    or, for a sequence in another marker order (correspondence.MARKER_ORDERS), the path of a
+    copy in its group's order written into ``folder`` (W, mask, S)."""
+    from .data.correspondence import MARKER_ORDERS, reordered
+    from .protocol import write_if_changed
+    from .training import load_sequence
+
+    if name not in MARKER_ORDERS:
+        return name
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}_reordered.npz"
+    write_if_changed(path, reordered(load_sequence(name), MARKER_ORDERS[name]))
+    return str(path)
 
 
 def score_run(run_dir: Path, sequence: str) -> dict:

@@ -310,25 +310,21 @@ def test_unseen_table_has_one_row_per_held_out_sequence_and_the_ratios():
     assert table[2].startswith("| akhter_pickup | 0.1000 | 0.1500 | 1.50 | 0.2000 | 0.3000 | 1.50 | 0.1000 | n/a | n/a |")
 
 
-def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting():
-    """Same number of points is not the same skeleton: drink and stretch have 41 points like
-    pickup and yoga, in another order. Each unseen group must share one layout."""
-    import numpy as np
-
+def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting(tmp_path):
+    """Same number of points is not the same skeleton: stretch has pickup's and yoga's markers
+    in another order, so its group trains and scores a reordered copy; every member of a group,
+    as the group sees it, must share the first member's layout."""
     from nrsfm_models import experiments as e
-
-    def S(name):
-        return np.load(sequence_path(name))["S"]
+    from nrsfm_models.data.correspondence import SAME_LAYOUT_CORRELATION, layout_correlation
 
     for group in e.UNSEEN_GROUPS:
-        names = [Path(g).stem.replace("scaled_", "cmu_") for g in group]
-        for a in names[1:]:
-            assert e.marker_layout_correlation(S(names[0]), S(a)) > e.SAME_LAYOUT_CORRELATION, (names[0], a)
-    assert e.marker_layout_correlation(S("akhter_drink"), S("akhter_pickup")) < 0.5
-    assert e.marker_layout_correlation(S("akhter_stretch"), S("akhter_yoga")) < 0.5
-    rng = np.random.default_rng(0)
-    shuffled = S("akhter_pickup")[:, rng.permutation(41)]
-    assert e.marker_layout_correlation(S("akhter_pickup"), shuffled) < 0.5
+        seen = [load_sequence(e.unseen_member(name, tmp_path)).S for name in group]
+        for name, S in zip(group[1:], seen[1:]):
+            assert layout_correlation(seen[0], S) > SAME_LAYOUT_CORRELATION, (group[0], name)
+    assert e.unseen_member("akhter_pickup", tmp_path) == "akhter_pickup"  # already in the group's order
+    copy = load_sequence(e.unseen_member("akhter_stretch", tmp_path))
+    assert copy.name == "akhter_stretch_reordered"
+    assert layout_correlation(load_sequence("akhter_yoga").S, load_sequence("akhter_stretch").S) < 0.5
 
 
 def test_hidden_points_leave_windows_normalised_as_windows_with_those_gaps_would_be():
