@@ -140,7 +140,8 @@ def finished_run(cfg: TrainConfig):
     except (OSError, ValueError):
         return None
     wanted = asdict(cfg)
-    same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE)
+    # out_dir names the folder being read: a run folder moved or copied is still the same run
+    same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE | {"out_dir"})
     if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):
         return None
     if metrics.get("tracks_fingerprints") != [load_sequence(p).tracks_fingerprint() for p in cfg.sequence_paths()]:

@@ -152,6 +152,11 @@ def test_a_finished_run_is_reused_and_a_changed_one_retrained(monkeypatch, tmp_p
     again = experiments.run(TINY, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
     assert again["akhter_error"] == pytest.approx(first["akhter_error"])
     assert again["train_seconds"] == first["train_seconds"]
+    import shutil
+
+    shutil.copytree(tmp_path / "run", tmp_path / "copied")  # a results folder moved elsewhere
+    assert experiments.run(TINY, "akhter_yoga", 3, tmp_path / "copied", progress=False, reuse=True)["train_seconds"] \
+        == first["train_seconds"]
     with pytest.raises(AssertionError, match="retrained"):
         experiments.run({**TINY, "seed": 1}, "akhter_yoga", 3, tmp_path / "run", progress=False, reuse=True)
     with pytest.raises(AssertionError, match="retrained"):
