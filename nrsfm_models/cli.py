@@ -325,6 +325,9 @@ def parser() -> argparse.ArgumentParser:
         a.add_argument("--workers", type=int, default=2, help="runs at a time, one CPU thread each")
         if name == "results":
             a.add_argument("--results", default=str(ROOT / "docs" / "results.md"), help="the file to update")
+        if name == "unseen":
+            a.add_argument("--seeds", type=int, nargs="+", default=[0],
+                           help="train every model once per seed; the table gives mean ± std (default 0)")
         if name in ("accuracy", "unseen"):
             windows = experiments.ACCURACY_WINDOWS if name == "accuracy" else experiments.DEFAULT_WINDOWS
             for key, value in windows.items():
@@ -370,7 +373,7 @@ def _run(args) -> None:
         print(experiments.accuracy(args.steps, args.out_dir, args.workers, windows))
     elif args.command == "unseen":
         windows = {k: getattr(args, k) for k in experiments.DEFAULT_WINDOWS}
-        print(experiments.unseen(args.steps, args.out_dir, args.workers, windows))
+        print(experiments.unseen(args.steps, args.out_dir, args.workers, windows, tuple(args.seeds)))
     else:
         experiments.write_results(args.out_dir, Path(args.results), args.workers)
 

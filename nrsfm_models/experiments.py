@@ -10,6 +10,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .config import TrainConfig
@@ -97,8 +98,6 @@ def camera_row_error(rotations, cameras) -> float:
     true ones (F, 2, 3) after the one O in O(3) that fits them best (a reflection allowed: the
     global depth ambiguity). Our diagnostic; Dai et al.'s "rotation error" comes from Akhter et
     al.'s compareRotations, whose definition we have not checked against this one."""
-    import numpy as np
-
     rows = np.asarray(rotations)[:, :2]
     cameras = np.asarray(cameras)
     U, _, Vt = np.linalg.svd(np.einsum("fji,fjk->ik", cameras, rows))
@@ -232,10 +231,12 @@ def _threads(n: int) -> str:
     return "1 CPU thread" if n == 1 else f"{n} CPU threads"
 
 
-def _budget(steps: int, workers: int, windows: dict = None) -> str:
+def _budget(steps: int, workers: int, windows: dict = None, seeds=None) -> str:
+    seeds = (BASE.seed,) if seeds is None else tuple(seeds)
+    seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (mean ± std)"
     return (f"{steps} steps, batch {windows_text(windows)}, Adam lr "
             f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
-            f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, seed {BASE.seed}; "
+            f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, {seed_text}; "
             + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else _threads(torch.get_num_threads()))
             + f" on {os.cpu_count()} cores ({platform.machine()})")
 
@@ -265,28 +266,41 @@ def ablation_table(results: list, steps: int, workers: int) -> str:
     return "\n".join(sections)
 
 
-def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:
+def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None, seeds=(0,)) -> str:
     """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings, for
     each group of UNSEEN_GROUPS: "all" is one model trained on the whole group and scored on each
-    member; "unseen" is a model trained on the group without that member, scored on it."""
+    member; "unseen" is a model trained on the group without that member, scored on it. With
+    several ``seeds`` every model is trained once per seed and the table gives mean ± std."""
     windows = DEFAULT_WINDOWS if windows is None else windows
     root = Path(out_dir)
     jobs, rows = [], []
     members = {name: unseen_member(name, root / "data") for group in UNSEEN_GROUPS for name in group}
-    for group in UNSEEN_GROUPS:
-        tag = _slug(Path(group[0]).stem)
-        jobs.append((windows, [members[s] for s in group], steps, root / tag / "all"))
-        for held in group:
-            rest = [members[s] for s in group if s != held]
-            jobs.append((windows, rest if len(rest) > 1 else rest[0], steps, root / tag / f"without_{_slug(Path(held).stem)}"))
+    for seed in seeds:
+        overrides = {**windows, "seed": seed}
+        for group in UNSEEN_GROUPS:
+            folder = _unseen_folder(root, group, seed)
+            jobs.append((overrides, [members[s] for s in group], steps, folder / "all"))
+            for held in group:
+                rest = [members[s] for s in group if s != held]
+                jobs.append((overrides, rest if len(rest) > 1 else rest[0], steps, folder / _without(held)))
     print(f"unseen: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     run_all(jobs, workers, reuse=True)
     for group in UNSEEN_GROUPS:
-        tag = _slug(Path(group[0]).stem)
         for held in group:
-            rows.append((members[held], score_run(root / tag / "all", members[held]),
-                         score_run(root / tag / f"without_{_slug(Path(held).stem)}", members[held])))
-    return unseen_table(rows, steps, workers, windows)
+            folders = [_unseen_folder(root, group, seed) for seed in seeds]
+            rows.append((members[held], [score_run(f / "all", members[held]) for f in folders],
+                         [score_run(f / _without(held), members[held]) for f in folders]))
+    return unseen_table(rows, steps, workers, windows, seeds)
+
+
+def _unseen_folder(root: Path, group, seed: int) -> Path:
+    """A group's run folders: seed 0 at the top (where single-seed runs have always been)."""
+    folder = root / _slug(Path(group[0]).stem)
+    return folder if seed == 0 else folder / f"seed{seed}"
+
+
+def _without(held: str) -> str:
+    return f"without_{_slug(Path(held).stem)}"
 
 
 def unseen_member(name: str, folder: Path) -> str:
@@ -315,22 +329,38 @@ def score_run(run_dir: Path, sequence: str) -> dict:
     return evaluate(model, [seq], cfg.window, dilation=cfg.dilation)[seq.name]
 
 
-def unseen_table(rows: list, steps: int, workers: int, windows: dict) -> str:
+def unseen_table(rows: list, steps: int, workers: int, windows: dict, seeds=(0,)) -> str:
+    """``rows``: (sequence, "all" metrics, "unseen" metrics), each metrics one dict or a list
+    of them (one per seed): then each cell is mean ± std and the ratio that of the means."""
     keys = (("mpjpe_best_flip", "MPJPE (best flip)"), ("akhter_error", "Akhter/Dai"), ("e3d_flip", "e3D (flip)"))
     header = " | ".join(f"{label} all | {label} unseen | ratio" for _, label in keys)
     groups = "; ".join(" + ".join(Path(s).stem for s in g) for g in UNSEEN_GROUPS)
-    lines = [f"Budget per model: {_budget(steps, workers, windows)}. \"all\": one model trained on every sequence of "
+    lines = [f"Budget per model: {_budget(steps, workers, windows, seeds)}. \"all\": one model trained on every sequence of "
              f"its group, scored on this one; \"unseen\": trained on the group without this sequence. Groups: {groups}. "
              "ratio = unseen / all.", "",
              f"| sequence | {header} |", "|---|" + "---:|---:|---:|" * len(keys)]
     for name, seen, held in rows:
+        seen, held = (x if isinstance(x, list) else [x] for x in (seen, held))
         cells = []
         for k, _ in keys:
-            a, u = seen.get(k), held.get(k)
-            cells += [f"{a:.4f}" if a is not None else "n/a", f"{u:.4f}" if u is not None else "n/a",
-                      f"{u / a:.2f}" if a and u is not None else "n/a"]
+            a, u = _seed_values(seen, k), _seed_values(held, k)
+            cells += [_cell(a), _cell(u), f"{np.mean(u) / np.mean(a):.2f}" if a and u and np.mean(a) else "n/a"]
         lines.append(f"| {Path(name).stem} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _seed_values(per_seed: list, key: str) -> list:
+    """The values of ``key`` over the seeds; empty where any seed lacks it (reported as n/a)."""
+    values = [m.get(key) for m in per_seed]
+    return [] if any(v is None for v in values) else values
+
+
+def _cell(values: list) -> str:
+    if not values:
+        return "n/a"
+    if len(values) == 1:
+        return f"{values[0]:.4f}"
+    return f"{np.mean(values):.4f} ± {np.std(values, ddof=1):.4f}"
 
 
 def accuracy(steps: int, out_dir: str, workers: int = 1, windows: dict = None) -> str:

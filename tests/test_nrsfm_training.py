@@ -310,6 +310,34 @@ def test_unseen_table_has_one_row_per_held_out_sequence_and_the_ratios():
     assert table[2].startswith("| akhter_pickup | 0.1000 | 0.1500 | 1.50 | 0.2000 | 0.3000 | 1.50 | 0.1000 | n/a | n/a |")
 
 
+def test_unseen_table_over_seeds_gives_mean_and_spread_and_the_ratio_of_the_means():
+    from nrsfm_models import experiments as e
+
+    seen = [{"mpjpe_best_flip": v, "akhter_error": v, "e3d_flip": v} for v in (0.1, 0.3)]
+    held = [{"mpjpe_best_flip": v, "akhter_error": v} for v in (0.3, 0.5)]
+    rows = [(name, seen, held) for group in e.UNSEEN_GROUPS for name in group]
+    text = e.unseen_table(rows, 10, 2, e.ACCURACY_WINDOWS, seeds=(0, 1))
+    assert "seeds 0, 1 (mean ± std)" in text
+    table = [line for line in text.splitlines() if line.startswith("|")]
+    assert table[2].startswith("| akhter_pickup | 0.2000 ± 0.1414 | 0.4000 ± 0.1414 | 2.00 |")
+    assert table[2].endswith("| 0.2000 ± 0.1414 | n/a | n/a |")
+
+
+def test_unseen_trains_every_model_once_per_seed_with_seed_0_where_it_always_was(monkeypatch, tmp_path):
+    from nrsfm_models import experiments as e
+
+    trained = []
+    monkeypatch.setattr(e, "run_all", lambda jobs, workers, reuse=False: trained.extend(jobs) or [])
+    monkeypatch.setattr(e, "score_run", lambda folder, sequence: {"akhter_error": 0.1})
+    e.unseen(10, str(tmp_path), seeds=(0, 2))
+    per_seed = sum(len(g) + 1 for g in e.UNSEEN_GROUPS)
+    assert len(trained) == 2 * per_seed
+    assert {job[0]["seed"] for job in trained[:per_seed]} == {0} and {job[0]["seed"] for job in trained[per_seed:]} == {2}
+    assert trained[0][3] == tmp_path / "akhter_pickup" / "all"
+    assert trained[per_seed][3] == tmp_path / "akhter_pickup" / "seed2" / "all"
+    assert len({job[3] for job in trained}) == len(trained)  # no two runs share a folder
+
+
 def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting(tmp_path):
     """Same number of points is not the same skeleton: stretch has pickup's and yoga's markers
     in another order, so its group trains and scores a reordered copy; every member of a group,
