@@ -109,10 +109,14 @@ def write_if_changed(path: Path, seq) -> None:
             old = load_sequence(path)
         except UserError:
             old = None  # a torn or foreign file: replaced below
-        if old is not None and old.tracks_fingerprint() == seq.tracks_fingerprint() and \
-                old.S is not None and np.array_equal(old.S, seq.S):
+        if old is not None and old.tracks_fingerprint() == seq.tracks_fingerprint() and _same_truth(old.S, seq.S):
             return
-    atomic.save_npz(path, W=seq.W, mask=seq.mask, S=seq.S)
+    arrays = {"W": seq.W, "mask": seq.mask} | ({} if seq.S is None else {"S": seq.S})
+    atomic.save_npz(path, **arrays)
+
+
+def _same_truth(a, b) -> bool:
+    return a is None and b is None if a is None or b is None else np.array_equal(a, b)
 
 
 def classical_scores(sequence_ref) -> dict:

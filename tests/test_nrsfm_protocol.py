@@ -207,6 +207,12 @@ def test_generated_data_is_rewritten_only_where_it_differs(tmp_path):
     Path(path).write_bytes(b"torn")
     protocol.dev_sequences(tmp_path)
     np.testing.assert_array_equal(load_sequence(path).W, seq.W)
+    tracks_only = tmp_path / "tracks_only.npz"
+    protocol.write_if_changed(tracks_only, Sequence(name="2-D only", W=seq.W, mask=seq.mask))
+    assert load_sequence(tracks_only).S is None  # no truth: none written, and the file loads
+    before = tracks_only.read_bytes()
+    protocol.write_if_changed(tracks_only, Sequence(name="2-D only", W=seq.W, mask=seq.mask))
+    assert tracks_only.read_bytes() == before
 
 
 def test_the_evaluations_sign_rule_is_the_one_the_rule_chose():
