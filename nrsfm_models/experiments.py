@@ -143,20 +143,20 @@ def finished_run(cfg: TrainConfig):
     same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE | {"out_dir"})
     if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):
         return None
-    if metrics.get("tracks_fingerprints") != [load_sequence(p).tracks_fingerprint() for p in cfg.sequence_paths()]:
+    sequences = [load_sequence(p) for p in cfg.sequence_paths()]
+    if metrics.get("tracks_fingerprints") != [s.tracks_fingerprint() for s in sequences]:
         return None
-    return rescore(folder, metrics)
+    return rescore(folder, metrics, sequences)
 
 
-def rescore(folder: Path, metrics: dict) -> dict:
+def rescore(folder: Path, metrics: dict, sequences: list) -> dict:
     """A finished run's metrics recomputed with the evaluation code of now (it may have changed
     since the run trained: a stitching or sign rule, a new metric); the training facts
-    (train_seconds, steps) are kept."""
+    (train_seconds, steps) are kept. ``sequences``: the run's, as loaded now."""
     from .evaluation import report
-    from .training import _summary, load_run, load_sequence
+    from .training import _summary, load_run
 
     cfg, model = load_run(folder)
-    sequences = [load_sequence(p) for p in cfg.sequence_paths()]
     scores = report(model, sequences, cfg.window, dilation=cfg.dilation)
     return {**_summary(scores["per_sequence"]), "train_seconds": metrics.get("train_seconds"), "steps": cfg.steps,
             "tracks_fingerprints": metrics.get("tracks_fingerprints"), **scores}

@@ -32,18 +32,13 @@ from nrsfm_models.evaluation import predict, reconstruct_sequence
 from nrsfm_models.training import load_run, load_sequence
 
 
-def _centred(z: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    return (z - (z * mask).sum(-1, keepdim=True) / mask.sum(-1, keepdim=True).clamp_min(1)) * mask
-
-
 def window_ensemble(model, seq, window: int, recon: dict, stride: int = 2) -> torch.Tensor:
     """(F, P, 3) camera-frame shapes in the data's units with each frame's depth averaged."""
     starts = stitching.window_starts(seq.n_frames, window, stride)
     windows = windows_at(seq, window, starts)
-    depth = predict(model, windows.W, windows.mask)["camera_shape"][..., 2].double()
-    depth = _centred(depth * windows.scale.double()[:, None, None], windows.mask.double())
-    scale, mask = recon["scale"].double()[:, None], recon["mask"].double()
-    final = _centred(recon["pred"][..., 2].double() * scale, mask)
+    shapes = predict(model, windows.W, windows.mask)["camera_shape"].double()
+    depth = stitching.centred_depth(shapes * windows.scale.double()[:, None, None, None], windows.mask)
+    final = stitching.centred_depth(_in_units(recon), recon["mask"])
     total, count = torch.zeros_like(final), torch.zeros(seq.n_frames, 1, dtype=torch.float64)
     for i, start in enumerate(starts):
         frames = slice(start, start + window)
@@ -53,8 +48,12 @@ def window_ensemble(model, seq, window: int, recon: dict, stride: int = 2) -> to
     return _with_depth(recon, total / count)
 
 
+def _in_units(recon: dict) -> torch.Tensor:
+    return recon["pred"].double() * recon["scale"].double()[:, None, None]
+
+
 def _with_depth(recon: dict, depth: torch.Tensor) -> torch.Tensor:
-    xy = recon["pred"][..., :2].double() * recon["scale"].double()[:, None, None]
+    xy = _in_units(recon)[..., :2]
     return torch.cat([xy, depth[..., None]], -1)
 
 
@@ -67,7 +66,7 @@ def bmm_shapes(seq, recon: dict) -> torch.Tensor:
     R = _cameras(recon).numpy()
     S_world, _ = shapes_from_rotations(seq.W, R, default_rank(seq.W))
     camera = torch.as_tensor(S_world @ R.transpose(0, 2, 1))
-    return _with_depth(recon, _centred(camera[..., 2], recon["mask"].double()))
+    return _with_depth(recon, stitching.centred_depth(camera, recon["mask"]))
 
 
 def _rotation(v: torch.Tensor) -> torch.Tensor:
@@ -102,7 +101,7 @@ def bundle_adjustment(seq, recon: dict, K: int, iterations: int = 300) -> torch.
 
     optimiser.step(closure)
     with torch.no_grad():
-        return _with_depth(recon, _centred(fitted()[..., 2], recon["mask"].double()))
+        return _with_depth(recon, stitching.centred_depth(fitted(), recon["mask"]))
 
 
 def trial(run_dir: str) -> str:
@@ -110,8 +109,7 @@ def trial(run_dir: str) -> str:
     seq = load_sequence(cfg.sequence_paths()[0])
     recon = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation)
     truth = torch.as_tensor(seq.S)
-    as_is = _with_depth(recon, _centred(recon["pred"][..., 2].double() * recon["scale"].double()[:, None],
-                                        recon["mask"].double()))
+    as_is = _with_depth(recon, stitching.centred_depth(_in_units(recon), recon["mask"]))
     errors = [metrics.akhter_error(x, truth) for x in
               (as_is, window_ensemble(model, seq, cfg.window, recon), bmm_shapes(seq, recon),
                bundle_adjustment(seq, recon, cfg.n_basis))]
