@@ -86,3 +86,17 @@ def test_reordering_moves_every_per_point_array_and_the_bones():
     assert out.extras["edges"] == [(1, 3), (3, 0)]  # old points 0, 1, 4 are now at 1, 3, 0
     with pytest.raises(DataError, match="permutation of the 5 points"):
         reordered(seq, [0, 1, 2, 3, 3])
+
+
+def test_shapes_with_missing_points_or_too_few_points_are_refused_by_name():
+    S = np.random.default_rng(3).normal(size=(5, 6, 3))
+    holed = S.copy()
+    holed[2, 3] = np.nan
+    with pytest.raises(DataError, match="non-finite values"):
+        layout_correlation(S, holed)
+    with pytest.raises(DataError, match="non-finite values"):
+        marker_permutation(S, holed, starts=1)
+    with pytest.raises(DataError, match="at least one frame and two points"):
+        distance_profile(S[:, :1])
+    with pytest.raises(DataError, match=r"shape \(F, P, 3\)"):
+        distance_profile(S[0])

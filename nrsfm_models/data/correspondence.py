@@ -34,6 +34,11 @@ def distance_profile(S) -> np.ndarray:
     S = np.asarray(S, dtype=np.float64)
     if S.ndim != 3 or S.shape[-1] != 3:
         raise DataError(f"distance_profile: S must have shape (F, P, 3); got {S.shape}")
+    if S.shape[0] < 1 or S.shape[1] < 2:
+        raise DataError(f"distance_profile: S needs at least one frame and two points; got {S.shape}")
+    if not np.isfinite(S).all():
+        # a missing 3-D point has no distances: the layout of a partly seen skeleton is undefined
+        raise DataError("distance_profile: S has non-finite values (missing points); give complete 3-D shapes")
     d = np.linalg.norm(S[:, :, None] - S[:, None, :], axis=-1).mean(0)
     return d / d.mean()
 
