@@ -88,12 +88,16 @@ def _train(args) -> None:
 
 
 def _add_frame_signs(p) -> None:
-    from .evaluation import DEFAULT_FRAME_SIGNS, FRAME_SIGN_RULES
+    from .evaluation import DEFAULT_DEPTH_SPREAD, DEFAULT_FRAME_SIGNS, DEPTH_SPREAD_RULES, FRAME_SIGN_RULES
 
     p.add_argument("--frame-signs", choices=FRAME_SIGN_RULES, default=DEFAULT_FRAME_SIGNS,
                    help="each frame's depth sign: factorisation = the sign BMM's reconstruction of the same tracks gives "
                         "it (complete tracks only; otherwise mean_shape), mean_shape = the sign that fits the "
                         "sequence's GPA mean shape, none = the window chain's (default %(default)s)")
+    p.add_argument("--depth-spread", choices=DEPTH_SPREAD_RULES, default=DEFAULT_DEPTH_SPREAD,
+                   help="each frame's depth magnitude: sequence = scaled by one factor to the magnitude of BMM's depth "
+                        "of the same tracks, frame = one factor per frame, none = the model's own "
+                        "(default %(default)s)")
 
 
 def _eval(args) -> None:
@@ -109,7 +113,7 @@ def _eval(args) -> None:
         if warning:
             print(f"{seq.name}: {warning}", file=sys.stderr)
     result = report(model, sequences, min(cfg.window, *(s.n_frames for s in sequences)), dilation=cfg.dilation,
-                    frame_signs=args.frame_signs)
+                    frame_signs=args.frame_signs, depth_spread=args.depth_spread)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_json(out / "eval_metrics.json", result)
@@ -151,7 +155,8 @@ def _reconstruct(args) -> None:
     warning = missing_points_warning(cfg, sequence) if args.model else None
     if warning:
         print(warning, file=sys.stderr)
-    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs)
+    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs,
+                                depth_spread=args.depth_spread)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_reconstruction(out, result, args.tracks, run_dir)
     error = result["reprojection_error"]

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from . import metrics, stitching
+from .depth_spread import DEPTH_SPREAD_RULES, model_spread, rescaled_depth, spread_factors
 from .frame_signs import consistent_frame_signs
 from .data import Sequence, fitting_dilation, windows_at
 from .reference_signs import factorisation_signs
@@ -27,6 +28,7 @@ from .reference_signs import factorisation_signs
 # how reconstruct_sequence gives each frame its depth sign (its docstring)
 FRAME_SIGN_RULES = ("factorisation", "mean_shape", "none")
 DEFAULT_FRAME_SIGNS = "factorisation"  # chosen on the development runs: protocol.sign_rules
+DEFAULT_DEPTH_SPREAD = "none"  # chosen on the development runs: protocol.depth_spread_rules
 
 
 def predict(model, W: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -52,7 +54,8 @@ def _observed_xy(camera_shape, W, mask):
 
 
 def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", overlap: bool = True,
-                         frame_signs: str = DEFAULT_FRAME_SIGNS, dilation: int = 1) -> dict:
+                         frame_signs: str = DEFAULT_FRAME_SIGNS, dilation: int = 1,
+                         depth_spread: str = DEFAULT_DEPTH_SPREAD) -> dict:
     """Every frame of ``sequence`` once: ``pred``/``gt`` (F, P, 3) normalised, ``scale`` (F,),
     ``mask`` (F, P); ``camera_shape`` (F, P, 3) the model's own reprojection (before the
     observed xy replace it), ``rotation`` (F, 3, 3) its cameras (camera_shape = shape R^T),
@@ -78,8 +81,15 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     give one (too few points or frames, tracks no basis fits); ``"mean_shape"`` the sign that makes it fit
     the sequence's GPA mean shape (frame_signs.consistent_frame_signs); ``"none"`` the window
     chain's sign. ``frame_signs`` (F,) in the result holds the signs (all +1 for ``"none"``),
-    ``frame_sign_rule`` the rule that gave them."""
+    ``frame_sign_rule`` the rule that gave them.
+
+    ``depth_spread`` (depth_spread.DEPTH_SPREAD_RULES) finally scales each frame's depth about
+    its mean to the magnitude of BMM's depth: ``"sequence"`` one factor for the whole sequence,
+    ``"frame"`` one per frame, ``"none"`` (the default) the model's own depth; where BMM gave
+    no reference the depth is kept. ``depth_factors`` (F,) in the result holds the factors,
+    ``depth_spread_rule`` the rule applied."""
     _check_sign_rule(frame_signs)  # before the model runs
+    _check_depth_rule(depth_spread)
     F = sequence.n_frames
     window = min(window, F)
     dilation = fitting_dilation(F, window, dilation)
@@ -98,7 +108,7 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
         result["window_signs"] = torch.cat([p["window_signs"] * s for p, s in zip(parts, residue_signs.tolist())])
         result["residue_signs"] = residue_signs
     result.setdefault("gt", None)
-    return with_frame_signs(result, sequence, frame_signs)
+    return with_depth_spread(with_frame_signs(result, sequence, frame_signs), sequence, depth_spread)
 
 
 def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None, missing: str = None) -> dict:
@@ -127,6 +137,31 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
     return out
 
 
+def with_depth_spread(result: dict, sequence: Sequence, rule: str) -> dict:
+    """``result`` (with_frame_signs's) with each frame's depth scaled by ``rule``
+    (reconstruct_sequence's ``depth_spread``) to BMM's depth magnitude. BMM's reconstruction
+    is the frame signs' reference where they came from it, else it is computed here; where BMM
+    cannot give one, the depth is kept and ``depth_spread_rule`` says ``"none"``."""
+    _check_depth_rule(rule)
+    F = result["pred"].shape[0]
+    out = dict(result, depth_factors=torch.ones(F, dtype=torch.float64), depth_spread_rule="none")
+    if rule == "none":
+        return out
+    reference = result.get("frame_sign_reference")
+    if reference is None:
+        complete = bool(result["mask"].bool().all())
+        reference = factorisation_signs(result["pred"], result["mask"], sequence.W,
+                                        reprojection=None if complete else reprojection_in_units(result, sequence))
+    if reference is None:
+        return out
+    scale = result["scale"].double()[:, None, None]
+    ours = model_spread(result["pred"].double() * scale, reference.compared)
+    factors = spread_factors(ours, reference.spread, rule)
+    out["pred"] = rescaled_depth(result["pred"], result["mask"], factors)
+    out["depth_factors"], out["depth_spread_rule"] = factors, rule
+    return out
+
+
 def reprojection_in_units(result: dict, sequence: Sequence) -> np.ndarray:
     """(F, P, 2) the model's reprojection of every point (``result``: reconstruct_sequence's) in
     the units of ``sequence.W``: shifted per frame onto the observed points (the network has no
@@ -149,11 +184,11 @@ def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> s
     rule, signs = result["frame_sign_rule"], result["frame_signs"]
     flipped = f"{int((signs < 0).sum())} of {len(signs)} frames flipped"
     if rule == "none":
-        return "depth signs: the window chain's (--frame-signs none)"
+        return f"depth signs: the window chain's (--frame-signs none){_depth_summary(result)}"
     if rule == "mean_shape":
         why = (" (BMM gave no reference: too few points or frames, or no basis fits)"
                if requested == "factorisation" else "")
-        return f"depth signs: from the sequence's GPA mean shape{why}; {flipped}"
+        return f"depth signs: from the sequence's GPA mean shape{why}; {flipped}{_depth_summary(result)}"
     ref = result["frame_sign_reference"]
     agreement = float(ref.correlation.abs().nanmedian())
     converged = "converged" if ref.converged else "did NOT converge, so its signs may be wrong (--frame-signs mean_shape)"
@@ -164,7 +199,22 @@ def frame_signs_summary(result: dict, requested: str = DEFAULT_FRAME_SIGNS) -> s
     else:
         points = f"{int(ref.points.sum())} points"
     return (f"depth signs: from BMM on {points} (K = {ref.K}, {converged}; "
-            f"median |depth correlation| with the model {agreement:.2f}); {flipped}")
+            f"median |depth correlation| with the model {agreement:.2f}); {flipped}{_depth_summary(result)}")
+
+
+def _depth_summary(result: dict) -> str:
+    rule, factors = result.get("depth_spread_rule", "none"), result.get("depth_factors")
+    if rule == "sequence":
+        return f"; depth scaled by {float(factors[0]):.3g} to BMM's magnitude"
+    if rule == "frame":
+        return f"; depth scaled to BMM's magnitude frame by frame (factors {float(factors.min()):.3g}-{float(factors.max()):.3g})"
+    return ""
+
+
+def _check_depth_rule(rule) -> None:
+    if rule not in DEPTH_SPREAD_RULES:
+        raise ValueError(f"reconstruct_sequence: depth_spread must be one of {', '.join(DEPTH_SPREAD_RULES)}; "
+                         f"got {rule!r}")
 
 
 def _check_sign_rule(rule) -> None:
@@ -266,13 +316,14 @@ def reference_scores(sequence: Sequence) -> dict:
 
 
 def evaluate(model, sequences, window: int, device="cpu", frame_signs: str = DEFAULT_FRAME_SIGNS,
-             dilation: int = 1) -> dict:
+             dilation: int = 1, depth_spread: str = DEFAULT_DEPTH_SPREAD) -> dict:
     """{sequence name: metrics}, plus "mean" over sequences when there are several.
-    ``frame_signs``, ``dilation``: see reconstruct_sequence (``"none"``: to measure what the
-    per-frame signs change)."""
+    ``frame_signs``, ``dilation``, ``depth_spread``: see reconstruct_sequence (``"none"``: to
+    measure what the per-frame signs or the depth's magnitude change)."""
     results = {}
     for seq in sequences:
-        recon = reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs, dilation=dilation)
+        recon = reconstruct_sequence(model, seq, window, device, frame_signs=frame_signs, dilation=dilation,
+                                     depth_spread=depth_spread)
         results[seq.name] = score(recon, seq)
     if len(results) > 1:
         keys = set.intersection(*(set(r) for r in results.values()))
@@ -281,9 +332,9 @@ def evaluate(model, sequences, window: int, device="cpu", frame_signs: str = DEF
 
 
 def report(model, sequences, window: int, device="cpu", dilation: int = 1,
-           frame_signs: str = DEFAULT_FRAME_SIGNS) -> dict:
+           frame_signs: str = DEFAULT_FRAME_SIGNS, depth_spread: str = DEFAULT_DEPTH_SPREAD) -> dict:
     """What a run reports: ``per_sequence`` metrics (evaluate) and, where the files have one,
     the ``reference`` scores of Akhter et al.'s own reconstruction."""
     references = {s.name: reference_scores(s) for s in sequences}
-    return {"per_sequence": evaluate(model, sequences, window, device, frame_signs, dilation),
+    return {"per_sequence": evaluate(model, sequences, window, device, frame_signs, dilation, depth_spread),
             "reference": {name: r for name, r in references.items() if r}}

@@ -11,7 +11,8 @@ The output ``.npz`` holds (F frames, P points):
 
 - ``S`` (F, P, 3) the reconstruction, camera frame, input units (NaN in frames with no observed point)
 - ``W`` (F, P, 2) the input tracks, NaN where missing; ``mask`` (F, P) observed points
-- ``rotations`` (F, 3, 3) per-frame camera rotations R: S (centred) = S_canonical R^T
+- ``rotations`` (F, 3, 3) the model's per-frame camera rotations R: its own reconstruction
+  (centred) is S_canonical R^T, whose depth S then has scaled by ``depth_factors``
 - ``reprojection_error`` (F,) mean distance, input units, between each observed point and the
   model's own reprojection of it
 - ``scale`` (F,), ``centroid`` (F, 2) the normalisation that was undone
@@ -23,6 +24,9 @@ The output ``.npz`` holds (F frames, P points):
   depth correlation with BMM's before its sign was set (near 0: BMM barely tells the two signs
   apart there, and the frame kept the window chain's; NaN otherwise); ``frame_signs_summary``
   the one line ``nrsfm reconstruct`` prints about them
+- ``depth_factors`` (F,) the factor each frame's centred depth was scaled by to BMM's depth
+  magnitude, and ``depth_spread_rule`` the rule applied (``sequence``, ``frame`` or ``none``:
+  depth_spread.py)
 - ``source``, ``model`` the input file and the run folder that made it
 """
 from __future__ import annotations
@@ -36,18 +40,21 @@ from .data import Sequence
 from .errors import ConfigError
 
 KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid", "frame_signs", "frame_sign_rule",
-        "frame_sign_correlation", "frame_signs_summary")
+        "frame_sign_correlation", "frame_signs_summary", "depth_factors", "depth_spread_rule")
 
 
 def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1,
-                       frame_signs: str = None) -> dict:
+                       frame_signs: str = None, depth_spread: str = None) -> dict:
     """The reconstruction of every frame of ``sequence`` in its own units (module docstring);
-    ``frame_signs`` the per-frame sign rule (evaluation.reconstruct_sequence; default its),
-    described in one line by ``frame_signs_summary``."""
-    from .evaluation import DEFAULT_FRAME_SIGNS, frame_signs_summary, reconstruct_sequence, reprojection
+    ``frame_signs`` the per-frame sign rule and ``depth_spread`` the rule for each frame's depth
+    magnitude (evaluation.reconstruct_sequence; default its), described in one line by
+    ``frame_signs_summary``."""
+    from .evaluation import (DEFAULT_DEPTH_SPREAD, DEFAULT_FRAME_SIGNS, frame_signs_summary, reconstruct_sequence,
+                             reprojection)
 
     frame_signs = frame_signs or DEFAULT_FRAME_SIGNS
-    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation, frame_signs=frame_signs)
+    r = reconstruct_sequence(model, sequence, window, device, dilation=dilation, frame_signs=frame_signs,
+                             depth_spread=depth_spread or DEFAULT_DEPTH_SPREAD)
     mask = sequence.mask
     counts = mask.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -63,7 +70,8 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
     return {"S": S, "W": W, "mask": mask, "rotations": rotations,
             "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid,
             "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"]),
-            "frame_sign_correlation": correlation, "frame_signs_summary": np.array(frame_signs_summary(r, frame_signs))}
+            "frame_sign_correlation": correlation, "frame_signs_summary": np.array(frame_signs_summary(r, frame_signs)),
+            "depth_factors": r["depth_factors"].numpy(), "depth_spread_rule": np.array(r["depth_spread_rule"])}
 
 
 def save_reconstruction(path, result: dict, source: str, model: str) -> None:

@@ -68,7 +68,9 @@ class ReferenceSigns:
     points BMM saw (all of them when it was given the missing ones, else those observed in
     every frame); ``missing`` how they were chosen (``"none"``: no point was missing;
     ``"common"`` or ``"fill"``: the policy as it was applied); ``filled`` how many missing
-    point positions BMM was given at the model's reprojection."""
+    point positions BMM was given at the model's reprojection; ``compared`` (F, P) the points
+    each frame was compared over, and ``spread`` (F,) the norm of the reference's centred depth
+    there, in the tracks' units (depth_spread.py takes the depth's magnitude from it)."""
 
     signs: torch.Tensor
     correlation: torch.Tensor
@@ -77,6 +79,8 @@ class ReferenceSigns:
     points: torch.Tensor
     missing: str = "none"
     filled: int = 0
+    compared: torch.Tensor = None
+    spread: torch.Tensor = None
 
 
 _cache: "OrderedDict[str, tuple]" = OrderedDict()
@@ -189,7 +193,10 @@ def _on_common_points(camera_shape, visible, tracks, margin):
         return None
     S, K, converged = reference
     signs, correlation = signs_from_reference(camera_shape[:, points], torch.as_tensor(S), margin)
-    return ReferenceSigns(signs, correlation, K, converged, points, "none" if bool(visible.all()) else "common", 0)
+    compared = points.expand(visible.shape).clone()
+    spread = _spread(S, points, compared)
+    return ReferenceSigns(signs, correlation, K, converged, points, "none" if bool(visible.all()) else "common", 0,
+                          compared, spread)
 
 
 def _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin):
@@ -201,4 +208,13 @@ def _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin):
     S, K, converged = reference
     signs, correlation = signs_from_reference(camera_shape, torch.as_tensor(S), margin, visible)
     points = torch.ones(tracks.shape[1], dtype=torch.bool)
-    return ReferenceSigns(signs, correlation, K, converged, points, "fill", int((~visible).sum()))
+    spread = _spread(S, points, visible)
+    return ReferenceSigns(signs, correlation, K, converged, points, "fill", int((~visible).sum()), visible.clone(), spread)
+
+
+def _spread(S: np.ndarray, points: torch.Tensor, compared: torch.Tensor) -> torch.Tensor:
+    """(F,) the norm of BMM's centred depth (``S``, its shapes over ``points``) over each
+    frame's ``compared`` points."""
+    full = np.zeros(tuple(compared.shape) + (3,))
+    full[:, points.numpy()] = S
+    return centred_depth(torch.from_numpy(full), compared).norm(dim=-1)
