@@ -415,13 +415,15 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-def results_block(development: dict, signs: dict, missing: dict, report: dict, ablation: dict, gpa: dict,
-                  minutes: float, workers: int) -> str:
+def results_block(development: dict, signs: dict, depth: dict, missing: dict, report: dict, ablation: dict,
+                  gpa: dict, minutes: float, workers: int) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "### The per-frame depth sign, chosen on the same runs", "", signs["table"], "",
+        "### The depth's magnitude, chosen on the same runs", "", depth["table"], "",
         "### The depth sign where points are missing", "", missing["table"], "",
         "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
+        "### The depth's magnitude on the same runs", "", report["depth_table"], "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
         "### The GPA layer at the report's budget", "", gpa["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
@@ -430,8 +432,8 @@ def results_block(development: dict, signs: dict, missing: dict, report: dict, a
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
-    """Runs the protocol (protocol.py: development, the per-frame sign rule chosen on its runs,
-    the rule for missing points chosen on occluded development takes, the seeded report), the
+    """Runs the protocol (protocol.py: development, the per-frame sign rule and the rule for the
+    depth's magnitude chosen on its runs, the rule for missing points chosen on occluded development takes, the seeded report), the
     seeded ablation and the GPA row at the report's budget (its full-model runs are the
     report's), and replaces the generated block of ``results_md``; the analysis
     around it is kept. Finished runs in ``out_dir`` are reused (experiments.run). The unseen
@@ -448,6 +450,10 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     if not signs["default_matches"]:
         print(f"warning: the development rule chose the sign rule {signs['chosen']!r}, which the evaluation's default "
               "does not match: the report below uses the default", flush=True)
+    depth = protocol.depth_spread_rules(str(out / "development"))
+    if not depth["default_matches"]:
+        print(f"warning: the development rule chose {depth['chosen']!r} for the depth's magnitude, which the "
+              "evaluation's default does not match: the report below uses the default", flush=True)
     missing = protocol.missing_point_rules(str(out / "development"), workers)
     if not missing["default_matches"]:
         print(f"warning: the development rule chose {missing['chosen']!r} for missing points, which the evaluation's "
@@ -458,6 +464,6 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
                                    rows=protocol.GPA_AT_REPORT_BUDGET, full_runs=str(out / "report"))
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
-    results_md.write_text(replace_generated_block(text, results_block(development, signs, missing, report, ablation,
-                                                                      gpa, minutes, workers)))
+    results_md.write_text(replace_generated_block(text, results_block(development, signs, depth, missing, report,
+                                                                      ablation, gpa, minutes, workers)))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

@@ -71,6 +71,15 @@ SIGN_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
 # The rule the last `nrsfm results` run chose (docs/results.md); the evaluation's default is it,
 # and a test checks that the two agree.
 CHOSEN_SIGN_RULE = "factorisation signs, margin 0.2"
+# How each frame's depth magnitude is set after its sign (depth_spread.py), chosen on the same
+# development runs as the sign rule; name: evaluation.reconstruct_sequence's depth_spread.
+# Added in session 11, after a report run (yoga, seed 0) had been seen 20-30 % too deep.
+DEPTH_RULES = {"the model's own depth": "none",
+               "BMM's depth magnitude, one factor per sequence": "sequence",
+               "BMM's depth magnitude, one factor per frame (within 0.5-2)": "frame"}
+# The rule the last `nrsfm results` run chose; the evaluation's default is it, and a test checks it.
+CHOSEN_DEPTH_RULE = "the model's own depth"
+EXACT_TOLERANCE = 0.01  # the most a depth rule may add to an exact reconstruction (depth_spread_rules)
 # What BMM sees where points are missing (reference_signs.MISSING_POLICIES), chosen on the
 # development takes with points hidden (data/occlusion.py); name: (frame_signs, missing policy)
 MISSING_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
@@ -250,6 +259,59 @@ def sign_rules(out_dir: str) -> dict:
     return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "default_matches": chosen == default}
 
 
+def default_depth_rule() -> str:
+    """The DEPTH_RULES entry that the evaluation uses by default now."""
+    from .evaluation import DEFAULT_DEPTH_SPREAD
+
+    return next(name for name, value in DEPTH_RULES.items() if value == DEFAULT_DEPTH_SPREAD)
+
+
+def depth_spread_rules(out_dir: str) -> dict:
+    """Every finished development run (``development``'s folder), with the evaluation's
+    per-frame signs, re-scored with each of DEPTH_RULES; and each take's truth put through each
+    rule as if it were a reconstruction. A rule is eligible only where it keeps that exact
+    reconstruction within ``EXACT_TOLERANCE`` Akhter/Dai on every take: the metric rewards any
+    flattening wherever the depth is wrong, so a rule that flattens would otherwise win on mean
+    error alone while making correct reconstructions worse. The eligible rule with the lowest
+    mean error over the runs is chosen (ties to the earlier rule). Returns ``table``,
+    ``scores`` {rule: mean}, ``exact`` {rule: worst error on the truth}, ``chosen`` and
+    ``default_matches``."""
+    from .evaluation import reconstruct_sequence, score, with_depth_spread
+    from .experiments import _slug
+    from .training import load_run, load_sequence
+
+    root = Path(out_dir)
+    takes = dev_sequences(root / "data")
+    errors = {name: [] for name in DEPTH_RULES}
+    exact = {name: 0.0 for name in DEPTH_RULES}
+    for candidate in DEV_CANDIDATES:
+        for take, path in takes.items():
+            cfg, model = load_run(root / _slug(candidate) / take)
+            seq = load_sequence(path)
+            signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
+            truth = dict(signed, pred=signed["gt"])
+            for name, rule in DEPTH_RULES.items():
+                errors[name].append(score(with_depth_spread(signed, seq, rule), seq)["akhter_error"])
+                exact[name] = max(exact[name], score(with_depth_spread(truth, seq, rule), seq)["akhter_error"])
+    scores = {name: float(np.mean(e)) for name, e in errors.items()}
+    eligible = [name for name in DEPTH_RULES if exact[name] <= EXACT_TOLERANCE]
+    chosen = lowest(scores, eligible)
+    default = default_depth_rule()
+    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(takes)} takes), with the "
+             "per-frame signs just chosen, re-scored with each rule for the depth's magnitude (depth_spread.py); "
+             "Akhter/Dai, mean and worst over the runs. 'On the truth': the worst error over the takes when the "
+             "take's own ground truth is put through the rule as if it were the reconstruction; a rule is eligible "
+             f"only if that stays within {EXACT_TOLERANCE:g}. None uses ground truth.", "",
+             "| rule | mean | worst | on the truth | eligible |", "|---|---:|---:|---:|:---:|"]
+    for name, e in errors.items():
+        mark = "**" if name == chosen else ""
+        lines.append(f"| {mark}{name}{mark} | {mark}{scores[name]:.4f}{mark} | {max(e):.4f} | {exact[name]:.4f} "
+                     f"| {'yes' if name in eligible else 'no'} |")
+    lines += ["", _default_verdict(chosen, default)]
+    return {"table": "\n".join(lines), "scores": scores, "exact": exact, "chosen": chosen,
+            "default_matches": chosen == default}
+
+
 def occluded_dev_sequences(folder: Path) -> dict:
     """{(take, pattern): .npz path}: each development take with the points of each occlusion
     pattern (data/occlusion.py, seed 0) hidden, written into ``folder``."""
@@ -327,16 +389,19 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
     rows = {name: {"runs": [next(results) for _ in seeds], **classical_scores(f"akhter_{name}")} for name in EVALUATION}
     for name, row in rows.items():
         row["unrepaired"] = [without_sign_repair(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
+        row["depth_rules"] = {rule: [scored_with(root / name / f"seed{seed}", f"akhter_{name}", depth_spread=value)
+                                     ["akhter_error"] for seed in seeds]
+                              for rule, value in DEPTH_RULES.items()}
     cfg = TrainConfig()
     lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
              f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
              "camera frame. BMM measured: `nrsfm_models.baselines.bmm` on the same tracks, K without ground truth. "
              "Zero depth: observed x, y with depth 0. Mirrored: fraction of frames whose depth sign disagrees with the "
-             "sequence's majority, after the per-frame signs (the evaluation's default rule, chosen on the development "
-             "runs below the first table; mean over seeds, max in brackets), and before them, with its Akhter/Dai "
-             "error.", "",
+             "sequence's majority, after the per-frame signs and depth magnitude (the evaluation's default rules, chosen "
+             "on the development runs below the first table; mean over seeds, max in brackets), and as the model gave "
+             "them (the window chain's signs, the model's own depth magnitude), with its Akhter/Dai error.", "",
              "| sequence | ours, Akhter/Dai | per seed | e3D (orth.) | mirrored | BMM published | BMM measured "
-             "| zero depth | ≤ BMM published | ≤ BMM measured | < zero depth | before the per-frame signs: Akhter/Dai, mirrored |",
+             "| zero depth | ≤ BMM published | ≤ BMM measured | < zero depth | as the model gave them: Akhter/Dai, mirrored |",
              "|---|---:|---|---:|---:|---:|---:|---:|:---:|:---:|:---:|---:|"]
     for name, row in rows.items():
         errors = [r["akhter_error"] for r in row["runs"]]
@@ -349,17 +414,28 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
                      f"{verdict(mean <= row['bmm'])} | {verdict(mean < row['zero_depth'])} | "
                      f"{_pm(u['akhter_error'] for u in row['unrepaired'])}, "
                      f"{np.mean([u['mirrored_fraction'] for u in row['unrepaired']]):.3f} |")
-    return {"table": "\n".join(lines), "rows": rows}
+    depth = ["The same runs with each rule for the depth's magnitude (depth_spread.py). The default is the one the "
+             "development runs chose; the others are opt-in (`--depth-spread`). Akhter/Dai, mean ± std over the seeds.",
+             "", "| sequence | " + " | ".join(DEPTH_RULES) + " |", "|---|" + "---:|" * len(DEPTH_RULES)]
+    depth += [f"| {name} | " + " | ".join(_pm(row["depth_rules"][rule]) for rule in DEPTH_RULES) + " |"
+              for name, row in rows.items()]
+    return {"table": "\n".join(lines), "depth_table": "\n".join(depth), "rows": rows}
 
 
 def without_sign_repair(run_dir: Path, sequence: str) -> dict:
-    """A finished run's metrics on ``sequence`` with the per-frame signs off (the window chain's)."""
+    """A finished run's metrics on ``sequence`` as the model gave it: the window chain's signs,
+    the model's own depth magnitude."""
+    return scored_with(run_dir, sequence, frame_signs="none", depth_spread="none")
+
+
+def scored_with(run_dir: Path, sequence: str, **options) -> dict:
+    """A finished run's metrics on ``sequence`` with evaluation.evaluate's ``options``."""
     from .evaluation import evaluate
     from .training import load_run, load_sequence
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], cfg.window, frame_signs="none", dilation=cfg.dilation)[seq.name]
+    return evaluate(model, [seq], cfg.window, dilation=cfg.dilation, **options)[seq.name]
 
 
 # The ablation with seeds: the paper's two layers, each removed, at a budget that fits

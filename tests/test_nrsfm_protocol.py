@@ -86,8 +86,12 @@ def test_report_table_says_where_the_mean_beats_bmm_and_zero_depth(monkeypatch, 
     monkeypatch.setattr(protocol, "classical_scores",
                         lambda ref: {"bmm": 0.04, "bmm_K": 9, "bmm_converged": True, "zero_depth": 0.45})
     monkeypatch.setattr(protocol, "without_sign_repair", lambda run_dir, seq: _fake_run(0.6, 0.2))
+    by_rule = {value: 0.1 * (i + 1) for i, value in enumerate(protocol.DEPTH_RULES.values())}
+    monkeypatch.setattr(protocol, "scored_with", lambda run_dir, seq, depth_spread: _fake_run(by_rule[depth_spread]))
     result = protocol.report(str(tmp_path), workers=2, steps=5)
     _well_formed(result["table"])
+    _well_formed(result["depth_table"])
+    assert "| yoga | 0.1000 ± 0.0000 | 0.2000 ± 0.0000 | 0.3000 ± 0.0000 |" in result["depth_table"]
     drink = next(line for line in result["table"].splitlines() if line.startswith("| drink"))
     assert "0.0300 ± 0.0100" in drink and "0.0200 / 0.0300 / 0.0400" in drink
     assert "| 0.0266 | 0.0400 | 0.4500 | no | yes | yes |" in drink
@@ -240,6 +244,35 @@ def test_sign_rules_rescore_every_development_run_and_take_the_lowest_mean(monke
     assert len(loaded) == len(protocol.DEV_CANDIDATES) * len(protocol.DEV_TAKES)
     assert result["chosen"] == names[2] and f"**{names[2]}**" in result["table"]
     assert result["default_matches"] == (names[2] == protocol.CHOSEN_SIGN_RULE)
+
+
+def test_the_evaluations_depth_rule_is_the_one_the_rule_chose():
+    # protocol.CHOSEN_DEPTH_RULE records the last `nrsfm results` run's winner among DEPTH_RULES
+    assert protocol.CHOSEN_DEPTH_RULE in protocol.DEPTH_RULES
+    assert protocol.default_depth_rule() == protocol.CHOSEN_DEPTH_RULE
+
+
+def test_depth_rules_take_the_lowest_mean_among_rules_that_keep_the_truth_exact(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from nrsfm_models import evaluation, training
+
+    names = list(protocol.DEPTH_RULES)
+    # the middle rule has the lowest mean but spoils an exact reconstruction; the last one does neither
+    on_runs = {names[0]: 0.6, names[1]: 0.3, names[2]: 0.4}
+    on_truth = {names[0]: 0.0, names[1]: 0.2, names[2]: 0.005}
+    rule_name = {value: name for name, value in protocol.DEPTH_RULES.items()}
+    monkeypatch.setattr(training, "load_run", lambda run_dir: (SimpleNamespace(window=32, dilation=1), None))
+    monkeypatch.setattr(evaluation, "reconstruct_sequence",
+                        lambda model, seq, window, dilation, depth_spread: {"pred": "model", "gt": "truth"})
+    monkeypatch.setattr(evaluation, "with_depth_spread", lambda recon, seq, rule: {**recon, "rule": rule_name[rule]})
+    monkeypatch.setattr(evaluation, "score", lambda recon, seq: {
+        "akhter_error": (on_runs if recon["pred"] == "model" else on_truth)[recon["rule"]]})
+    result = protocol.depth_spread_rules(str(tmp_path))
+    _well_formed(result["table"])
+    assert result["chosen"] == names[2] and f"**{names[2]}**" in result["table"]
+    assert result["exact"][names[1]] == 0.2 and "| no |" in result["table"]
+    assert result["default_matches"] == (names[2] == protocol.CHOSEN_DEPTH_RULE)
 
 
 def test_the_evaluations_missing_point_policy_is_the_one_the_rule_chose():
