@@ -141,14 +141,16 @@ def with_depth_spread(result: dict, sequence: Sequence, rule: str) -> dict:
     """``result`` (with_frame_signs's) with each frame's depth scaled by ``rule``
     (reconstruct_sequence's ``depth_spread``) to BMM's depth magnitude. BMM's reconstruction
     is the frame signs' reference where they came from it, else it is computed here; where BMM
-    cannot give one, the depth is kept and ``depth_spread_rule`` says ``"none"``."""
+    cannot give one, the depth is kept and ``depth_spread_rule`` says ``"none"``.
+    ``bmm_depth_ratio`` is the sequence's factor, BMM's depth magnitude over the model's,
+    wherever BMM gave a reference, whatever the rule (NaN otherwise): a diagnostic that
+    ``nrsfm reconstruct`` prints."""
     _check_depth_rule(rule)
     F = result["pred"].shape[0]
-    out = dict(result, depth_factors=torch.ones(F, dtype=torch.float64), depth_spread_rule="none")
-    if rule == "none":
-        return out
+    out = dict(result, depth_factors=torch.ones(F, dtype=torch.float64), depth_spread_rule="none",
+               bmm_depth_ratio=float("nan"))
     reference = result.get("frame_sign_reference")
-    if reference is None:
+    if reference is None and rule != "none":
         complete = bool(result["mask"].bool().all())
         reference = factorisation_signs(result["pred"], result["mask"], sequence.W,
                                         reprojection=None if complete else reprojection_in_units(result, sequence))
@@ -156,6 +158,9 @@ def with_depth_spread(result: dict, sequence: Sequence, rule: str) -> dict:
         return out
     scale = result["scale"].double()[:, None, None]
     ours = model_spread(result["pred"].double() * scale, reference.compared)
+    out["bmm_depth_ratio"] = float(spread_factors(ours, reference.spread, "sequence")[0])
+    if rule == "none":
+        return out
     factors = spread_factors(ours, reference.spread, rule)
     out["pred"] = rescaled_depth(result["pred"], result["mask"], factors)
     out["depth_factors"], out["depth_spread_rule"] = factors, rule
@@ -208,7 +213,11 @@ def _depth_summary(result: dict) -> str:
         return f"; depth scaled by {float(factors[0]):.3g} to BMM's magnitude"
     if rule == "frame":
         return f"; depth scaled to BMM's magnitude frame by frame (factors {float(factors.min()):.3g}-{float(factors.max()):.3g})"
-    return ""
+    ratio = result.get("bmm_depth_ratio", float("nan"))
+    if not np.isfinite(ratio):
+        return ""
+    # a diagnostic only: BMM flattens depth where the camera turns little (depth_spread.py)
+    return f"; BMM's depth is {ratio:.3g} times the model's (--depth-spread sequence would scale to it)"
 
 
 def _check_depth_rule(rule) -> None:

@@ -26,7 +26,9 @@ The output ``.npz`` holds (F frames, P points):
   the one line ``nrsfm reconstruct`` prints about them
 - ``depth_factors`` (F,) the factor each frame's centred depth was scaled by to BMM's depth
   magnitude, and ``depth_spread_rule`` the rule applied (``sequence``, ``frame`` or ``none``:
-  depth_spread.py)
+  depth_spread.py); ``bmm_depth_ratio`` BMM's depth magnitude over the model's for the whole
+  sequence, whatever the rule (NaN where BMM gave no reference): far from 1 on a sequence seen
+  over a wide camera arc, the model's depth magnitude is suspect
 - ``source``, ``model`` the input file and the run folder that made it
 """
 from __future__ import annotations
@@ -40,7 +42,8 @@ from .data import Sequence
 from .errors import ConfigError
 
 KEYS = ("S", "W", "mask", "rotations", "reprojection_error", "scale", "centroid", "frame_signs", "frame_sign_rule",
-        "frame_sign_correlation", "frame_signs_summary", "depth_factors", "depth_spread_rule")
+        "frame_sign_correlation", "frame_signs_summary", "depth_factors", "depth_spread_rule",
+        "bmm_depth_ratio")
 
 
 def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dilation: int = 1,
@@ -71,7 +74,8 @@ def reconstruct_tracks(model, sequence: Sequence, window: int, device="cpu", dil
             "reprojection_error": reprojection(r).numpy() * scale, "scale": scale, "centroid": centroid,
             "frame_signs": r["frame_signs"].numpy(), "frame_sign_rule": np.array(r["frame_sign_rule"]),
             "frame_sign_correlation": correlation, "frame_signs_summary": np.array(frame_signs_summary(r, frame_signs)),
-            "depth_factors": r["depth_factors"].numpy(), "depth_spread_rule": np.array(r["depth_spread_rule"])}
+            "depth_factors": r["depth_factors"].numpy(), "depth_spread_rule": np.array(r["depth_spread_rule"]),
+            "bmm_depth_ratio": np.array(r["bmm_depth_ratio"])}
 
 
 def save_reconstruction(path, result: dict, source: str, model: str) -> None:

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nrsfm_models.depth_spread import DEPTH_SPREAD_RULES, FRAME_LIMITS, model_spread, rescaled_depth, spread_factors
-from nrsfm_models.evaluation import reconstruct_sequence, with_depth_spread
+from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, with_depth_spread
 from nrsfm_models.stitching import centred_depth
 
 from test_nrsfm_frame_signs import _body, _sequence
@@ -89,3 +89,6 @@ def test_the_rules_take_bmms_depth_magnitude_and_the_default_keeps_the_models():
     # leaves open, so an exact reconstruction would be made worse (protocol.depth_spread_rules)
     factor = float(whole["depth_factors"][0])
     assert 0.5 < factor < 0.8
+    assert kept["bmm_depth_ratio"] == pytest.approx(factor, rel=1e-12)  # reported, though not applied
+    assert f"BMM's depth is {factor:.3g} times the model's" in frame_signs_summary(kept)
+    assert "depth scaled by" in frame_signs_summary(whole)

@@ -215,7 +215,8 @@ def test_reconstruction_takes_each_frames_sign_from_the_factorisation():
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "factorisation"
     assert re.fullmatch(r"depth signs: from BMM on 12 points \(K = 2, converged; median "
-                        r"\|depth correlation\| with the model 0\.9\d\); 9 of 60 frames flipped", frame_signs_summary(after))
+                        r"\|depth correlation\| with the model 0\.9\d\); 9 of 60 frames flipped; BMM's depth is "
+                        r"0\.6\d+ times the model's \(--depth-spread sequence would scale to it\)", frame_signs_summary(after))
     assert score(after, seq)["mirrored_fraction"] == 0.0
     assert metrics.akhter_error(after["pred"], after["gt"]) < 1e-5
     assert torch.equal(after["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
