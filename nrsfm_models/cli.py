@@ -88,12 +88,18 @@ def _train(args) -> None:
 
 
 def _add_frame_signs(p) -> None:
-    from .evaluation import DEFAULT_DEPTH_SPREAD, DEFAULT_FRAME_SIGNS, DEPTH_SPREAD_RULES, FRAME_SIGN_RULES
+    from .evaluation import DEFAULT_FRAME_SIGNS, FRAME_SIGN_RULES
 
     p.add_argument("--frame-signs", choices=FRAME_SIGN_RULES, default=DEFAULT_FRAME_SIGNS,
                    help="each frame's depth sign: factorisation = the sign BMM's reconstruction of the same tracks gives "
                         "it (complete tracks only; otherwise mean_shape), mean_shape = the sign that fits the "
                         "sequence's GPA mean shape, none = the window chain's (default %(default)s)")
+    _add_depth_spread(p)
+
+
+def _add_depth_spread(p) -> None:
+    from .evaluation import DEFAULT_DEPTH_SPREAD, DEPTH_SPREAD_RULES
+
     p.add_argument("--depth-spread", choices=DEPTH_SPREAD_RULES, default=DEFAULT_DEPTH_SPREAD,
                    help="each frame's depth magnitude: sequence = scaled by one factor to the magnitude of BMM's depth "
                         "of the same tracks, frame = one factor per frame, none = the model's own "
@@ -333,6 +339,7 @@ def parser() -> argparse.ArgumentParser:
         if name == "unseen":
             a.add_argument("--seeds", type=int, nargs="+", default=[0],
                            help="train every model once per seed; the table gives mean ± std (default 0)")
+            _add_depth_spread(a)
         if name in ("accuracy", "unseen"):
             windows = experiments.ACCURACY_WINDOWS if name == "accuracy" else experiments.DEFAULT_WINDOWS
             for key, value in windows.items():
@@ -378,7 +385,8 @@ def _run(args) -> None:
         print(experiments.accuracy(args.steps, args.out_dir, args.workers, windows))
     elif args.command == "unseen":
         windows = {k: getattr(args, k) for k in experiments.DEFAULT_WINDOWS}
-        print(experiments.unseen(args.steps, args.out_dir, args.workers, windows, tuple(args.seeds)))
+        print(experiments.unseen(args.steps, args.out_dir, args.workers, windows, tuple(args.seeds),
+                                 depth_spread=args.depth_spread))
     else:
         experiments.write_results(args.out_dir, Path(args.results), args.workers)
 

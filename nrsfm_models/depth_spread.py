@@ -37,7 +37,7 @@ def spread_factors(model_spread: torch.Tensor, reference_spread: torch.Tensor, r
     """(F,) the factor each frame's centred depth is multiplied by under ``rule``, from the
     model's and the reference's per-frame depth spreads (F,) in the same units. A frame where
     either spread is zero or not finite gets the sequence's factor under ``"sequence"`` and 1
-    under ``"frame"``; a sequence with no such frame at all gets 1."""
+    under ``"frame"``; a sequence with no usable frame, or whose factor is not finite, gets 1."""
     if rule not in DEPTH_SPREAD_RULES:
         raise ValueError(f"spread_factors: rule must be one of {', '.join(DEPTH_SPREAD_RULES)}; got {rule!r}")
     model_spread, reference_spread = torch.as_tensor(model_spread).double(), torch.as_tensor(reference_spread).double()
@@ -49,9 +49,16 @@ def spread_factors(model_spread: torch.Tensor, reference_spread: torch.Tensor, r
     if rule == "none" or not bool(usable.any()):
         return ones
     if rule == "sequence":
-        return ones * (reference_spread[usable].square().sum() / model_spread[usable].square().sum()).sqrt()
+        factor = _norm(reference_spread[usable]) / _norm(model_spread[usable])
+        return ones * factor if torch.isfinite(factor) else ones
     ratio = torch.where(usable, reference_spread / torch.where(usable, model_spread, 1.0), 1.0)
     return ratio.clamp(*FRAME_LIMITS)
+
+
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """The 2-norm of positive ``x`` without underflow or overflow in the squares."""
+    top = x.max()
+    return top * (x / top).norm()
 
 
 def rescaled_depth(camera_shape: torch.Tensor, mask: torch.Tensor, factors: torch.Tensor) -> torch.Tensor:

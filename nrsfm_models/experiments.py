@@ -266,11 +266,15 @@ def ablation_table(results: list, steps: int, workers: int) -> str:
     return "\n".join(sections)
 
 
-def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None, seeds=(0,)) -> str:
+def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None, seeds=(0,), depth_spread: str = None) -> str:
     """The "all" and "unseen" rows of the paper's Table 2, with the accuracy runs' settings, for
     each group of UNSEEN_GROUPS: "all" is one model trained on the whole group and scored on each
     member; "unseen" is a model trained on the group without that member, scored on it. With
-    several ``seeds`` every model is trained once per seed and the table gives mean ± std."""
+    several ``seeds`` every model is trained once per seed and the table gives mean ± std.
+    ``depth_spread``: the evaluation's rule for the depth's magnitude (None: its default)."""
+    from .evaluation import DEFAULT_DEPTH_SPREAD
+
+    depth_spread = depth_spread or DEFAULT_DEPTH_SPREAD
     windows = DEFAULT_WINDOWS if windows is None else windows
     root = Path(out_dir)
     jobs, rows = [], []
@@ -288,9 +292,9 @@ def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None, see
     for group in UNSEEN_GROUPS:
         for held in group:
             folders = [_unseen_folder(root, group, seed) for seed in seeds]
-            rows.append((members[held], [score_run(f / "all", members[held]) for f in folders],
-                         [score_run(f / _without(held), members[held]) for f in folders]))
-    return unseen_table(rows, steps, workers, windows, seeds)
+            rows.append((members[held], [score_run(f / "all", members[held], depth_spread) for f in folders],
+                         [score_run(f / _without(held), members[held], depth_spread) for f in folders]))
+    return unseen_table(rows, steps, workers, windows, seeds, depth_spread)
 
 
 def _unseen_folder(root: Path, group, seed: int) -> Path:
@@ -319,25 +323,32 @@ def unseen_member(name: str, folder: Path) -> str:
     return str(path)
 
 
-def score_run(run_dir: Path, sequence: str) -> dict:
-    """The metrics of a trained run's model on one sequence (trained on or not)."""
-    from .evaluation import evaluate
+def score_run(run_dir: Path, sequence: str, depth_spread: str = None) -> dict:
+    """The metrics of a trained run's model on one sequence (trained on or not); ``depth_spread``
+    the evaluation's rule for the depth's magnitude (None: its default)."""
+    from .evaluation import DEFAULT_DEPTH_SPREAD, evaluate
     from .training import load_run, load_sequence
 
     cfg, model = load_run(run_dir)
     seq = load_sequence(sequence)
-    return evaluate(model, [seq], cfg.window, dilation=cfg.dilation)[seq.name]
+    return evaluate(model, [seq], cfg.window, dilation=cfg.dilation,
+                    depth_spread=depth_spread or DEFAULT_DEPTH_SPREAD)[seq.name]
 
 
-def unseen_table(rows: list, steps: int, workers: int, windows: dict, seeds=(0,)) -> str:
+def unseen_table(rows: list, steps: int, workers: int, windows: dict, seeds=(0,), depth_spread: str = None) -> str:
     """``rows``: (sequence, "all" metrics, "unseen" metrics), each metrics one dict or a list
-    of them (one per seed): then each cell is mean ± std and the ratio that of the means."""
+    of them (one per seed): then each cell is mean ± std and the ratio that of the means.
+    ``depth_spread``: the rule the rows were scored with, named where it is not the default."""
+    from .evaluation import DEFAULT_DEPTH_SPREAD
+
+    depth = ("" if depth_spread in (None, DEFAULT_DEPTH_SPREAD) else
+             f" Depth magnitude: `--depth-spread {depth_spread}` (BMM's, depth_spread.py; not the default).")
     keys = (("mpjpe_best_flip", "MPJPE (best flip)"), ("akhter_error", "Akhter/Dai"), ("e3d_flip", "e3D (flip)"))
     header = " | ".join(f"{label} all | {label} unseen | ratio" for _, label in keys)
     groups = "; ".join(" + ".join(Path(s).stem for s in g) for g in UNSEEN_GROUPS)
     lines = [f"Budget per model: {_budget(steps, workers, windows, seeds)}. \"all\": one model trained on every sequence of "
              f"its group, scored on this one; \"unseen\": trained on the group without this sequence. Groups: {groups}. "
-             "ratio = unseen / all.", "",
+             f"ratio = unseen / all.{depth}", "",
              f"| sequence | {header} |", "|---|" + "---:|---:|---:|" * len(keys)]
     for name, seen, held in rows:
         seen, held = (x if isinstance(x, list) else [x] for x in (seen, held))

@@ -22,13 +22,14 @@ def _reference_factors(ours, reference, rule):
     if rule == "none" or not usable:
         return [1.0] * len(ours)
     if rule == "sequence":
-        c = math.sqrt(sum(reference[i] ** 2 for i in usable) / sum(ours[i] ** 2 for i in usable))
-        return [c] * len(ours)
+        c = math.hypot(*(reference[i] for i in usable)) / math.hypot(*(ours[i] for i in usable))
+        return [c if math.isfinite(c) else 1.0] * len(ours)
     return [min(max(reference[i] / ours[i], FRAME_LIMITS[0]), FRAME_LIMITS[1]) if i in usable else 1.0
             for i in range(len(ours))]
 
 
-spreads = st.lists(st.one_of(st.floats(0.0, 10.0), st.just(float("nan")), st.just(float("inf"))),
+# subnormal spreads included: their squares underflow
+spreads = st.lists(st.one_of(st.floats(0.0, 10.0), st.just(5e-324), st.just(float("nan")), st.just(float("inf"))),
                    min_size=1, max_size=12)
 
 

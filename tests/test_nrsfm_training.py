@@ -328,14 +328,20 @@ def test_unseen_trains_every_model_once_per_seed_with_seed_0_where_it_always_was
 
     trained = []
     monkeypatch.setattr(e, "run_all", lambda jobs, workers, reuse=False: trained.extend(jobs) or [])
-    monkeypatch.setattr(e, "score_run", lambda folder, sequence: {"akhter_error": 0.1})
-    e.unseen(10, str(tmp_path), seeds=(0, 2))
+    scored_with = set()
+    monkeypatch.setattr(e, "score_run", lambda folder, sequence, depth_spread: scored_with.add(depth_spread)
+                        or {"akhter_error": 0.1})
+    assert "Depth magnitude" not in e.unseen(10, str(tmp_path), seeds=(0, 2))
+    assert scored_with == {"none"}  # the evaluation's default
     per_seed = sum(len(g) + 1 for g in e.UNSEEN_GROUPS)
     assert len(trained) == 2 * per_seed
     assert {job[0]["seed"] for job in trained[:per_seed]} == {0} and {job[0]["seed"] for job in trained[per_seed:]} == {2}
     assert trained[0][3] == tmp_path / "akhter_pickup" / "all"
     assert trained[per_seed][3] == tmp_path / "akhter_pickup" / "seed2" / "all"
     assert len({job[3] for job in trained}) == len(trained)  # no two runs share a folder
+    trained.clear()
+    assert "`--depth-spread sequence`" in e.unseen(10, str(tmp_path), seeds=(0,), depth_spread="sequence")
+    assert scored_with == {"none", "sequence"}
 
 
 def test_only_sequences_with_one_point_layout_are_grouped_for_the_unseen_setting(tmp_path):
