@@ -389,9 +389,8 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
     rows = {name: {"runs": [next(results) for _ in seeds], **classical_scores(f"akhter_{name}")} for name in EVALUATION}
     for name, row in rows.items():
         row["unrepaired"] = [without_sign_repair(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
-        row["depth_rules"] = {rule: [scored_with(root / name / f"seed{seed}", f"akhter_{name}", depth_spread=value)
-                                     ["akhter_error"] for seed in seeds]
-                              for rule, value in DEPTH_RULES.items()}
+        per_seed = [depth_rule_errors(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
+        row["depth_rules"] = {rule: [errors[rule] for errors in per_seed] for rule in DEPTH_RULES}
     cfg = TrainConfig()
     lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
              f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
@@ -425,17 +424,27 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
 def without_sign_repair(run_dir: Path, sequence: str) -> dict:
     """A finished run's metrics on ``sequence`` as the model gave it: the window chain's signs,
     the model's own depth magnitude."""
-    return scored_with(run_dir, sequence, frame_signs="none", depth_spread="none")
-
-
-def scored_with(run_dir: Path, sequence: str, **options) -> dict:
-    """A finished run's metrics on ``sequence`` with evaluation.evaluate's ``options``."""
     from .evaluation import evaluate
+
+    cfg, model, seq = _run_and_sequence(run_dir, sequence)
+    return evaluate(model, [seq], cfg.window, frame_signs="none", dilation=cfg.dilation, depth_spread="none")[seq.name]
+
+
+def depth_rule_errors(run_dir: Path, sequence: str) -> dict:
+    """{DEPTH_RULES name: Akhter/Dai error} of a finished run on ``sequence``, from one
+    reconstruction with the evaluation's per-frame signs."""
+    from .evaluation import reconstruct_sequence, score, with_depth_spread
+
+    cfg, model, seq = _run_and_sequence(run_dir, sequence)
+    signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
+    return {name: score(with_depth_spread(signed, seq, rule), seq)["akhter_error"] for name, rule in DEPTH_RULES.items()}
+
+
+def _run_and_sequence(run_dir: Path, sequence: str) -> tuple:
     from .training import load_run, load_sequence
 
     cfg, model = load_run(run_dir)
-    seq = load_sequence(sequence)
-    return evaluate(model, [seq], cfg.window, dilation=cfg.dilation, **options)[seq.name]
+    return cfg, model, load_sequence(sequence)
 
 
 # The ablation with seeds: the paper's two layers, each removed, at a budget that fits

@@ -86,8 +86,8 @@ def test_report_table_says_where_the_mean_beats_bmm_and_zero_depth(monkeypatch, 
     monkeypatch.setattr(protocol, "classical_scores",
                         lambda ref: {"bmm": 0.04, "bmm_K": 9, "bmm_converged": True, "zero_depth": 0.45})
     monkeypatch.setattr(protocol, "without_sign_repair", lambda run_dir, seq: _fake_run(0.6, 0.2))
-    by_rule = {value: 0.1 * (i + 1) for i, value in enumerate(protocol.DEPTH_RULES.values())}
-    monkeypatch.setattr(protocol, "scored_with", lambda run_dir, seq, depth_spread: _fake_run(by_rule[depth_spread]))
+    by_rule = {name: 0.1 * (i + 1) for i, name in enumerate(protocol.DEPTH_RULES)}
+    monkeypatch.setattr(protocol, "depth_rule_errors", lambda run_dir, seq: by_rule)
     result = protocol.report(str(tmp_path), workers=2, steps=5)
     _well_formed(result["table"])
     _well_formed(result["depth_table"])

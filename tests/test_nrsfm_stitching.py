@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from nrsfm_models import metrics, stitching
 from nrsfm_models.data import Sequence, windows_at
-from nrsfm_models.evaluation import reconstruct_sequence, score
+from nrsfm_models.evaluation import reconstruct_sequence, reprojection_in_units, score
 
 
 def _sequence(F=50, P=9, seed=0):
@@ -139,6 +139,8 @@ def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation
     # every frame is its own: the observed xy come back in frame order
     windows = windows_at(seq, 60, [0])
     torch.testing.assert_close(recon["W"] * recon["scale"][:, None, None], windows.W[0] * windows.scale[0], atol=1e-4, rtol=0)
+    # and the model's reprojection, undone into the tracks' units frame by frame, is the tracks
+    np.testing.assert_allclose(reprojection_in_units(recon, seq), seq.W, atol=1e-5)
     # a sequence too short for windows of frames d apart is reconstructed with closer frames
     short = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 32, frame_signs="none", dilation=dilation)
     assert short["residue_signs"].shape == (1,) and score(short, seq)["mirrored_fraction"] == 0.0
