@@ -111,11 +111,14 @@ def reconstruct_sequence(model, sequence: Sequence, window: int, device="cpu", o
     return with_depth_spread(with_frame_signs(result, sequence, frame_signs), sequence, depth_spread)
 
 
-def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None, missing: str = None) -> dict:
+def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float = None, missing: str = None,
+                     unsure: str = None) -> dict:
     """``result`` (reconstruct_sequence's, with ``frame_signs="none"``) with each frame given
     its depth sign by ``rule`` (reconstruct_sequence); ``margin`` that rule's margin (default
     its module's: reference_signs.MARGIN, frame_signs.MARGIN); ``missing`` what BMM sees
-    where points are missing (reference_signs.MISSING_POLICIES; default reference_signs.MISSING)."""
+    where points are missing (reference_signs.MISSING_POLICIES; default reference_signs.MISSING);
+    ``unsure`` what a frame within the margin of BMM gets (reference_signs.UNSURE_POLICIES;
+    default reference_signs.UNSURE)."""
     _check_sign_rule(rule)
     options = {} if margin is None else {"margin": margin}
     per_frame, reference = torch.ones(result["pred"].shape[0], dtype=torch.float64), None
@@ -123,7 +126,7 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
         complete = bool(result["mask"].bool().all())  # nothing to fill: skip the reprojection's undo
         reference = factorisation_signs(result["pred"], result["mask"], sequence.W, missing=missing,
                                         reprojection=None if complete else reprojection_in_units(result, sequence),
-                                        **options)
+                                        unsure=unsure, **options)
         if reference is None:
             rule = "mean_shape"
         else:

@@ -22,7 +22,8 @@ The output ``.npz`` holds (F frames, P points):
   reprojection, reference_signs.MISSING; ``mean_shape``: from the sequence's GPA mean, where
   BMM cannot run; ``none``); ``frame_sign_correlation`` (F,) where BMM gave them, each frame's
   depth correlation with BMM's before its sign was set (near 0: BMM barely tells the two signs
-  apart there, and the frame kept the window chain's; NaN otherwise); ``frame_signs_summary``
+  apart there, and the frame took the sign that agrees with the previous frame's,
+  reference_signs.UNSURE; NaN otherwise); ``frame_signs_summary``
   the one line ``nrsfm reconstruct`` prints about them
 - ``depth_factors`` (F,) the factor each frame's centred depth was scaled by to BMM's depth
   magnitude, and ``depth_spread_rule`` the rule applied (``sequence``, ``frame`` or ``none``:

@@ -16,8 +16,12 @@ So each frame keeps the model's depth and takes the sign under which its centred
 correlates with BMM's centred depth for that frame. The global reflection BMM leaves open is
 the one that agrees with most of the model's frames (weighted by how clearly they agree), so
 the model's majority sign is kept and only the minority is flipped. A frame is flipped only
-when the correlation with its mirror image exceeds ``margin``: a frame that BMM's depth barely
-distinguishes from its mirror keeps the sign the window chain gave it.
+when the correlation with its mirror image exceeds ``margin``. A frame that BMM's depth barely
+distinguishes from its mirror takes, by default (``UNSURE``), the sign under which its depth
+agrees with the previous frame's final depth, chained in time order: consecutive frames of a
+body are alike, and the window chain's sign, the alternative (``"keep"``), is what a model that
+drifts into the mirror solution inside a window gets wrong (dance kept 3 % of its frames
+mirrored that way).
 
 Where this is better than the GPA-mean repair (frame_signs.py): a body whose mirror image is
 close to another of its own poses (a dancer turning in front of a fixed camera) gives the
@@ -44,6 +48,7 @@ changes as it trains, so they rarely hit the cache.
 from __future__ import annotations
 
 import hashlib
+import math
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -56,6 +61,10 @@ from .stitching import centred_depth
 MARGIN = 0.2  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
 MISSING_POLICIES = ("common", "fill", "common, else fill")  # what BMM sees where points are missing (module docstring)
 MISSING = "common, else fill"  # chosen on occluded development takes: protocol.missing_point_rules, docs/results.md
+# What a frame gets whose correlation with BMM is within the margin: the window chain's sign
+# ("keep") or the one that agrees with the previous frame's final depth ("previous frame")
+UNSURE_POLICIES = ("keep", "previous frame")
+UNSURE = "previous frame"  # chosen on the development takes: protocol.SIGN_RULES, docs/results.md
 _CACHE_SIZE = 8
 
 
@@ -150,15 +159,20 @@ def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, ma
 
 
 def factorisation_signs(camera_shape: torch.Tensor, mask: torch.Tensor, tracks, margin: float = MARGIN,
-                        reprojection=None, missing: str = None):
+                        reprojection=None, missing: str = None, unsure: str = None):
     """:class:`ReferenceSigns` for a reconstruction ``camera_shape`` (F, P, 3) of the tracks
     ``tracks`` (F, P, 2, the sequence's own image coordinates, frames in temporal order), with
     BMM as the reference. Where points are missing (``mask`` (F, P)), ``missing`` (one of
     MISSING_POLICIES, None: the module's ``MISSING``) decides what BMM sees (module docstring);
     filling takes ``reprojection`` (F, P, 2: the model's reprojection of every point, in the
-    tracks' units), and without it nothing is filled. None where BMM cannot give a reference:
-    too few points or frames, or tracks no basis fits."""
+    tracks' units), and without it nothing is filled. ``unsure`` (one of UNSURE_POLICIES, None:
+    the module's ``UNSURE``) is what a frame gets whose correlation with BMM is within the
+    margin. None where BMM cannot give a reference: too few points or frames, or tracks no
+    basis fits."""
     missing = MISSING if missing is None else missing
+    unsure = UNSURE if unsure is None else unsure
+    if unsure not in UNSURE_POLICIES:
+        raise ValueError(f"factorisation_signs: unsure must be one of {', '.join(UNSURE_POLICIES)}; got {unsure!r}")
     if missing not in MISSING_POLICIES:
         raise ValueError(f"factorisation_signs: missing must be one of {', '.join(MISSING_POLICIES)}; got {missing!r}")
     tracks = np.asarray(tracks, dtype=np.float64)
@@ -174,13 +188,40 @@ def factorisation_signs(camera_shape: torch.Tensor, mask: torch.Tensor, tracks, 
         if reprojection.shape != tracks.shape:
             raise ValueError(f"factorisation_signs: reprojection must have the tracks' shape {tracks.shape}; got "
                              f"{reprojection.shape}")
+    result = None
     if missing != "fill" or bool(visible.all()):
         result = _on_common_points(camera_shape, visible, tracks, margin)
-        if result is not None or missing == "common" or bool(visible.all()):
-            return result
-    if reprojection is None:
-        return None
-    return _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin)
+    if result is None and missing != "common" and not bool(visible.all()) and reprojection is not None:
+        result = _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin)
+    if result is not None and unsure == "previous frame":
+        result.signs = chained_unsure_signs(camera_shape, visible, result.signs, ~(result.correlation.abs() >= margin))
+    return result
+
+
+def chained_unsure_signs(camera_shape: torch.Tensor, visible: torch.Tensor, signs: torch.Tensor,
+                         unsure: torch.Tensor) -> torch.Tensor:
+    """``signs`` (F,) with each ``unsure`` frame's sign replaced by the one under which its
+    centred depth (``camera_shape`` (F, P, 3) times its sign, over the points it shares with the
+    neighbour) agrees with the previous frame's, in time order; unsure frames before the first
+    sure one are chained backwards from it. A frame sharing no depth with its neighbour, or
+    with a non-finite point, keeps its sign. Nothing changes where no frame is sure."""
+    sure = (~unsure).nonzero().flatten()
+    if len(sure) == 0 or not bool(unsure.any()):
+        return signs
+    depth = centred_depth(torch.where(visible[..., None], camera_shape.double(), 0.0), visible)
+    signs = signs.clone()
+    first = int(sure[0])
+    order = [(f, f - 1) for f in range(first + 1, len(signs))] + [(f, f + 1) for f in range(first - 1, -1, -1)]
+    for f, neighbour in order:
+        if not bool(unsure[f]):
+            continue
+        agreement = float((depth[f] * depth[neighbour]).sum()) * float(signs[neighbour])
+        if math.isfinite(agreement) and agreement != 0:
+            signs[f] = 1.0 if agreement > 0 else -1.0
+    return signs
+
+
+
 
 
 def _on_common_points(camera_shape, visible, tracks, margin):

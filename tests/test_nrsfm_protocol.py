@@ -237,7 +237,8 @@ def test_sign_rules_rescore_every_development_run_and_take_the_lowest_mean(monke
     monkeypatch.setattr(training, "load_run",
                         lambda run_dir: loaded.append(run_dir) or (SimpleNamespace(window=32, dilation=1), None))
     monkeypatch.setattr(evaluation, "reconstruct_sequence", lambda model, seq, window, frame_signs, dilation: {})
-    monkeypatch.setattr(evaluation, "with_frame_signs", lambda recon, seq, rule, margin: {"rule": (rule, margin)})
+    monkeypatch.setattr(evaluation, "with_frame_signs",
+                        lambda recon, seq, rule, margin, unsure: {"rule": (rule, margin, unsure)})
     monkeypatch.setattr(evaluation, "score", lambda recon, seq: {"akhter_error": error_of[recon["rule"]]})
     result = protocol.sign_rules(str(tmp_path))
     _well_formed(result["table"])

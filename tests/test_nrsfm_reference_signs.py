@@ -15,7 +15,7 @@ from nrsfm_models.data import Sequence
 from nrsfm_models.data.occlusion import occluded
 from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, reprojection_in_units, score
 from nrsfm_models.frame_signs import MIRROR
-from nrsfm_models.reference_signs import factorisation_signs, signs_from_reference
+from nrsfm_models.reference_signs import chained_unsure_signs, factorisation_signs, signs_from_reference
 from test_nrsfm_frame_signs import FrameMirroringOracle, _body, _flip_pattern, _mirror
 
 
@@ -292,3 +292,34 @@ def test_a_missing_point_policy_reaches_the_fallback_too(missing):
     via = with_frame_signs(unsigned, seq, "factorisation", missing=missing)
     assert via["frame_sign_rule"] == ("mean_shape" if missing == "common" else "factorisation")
     assert torch.equal(via["frame_signs"] < 0, torch.arange(60).ge(20) & torch.arange(60).lt(29))
+
+
+@settings(max_examples=30, deadline=None)
+@given(unsure=st.lists(st.booleans(), min_size=40, max_size=40), wrong=st.lists(st.booleans(), min_size=40, max_size=40))
+def test_unsure_frames_chained_to_their_neighbours_take_the_true_sign(unsure, wrong):
+    """A slowly moving body: consecutive frames' depths agree, so every frame BMM was unsure
+    about gets its sign from the sure frames through its neighbours, whatever it had."""
+    S = _body(F=40)
+    unsure = torch.tensor(unsure)
+    if bool(unsure.all()):
+        unsure[17] = False
+    truth = torch.ones(40, dtype=torch.float64)
+    given_signs = torch.where(unsure & torch.tensor(wrong), -1.0, 1.0).to(torch.float64)
+    chained = chained_unsure_signs(S, torch.ones(40, 12, dtype=torch.bool), given_signs, unsure)
+    assert torch.equal(chained, truth)
+    assert torch.equal(chained[~unsure], given_signs[~unsure])  # sure frames are never touched
+
+
+def test_chaining_leaves_frames_it_cannot_compare_and_needs_a_sure_frame():
+    S = _body(F=10).clone()
+    visible = torch.ones(10, 12, dtype=torch.bool)
+    S[4, 2] = float("nan")  # a non-finite point: its frame keeps its sign, and so does the next
+    signs = torch.tensor([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0], dtype=torch.float64)
+    unsure = torch.zeros(10, dtype=torch.bool)
+    unsure[[4, 5]] = True
+    assert torch.equal(chained_unsure_signs(S, visible, signs, unsure), signs)
+    S = _body(F=10)
+    assert torch.equal(chained_unsure_signs(S, visible, -torch.ones(10, dtype=torch.float64), torch.ones(10, dtype=torch.bool)),
+                       -torch.ones(10, dtype=torch.float64))  # no sure frame: nothing to chain from
+    with pytest.raises(ValueError, match="unsure must be one of"):
+        factorisation_signs(S, visible, _tracks(S), unsure="nearest")
