@@ -4,18 +4,24 @@ ground truth.
 Under orthographic projection the observed x, y fix a frame's shape up to its depth, and the
 model predicts that depth window by window. Where training settles on a slightly wrong camera
 elevation, the depth comes out stretched or flattened by a nearly constant factor over the
-whole sequence (docs/results.md, "The depth's magnitude": yoga, seed 0, 20-30 % too deep in
-every frame), while its sign and shape stay right. Nothing in the reprojection error sees
-this, and one window cannot.
+whole sequence (docs/results.md, "The depth's magnitude": yoga, seed 0, 20-35 % too deep in
+every part of it), while its sign stays right. Nothing in the reprojection error sees this,
+and one window cannot.
 
 BMM's cameras come from one corrective matrix fitted to the whole sequence under the
 orthonormality of every camera, so on a sequence seen over a wide camera arc the magnitude of
-its depth relative to x, y is fixed by the whole sequence at once, and on the Akhter sequences
-it matches the truth's to a few per cent. Its shapes, though, come from a nuclear-norm step,
-which shrinks what the tracks do not pin down: under a narrow arc BMM's depth comes out
-flatter than the truth (0.6-0.9 of it on the development takes and on the tests' synthetic
-body). The rules (``DEPTH_SPREAD_RULES``), each keeping the model's depth up to a factor about
+its depth relative to x, y is fixed by the whole sequence at once; on the Akhter sequences
+other than dance it matches the truth's to 2-3 %. Its shapes, though, come from a
+nuclear-norm step, which shrinks what the tracks do not pin down: where they leave the depth
+open BMM's comes out flatter than the truth (0.6-0.9 of it on dance, the development takes
+and the tests' synthetic body). The rules (``DEPTH_SPREAD_RULES``), each keeping the model's depth up to a factor about
 each frame's mean depth:
+
+- ``"sequence"``: one factor for the whole sequence, the ratio of the norms of BMM's and the
+  model's centred depths over all frames together;
+- ``"frame"``: a factor per frame, the ratio of the two in that frame, kept within
+  ``FRAME_LIMITS`` so a frame whose BMM depth is nearly flat cannot flatten the model's;
+- ``"none"``: the model's own depth.
 
 Spreads are the norms of the centred depth over the points BMM was compared on
 (reference_signs.ReferenceSigns ``compared``), in the tracks' units. Which rule the evaluation

@@ -78,7 +78,7 @@ SIGN_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None, None),
 CHOSEN_SIGN_RULE = "factorisation signs, margin 0.2, frames within it chained to the previous frame"
 # How each frame's depth magnitude is set after its sign (depth_spread.py), chosen on the same
 # development runs as the sign rule; name: evaluation.reconstruct_sequence's depth_spread.
-# Added in session 11, after a report run (yoga, seed 0) had been seen 20-30 % too deep.
+# Added in session 11, after a report run (yoga, seed 0) had been seen 20-35 % too deep.
 DEPTH_RULES = {"the model's own depth": "none",
                "BMM's depth magnitude, one factor per sequence": "sequence",
                "BMM's depth magnitude, one factor per frame (within 0.5-2)": "frame"}
