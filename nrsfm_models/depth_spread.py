@@ -83,6 +83,7 @@ def rescaled_depth(camera_shape: torch.Tensor, mask: torch.Tensor, factors: torc
     return torch.cat([camera_shape[..., :2], depth[..., None]], -1)
 
 
-def model_spread(camera_shape_in_units: torch.Tensor, compared: torch.Tensor) -> torch.Tensor:
-    """(F,) the norm of the model's centred depth over each frame's ``compared`` points."""
-    return centred_depth(torch.where(compared[..., None], camera_shape_in_units.double(), 0.0), compared).norm(dim=-1)
+def depth_norms(camera_shape: torch.Tensor, compared: torch.Tensor) -> torch.Tensor:
+    """(F,) the norm of each frame's centred depth over its ``compared`` points (F, P); what the
+    other points hold, NaN included, does not matter."""
+    return centred_depth(torch.where(compared[..., None], camera_shape.double(), 0.0), compared).norm(dim=-1)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from . import metrics, stitching
-from .depth_spread import DEPTH_SPREAD_RULES, model_spread, rescaled_depth, spread_factors
+from .depth_spread import DEPTH_SPREAD_RULES, depth_norms, rescaled_depth, spread_factors
 from .frame_signs import consistent_frame_signs
 from .data import Sequence, fitting_dilation, windows_at
 from .reference_signs import factorisation_signs
@@ -123,10 +123,7 @@ def with_frame_signs(result: dict, sequence: Sequence, rule: str, margin: float 
     options = {} if margin is None else {"margin": margin}
     per_frame, reference = torch.ones(result["pred"].shape[0], dtype=torch.float64), None
     if rule == "factorisation":
-        complete = bool(result["mask"].bool().all())  # nothing to fill: skip the reprojection's undo
-        reference = factorisation_signs(result["pred"], result["mask"], sequence.W, missing=missing,
-                                        reprojection=None if complete else reprojection_in_units(result, sequence),
-                                        unsure=unsure, **options)
+        reference = _bmm_reference(result, sequence, missing=missing, unsure=unsure, **options)
         if reference is None:
             rule = "mean_shape"
         else:
@@ -154,13 +151,11 @@ def with_depth_spread(result: dict, sequence: Sequence, rule: str) -> dict:
                bmm_depth_ratio=float("nan"))
     reference = result.get("frame_sign_reference")
     if reference is None and rule != "none":
-        complete = bool(result["mask"].bool().all())
-        reference = factorisation_signs(result["pred"], result["mask"], sequence.W,
-                                        reprojection=None if complete else reprojection_in_units(result, sequence))
+        reference = _bmm_reference(result, sequence)
     if reference is None:
         return out
     scale = result["scale"].double()[:, None, None]
-    ours = model_spread(result["pred"].double() * scale, reference.compared)
+    ours = depth_norms(result["pred"].double() * scale, reference.compared)
     out["bmm_depth_ratio"] = float(spread_factors(ours, reference.spread, "sequence")[0])
     if rule == "none":
         return out
@@ -168,6 +163,13 @@ def with_depth_spread(result: dict, sequence: Sequence, rule: str) -> dict:
     out["pred"] = rescaled_depth(result["pred"], result["mask"], factors)
     out["depth_factors"], out["depth_spread_rule"] = factors, rule
     return out
+
+
+def _bmm_reference(result: dict, sequence: Sequence, **options):
+    """reference_signs.factorisation_signs for a reconstruction (None where BMM cannot give one)."""
+    complete = bool(result["mask"].bool().all())  # nothing to fill: skip the reprojection's undo
+    return factorisation_signs(result["pred"], result["mask"], sequence.W,
+                               reprojection=None if complete else reprojection_in_units(result, sequence), **options)
 
 
 def reprojection_in_units(result: dict, sequence: Sequence) -> np.ndarray:

@@ -285,7 +285,7 @@ def depth_spread_rules(out_dir: str) -> dict:
     mean error over the runs is chosen (ties to the earlier rule). Returns ``table``,
     ``scores`` {rule: mean}, ``exact`` {rule: worst error on the truth}, ``chosen`` and
     ``default_matches``."""
-    from .evaluation import reconstruct_sequence, score, with_depth_spread
+    from .evaluation import reconstruct_sequence
     from .experiments import _slug
     from .training import load_run, load_sequence
 
@@ -298,10 +298,10 @@ def depth_spread_rules(out_dir: str) -> dict:
             cfg, model = load_run(root / _slug(candidate) / take)
             seq = load_sequence(path)
             signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
-            truth = dict(signed, pred=signed["gt"])
-            for name, rule in DEPTH_RULES.items():
-                errors[name].append(score(with_depth_spread(signed, seq, rule), seq)["akhter_error"])
-                exact[name] = max(exact[name], score(with_depth_spread(truth, seq, rule), seq)["akhter_error"])
+            on_runs, on_truth = _errors_by_depth_rule(signed, seq), _errors_by_depth_rule(dict(signed, pred=signed["gt"]), seq)
+            for name in DEPTH_RULES:
+                errors[name].append(on_runs[name])
+                exact[name] = max(exact[name], on_truth[name])
     scores = {name: float(np.mean(e)) for name, e in errors.items()}
     eligible = [name for name in DEPTH_RULES if exact[name] <= EXACT_TOLERANCE]
     chosen = lowest(scores, eligible)
@@ -442,10 +442,17 @@ def without_sign_repair(run_dir: Path, sequence: str) -> dict:
 def depth_rule_errors(run_dir: Path, sequence: str) -> dict:
     """{DEPTH_RULES name: Akhter/Dai error} of a finished run on ``sequence``, from one
     reconstruction with the evaluation's per-frame signs."""
-    from .evaluation import reconstruct_sequence, score, with_depth_spread
+    from .evaluation import reconstruct_sequence
 
     cfg, model, seq = _run_and_sequence(run_dir, sequence)
-    signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
+    return _errors_by_depth_rule(reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation,
+                                                      depth_spread="none"), seq)
+
+
+def _errors_by_depth_rule(signed: dict, seq) -> dict:
+    """{DEPTH_RULES name: Akhter/Dai error} of a reconstruction with its signs set and the model's depth."""
+    from .evaluation import score, with_depth_spread
+
     return {name: score(with_depth_spread(signed, seq, rule), seq)["akhter_error"] for name, rule in DEPTH_RULES.items()}
 
 

@@ -256,6 +256,8 @@ def _on_filled_tracks(camera_shape, visible, tracks, reprojection, margin):
 def _spread(S: np.ndarray, points: torch.Tensor, compared: torch.Tensor) -> torch.Tensor:
     """(F,) the norm of BMM's centred depth (``S``, its shapes over ``points``) over each
     frame's ``compared`` points."""
-    full = np.zeros(tuple(compared.shape) + (3,))
-    full[:, points.numpy()] = S
-    return centred_depth(torch.from_numpy(full), compared).norm(dim=-1)
+    from .depth_spread import depth_norms
+
+    full = torch.zeros(tuple(compared.shape) + (3,), dtype=torch.float64)
+    full[:, points] = torch.as_tensor(S, dtype=torch.float64)
+    return depth_norms(full, compared)

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nrsfm_models.depth_spread import DEPTH_SPREAD_RULES, FRAME_LIMITS, model_spread, rescaled_depth, spread_factors
+from nrsfm_models.depth_spread import DEPTH_SPREAD_RULES, FRAME_LIMITS, depth_norms, rescaled_depth, spread_factors
 from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, with_depth_spread
 from nrsfm_models.stitching import centred_depth
 
@@ -56,7 +56,7 @@ def test_rescaled_depth_scales_only_the_centred_depth_and_ignores_unseen_points(
     before, after = centred_depth(S_hidden.nan_to_num(), mask), centred_depth(out.nan_to_num(), mask)
     torch.testing.assert_close(after, before * factors[:, None])
     assert torch.isfinite(out[mask]).all()
-    torch.testing.assert_close(model_spread(out, mask), model_spread(S_hidden, mask) * factors)
+    torch.testing.assert_close(depth_norms(out, mask), depth_norms(S_hidden, mask) * factors)
 
 
 def test_bad_input_names_the_argument():
@@ -79,13 +79,13 @@ def test_the_rules_take_bmms_depth_magnitude_and_the_default_keeps_the_models():
     assert kept["depth_spread_rule"] == "none" and torch.equal(kept["depth_factors"], torch.ones(60, dtype=torch.float64))
     ref = kept["frame_sign_reference"]
     in_units = lambda r: r["pred"].double() * r["scale"].double()[:, None, None]  # noqa: E731
-    ours = model_spread(in_units(kept), ref.compared)
+    ours = depth_norms(in_units(kept), ref.compared)
     per_frame = with_depth_spread(kept, seq, "frame")
     assert per_frame["depth_spread_rule"] == "frame"
-    torch.testing.assert_close(model_spread(in_units(per_frame), ref.compared),
+    torch.testing.assert_close(depth_norms(in_units(per_frame), ref.compared),
                                (ref.spread / ours).clamp(*FRAME_LIMITS) * ours)
     whole = with_depth_spread(kept, seq, "sequence")
-    torch.testing.assert_close(model_spread(in_units(whole), ref.compared).norm(), ref.spread.norm())
+    torch.testing.assert_close(depth_norms(in_units(whole), ref.compared).norm(), ref.spread.norm())
     # The reason the default is "none": BMM's nuclear-norm step flattens what a narrow camera arc
     # leaves open, so an exact reconstruction would be made worse (protocol.depth_spread_rules)
     factor = float(whole["depth_factors"][0])
