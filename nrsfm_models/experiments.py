@@ -17,11 +17,11 @@ from .config import TrainConfig
 
 DEMO_STEPS, ABLATION_STEPS, ACCURACY_STEPS = 1000, 1500, 3000
 
-# What every experiment shares unless it says otherwise: 16 windows of 32 frames, stride 8, Adam
-# 1e-3 with a x0.1 step at 80 % of the run, and the scale-free nuclear term with beta = 1 (the
-# paper's |S^|_* / F with beta = 0.1 flattens depth and lets its sign drift between windows,
-# docs/results.md; its row is in the ablation table). the bundled config akhter.json is the same run.
-BASE = TrainConfig(lr_milestones=[0.8], log_every=100, beta=1.0, nuclear_scale_free=True)  # = the TrainConfig defaults
+# What every experiment shares unless it says otherwise: the TrainConfig defaults (the
+# protocol's choice), logged less often. Tables run before session 12 used beta = 1 and say so
+# in their budget lines; the paper's |S^|_* / F with beta = 0.1 flattens depth and lets its
+# sign drift between windows (docs/results.md; its row is in the ablation table).
+BASE = replace(TrainConfig(), log_every=100)
 DEFAULT_WINDOWS = {"window": BASE.window, "stride": BASE.stride, "batch": BASE.batch, "dilation": BASE.dilation}
 
 C3DPO_BASELINE = {"use_gpa": False, "use_context": False, "use_nuclear": False, "use_canonicalization": True}

@@ -49,18 +49,27 @@ DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
 # The previous protocol's defaults were chosen by looking at the Akhter sequences' ground
 # truth; each candidate changes one thing that the failure analysis of issue 13 named.
 DEV_CANDIDATES = {
-    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "dilation": 1},
-    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1},
+    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "dilation": 1, "beta": 1.0},
+    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 1.0},
     "nuclear weight beta = 3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "beta": 3.0, "dilation": 1},
-    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4, "dilation": 1},
+    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4, "dilation": 1, "beta": 1.0},
     # added after the first development round (session 7): the failure analysis there found
     # too narrow a camera arc per window on the 1° take; frames 2 or 4 apart widen it
-    "K = 5, frames 2 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 2},
-    "K = 5, frames 4 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 4},
+    "K = 5, frames 2 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 2, "beta": 1.0},
+    "K = 5, frames 4 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 4, "beta": 1.0},
+    # a third round (session 12), each a change to the chosen K = 5, fixed before any of them
+    # ran: a narrower network (faster), C3DPO's in-plane augmentation, fewer basis shapes and
+    # a lighter nuclear term. Beta 0.1 was added after 0.3 had been seen to beat 1, to bracket it.
+    "K = 5, width 128": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 1.0, "width": 128},
+    "K = 5, in-plane augmentation pi/8": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1,
+                                          "beta": 1.0, "augment_inplane": 0.39269908169872414},
+    "K = 5, beta 0.3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 0.3},
+    "K = 3 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 3, "dilation": 1, "beta": 1.0},
+    "K = 5, beta 0.1": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 0.1},
 }
 # The candidate the last `nrsfm results` run chose (docs/results.md); TrainConfig holds it as its
 # defaults, and a test checks that the two agree.
-CHOSEN = "K = 5 basis shapes"
+CHOSEN = "K = 5, beta 0.3"
 DEV_STEPS = REPORT_STEPS = 3000
 SEEDS = (0, 1, 2)
 EVALUATION = ("drink", "pickup", "yoga", "stretch", "dance")  # the five Akhter sequences

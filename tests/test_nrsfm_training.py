@@ -264,12 +264,17 @@ def test_shipped_configs_load_and_name_bundled_data(name):
     assert all(p in list_sequences() for p in cfg.sequence_paths())  # bundled names: they work from any folder
 
 
-def test_experiments_base_is_the_shipped_akhter_config():
+def test_experiments_base_is_the_training_defaults():
+    # every fixed experiment trains what `nrsfm train` trains with no flags, unless it says otherwise
     from nrsfm_models.experiments import BASE
 
-    shipped = load_config("akhter")
-    for key in ("alpha", "beta", "nuclear_scale_free", "lr_milestones", "batch", "window", "stride", "width"):
-        assert getattr(shipped, key) == getattr(BASE, key), key
+    base, defaults = asdict(BASE), asdict(TrainConfig())
+    assert {k for k in base if base[k] != defaults[k]} == {"log_every"}
+
+
+def test_the_shipped_akhter_config_is_the_tuned_one_the_docs_describe():
+    tuned = load_config("akhter")
+    assert (tuned.n_basis, tuned.beta, tuned.window, tuned.steps) == (10, 1.0, 32, 3000)
 
 
 def test_results_block_is_replaced_and_the_analysis_kept():
