@@ -9,7 +9,8 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
 2. **Candidates** (``DEV_CANDIDATES``): fixed before the development runs that chose among
    them (scratch runs had shown 64-frame windows failing on the 1° take); each is a set of
    TrainConfig overrides on top of the defaults of the previous protocol. A second round
-   (frames 2 or 4 apart) came after the report had been seen, and lost on development.
+   (frames 2 or 4 apart) came after the report had been seen, and lost on development. A
+   third round (session 12, after the report too) made the nuclear term lighter: beta 0.3 won.
 3. **Rule**: the candidate with the lowest mean Akhter/Dai error over the development takes
    (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
    ``nrsfm train`` and ``nrsfm reconstruct`` use it with no flags. ``development`` names the
@@ -33,6 +34,7 @@ interrupted ``nrsfm results`` continues where it stopped.
 """
 from __future__ import annotations
 
+import math
 import statistics
 from dataclasses import asdict
 from pathlib import Path
@@ -48,24 +50,34 @@ DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
              "cmu131_02_3deg": ("cmu_mocap_bvh/scaled_131_02.bvh", 3.0, 1)}
 # The previous protocol's defaults were chosen by looking at the Akhter sequences' ground
 # truth; each candidate changes one thing that the failure analysis of issue 13 named.
+# What every candidate builds on: the defaults before the first round. Each candidate names every
+# key that any candidate changes, so that a later change of the TrainConfig defaults leaves the
+# runs it names as they were trained (experiments.run builds on the defaults of the day).
+ROUND_BASE = {"window": 32, "stride": 8, "batch": 16, "dilation": 1, "n_basis": 10, "beta": 1.0, "lr": 1e-3,
+              "width": 256, "augment_inplane": 0.0}
+
+
+def _candidate(**changes) -> dict:
+    return {**ROUND_BASE, **changes}
+
+
 DEV_CANDIDATES = {
-    "32-frame windows, K = 10 (previous defaults)": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "dilation": 1, "beta": 1.0},
-    "K = 5 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 1.0},
-    "nuclear weight beta = 3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "beta": 3.0, "dilation": 1},
-    "learning rate 3e-4": {"window": 32, "stride": 8, "batch": 16, "n_basis": 10, "lr": 3e-4, "dilation": 1, "beta": 1.0},
+    "32-frame windows, K = 10 (previous defaults)": _candidate(),
+    "K = 5 basis shapes": _candidate(n_basis=5),
+    "nuclear weight beta = 3": _candidate(beta=3.0),
+    "learning rate 3e-4": _candidate(lr=3e-4),
     # added after the first development round (session 7): the failure analysis there found
     # too narrow a camera arc per window on the 1° take; frames 2 or 4 apart widen it
-    "K = 5, frames 2 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 2, "beta": 1.0},
-    "K = 5, frames 4 apart": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 4, "beta": 1.0},
+    "K = 5, frames 2 apart": _candidate(n_basis=5, dilation=2),
+    "K = 5, frames 4 apart": _candidate(n_basis=5, dilation=4),
     # a third round (session 12), each a change to the chosen K = 5, fixed before any of them
     # ran: a narrower network (faster), C3DPO's in-plane augmentation, fewer basis shapes and
     # a lighter nuclear term. Beta 0.1 was added after 0.3 had been seen to beat 1, to bracket it.
-    "K = 5, width 128": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 1.0, "width": 128},
-    "K = 5, in-plane augmentation pi/8": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1,
-                                          "beta": 1.0, "augment_inplane": 0.39269908169872414},
-    "K = 5, beta 0.3": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 0.3},
-    "K = 3 basis shapes": {"window": 32, "stride": 8, "batch": 16, "n_basis": 3, "dilation": 1, "beta": 1.0},
-    "K = 5, beta 0.1": {"window": 32, "stride": 8, "batch": 16, "n_basis": 5, "dilation": 1, "beta": 0.1},
+    "K = 5, width 128": _candidate(n_basis=5, width=128),
+    "K = 5, in-plane augmentation pi/8": _candidate(n_basis=5, augment_inplane=math.pi / 8),
+    "K = 5, beta 0.3": _candidate(n_basis=5, beta=0.3),
+    "K = 3 basis shapes": _candidate(n_basis=3),
+    "K = 5, beta 0.1": _candidate(n_basis=5, beta=0.1),
 }
 # The candidate the last `nrsfm results` run chose (docs/results.md); TrainConfig holds it as its
 # defaults, and a test checks that the two agree.

@@ -35,6 +35,12 @@ def test_the_defaults_are_the_candidate_the_rule_chose():
     assert {k: getattr(defaults, k) for k in chosen} == chosen
 
 
+def test_every_candidate_names_every_key_a_candidate_changes():
+    # else a change of the TrainConfig defaults would silently change what an earlier candidate trains
+    keys = {frozenset(c) for c in protocol.DEV_CANDIDATES.values()}
+    assert keys == {frozenset(protocol.ROUND_BASE)}
+
+
 def test_candidates_only_set_training_keys_and_no_two_are_alike():
     keys = set(TrainConfig.__dataclass_fields__)
     seen = []
