@@ -184,9 +184,8 @@ def _pm(values) -> str:
 
 def defaults_overrides() -> dict:
     """The candidate keys as the TrainConfig defaults set them now."""
-    keys = sorted({k for c in DEV_CANDIDATES.values() for k in c})
     defaults = asdict(TrainConfig())
-    return {k: defaults[k] for k in keys}
+    return {k: defaults[k] for k in ROUND_BASE}
 
 
 def lowest(scores: dict, names) -> str:
@@ -220,7 +219,7 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
     rows = {name: {take: next(results) for take in takes} for name in DEV_CANDIDATES}
     scores = {name: mean_std(r["akhter_error"] for r in per.values())[0] for name, per in rows.items()}
     chosen = chosen_candidate(scores)
-    match = DEV_CANDIDATES[chosen] == {k: v for k, v in defaults_overrides().items() if k in DEV_CANDIDATES[chosen]}
+    match = DEV_CANDIDATES[chosen] == defaults_overrides()
     header = " | ".join(f"{t}: Akhter/Dai | {t}: e3D (orth.) | {t}: mirrored" for t in takes)
     lines = [f"Development takes (never reported as results): " + "; ".join(
                  f"{t} = {Path(take).stem}, every 4th frame, camera circling at {deg:g}°/frame (seed {seed})"
