@@ -48,11 +48,11 @@ from .errors import UserError
 # name: (bundled BVH take, camera degrees per frame, camera seed)
 DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
              "cmu131_02_3deg": ("cmu_mocap_bvh/scaled_131_02.bvh", 3.0, 1)}
-# The previous protocol's defaults were chosen by looking at the Akhter sequences' ground
-# truth; each candidate changes one thing that the failure analysis of issue 13 named.
-# What every candidate builds on: the defaults before the first round. Each candidate names every
-# key that any candidate changes, so that a later change of the TrainConfig defaults leaves the
-# runs it names as they were trained (experiments.run builds on the defaults of the day).
+# What every candidate builds on: the defaults before the first round, which had been chosen by
+# looking at the Akhter sequences' ground truth. Each candidate changes one thing that the failure
+# analysis of issue 13 named, and names every key that any candidate changes, so that a later
+# change of the TrainConfig defaults leaves the runs it names as they were trained
+# (experiments.run builds on the defaults of the day).
 ROUND_BASE = {"window": 32, "stride": 8, "batch": 16, "dilation": 1, "n_basis": 10, "beta": 1.0, "lr": 1e-3,
               "width": 256, "augment_inplane": 0.0}
 
