@@ -256,29 +256,37 @@ def default_sign_rule() -> str:
     return next(name for name, v in SIGN_RULES.items() if v == value)
 
 
-def sign_rules(out_dir: str) -> dict:
-    """Every finished development run (``development``'s folder) re-scored with each of
-    SIGN_RULES; returns ``table``, ``scores`` {rule: mean Akhter/Dai over the runs}, ``chosen``
-    and ``default_matches``."""
-    from .evaluation import reconstruct_sequence, score, with_frame_signs
+def _development_runs(out_dir: str):
+    """(config, model, sequence) of every finished development run in ``out_dir``
+    (``development``'s folder), candidate by candidate and take by take: what the rules that
+    re-score those runs (sign_rules, depth_spread_rules) read."""
     from .experiments import _slug
     from .training import load_run, load_sequence
 
     root = Path(out_dir)
     takes = dev_sequences(root / "data")
-    errors = {name: [] for name in SIGN_RULES}
     for candidate in DEV_CANDIDATES:
         for take, path in takes.items():
             cfg, model = load_run(root / _slug(candidate) / take)
-            seq = load_sequence(path)
-            unsigned = reconstruct_sequence(model, seq, cfg.window, frame_signs="none", dilation=cfg.dilation)
-            for name, (rule, margin, unsure) in SIGN_RULES.items():
-                errors[name].append(score(with_frame_signs(unsigned, seq, rule, margin, unsure=unsure), seq)
-                                    ["akhter_error"])
+            yield cfg, model, load_sequence(path)
+
+
+def sign_rules(out_dir: str) -> dict:
+    """Every finished development run (``development``'s folder) re-scored with each of
+    SIGN_RULES; returns ``table``, ``scores`` {rule: mean Akhter/Dai over the runs}, ``chosen``
+    and ``default_matches``."""
+    from .evaluation import reconstruct_sequence, score, with_frame_signs
+
+    errors = {name: [] for name in SIGN_RULES}
+    for cfg, model, seq in _development_runs(out_dir):
+        unsigned = reconstruct_sequence(model, seq, cfg.window, frame_signs="none", dilation=cfg.dilation)
+        for name, (rule, margin, unsure) in SIGN_RULES.items():
+            errors[name].append(score(with_frame_signs(unsigned, seq, rule, margin, unsure=unsure), seq)
+                                ["akhter_error"])
     scores = {name: float(np.mean(e)) for name, e in errors.items()}
     chosen = lowest(scores, SIGN_RULES)
     default = default_sign_rule()
-    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(takes)} takes) re-scored with "
+    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(DEV_TAKES)} takes) re-scored with "
              "each rule for the per-frame depth sign; Akhter/Dai, mean and worst over the runs. None uses ground "
              "truth.", "", "| rule | mean | worst |", "|---|---:|---:|"]
     for name, e in errors.items():
@@ -306,27 +314,20 @@ def depth_spread_rules(out_dir: str) -> dict:
     ``scores`` {rule: mean}, ``exact`` {rule: worst error on the truth}, ``chosen`` and
     ``default_matches``."""
     from .evaluation import reconstruct_sequence
-    from .experiments import _slug
-    from .training import load_run, load_sequence
 
-    root = Path(out_dir)
-    takes = dev_sequences(root / "data")
     errors = {name: [] for name in DEPTH_RULES}
     exact = {name: 0.0 for name in DEPTH_RULES}
-    for candidate in DEV_CANDIDATES:
-        for take, path in takes.items():
-            cfg, model = load_run(root / _slug(candidate) / take)
-            seq = load_sequence(path)
-            signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
-            on_runs, on_truth = _errors_by_depth_rule(signed, seq), _errors_by_depth_rule(dict(signed, pred=signed["gt"]), seq)
-            for name in DEPTH_RULES:
-                errors[name].append(on_runs[name])
-                exact[name] = max(exact[name], on_truth[name])
+    for cfg, model, seq in _development_runs(out_dir):
+        signed = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation, depth_spread="none")
+        on_runs, on_truth = _errors_by_depth_rule(signed, seq), _errors_by_depth_rule(dict(signed, pred=signed["gt"]), seq)
+        for name in DEPTH_RULES:
+            errors[name].append(on_runs[name])
+            exact[name] = max(exact[name], on_truth[name])
     scores = {name: float(np.mean(e)) for name, e in errors.items()}
     eligible = [name for name in DEPTH_RULES if exact[name] <= EXACT_TOLERANCE]
     chosen = lowest(scores, eligible)
     default = default_depth_rule()
-    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(takes)} takes), with the "
+    lines = [f"Every development run above ({len(DEV_CANDIDATES)} candidates x {len(DEV_TAKES)} takes), with the "
              "per-frame signs just chosen, re-scored with each rule for the depth's magnitude (depth_spread.py); "
              "Akhter/Dai, mean and worst over the runs. 'On the truth': the worst error over the takes when the "
              "take's own ground truth is put through the rule as if it were the reconstruction; a rule is eligible "
