@@ -141,6 +141,12 @@ def clear_run_folder(out_dir: Path) -> None:
         png.unlink()
 
 
+# Deterministic mode also fills every new tensor with NaN, a debugging aid that catches reads of
+# uninitialised memory. Training reads none (with it on, the trajectory is bit-identical:
+# tests/test_nrsfm_training.py), and on one CPU thread it costs about 11 % of a step.
+FILL_UNINITIALIZED_MEMORY = False
+
+
 def train(cfg: TrainConfig, progress: bool = True, resume: bool = False, until: Optional[int] = None,
           overwrite: bool = False, max_seconds: Optional[float] = None) -> dict:
     """Trains ``cfg``; returns the final metrics (on rank 0; {} on the other ranks).
@@ -156,12 +162,15 @@ def train(cfg: TrainConfig, progress: bool = True, resume: bool = False, until: 
         raise ConfigError(f"max_seconds must be > 0 (got {max_seconds!r})")
     ctx = distributed.setup()
     deterministic = torch.are_deterministic_algorithms_enabled()
+    filling = torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(True)
+    torch.utils.deterministic.fill_uninitialized_memory = FILL_UNINITIALIZED_MEMORY
     try:
         with StopSignals() as stop:
             return _train(cfg, ctx, progress, resume, until, overwrite, max_seconds, stop)
     finally:
         torch.use_deterministic_algorithms(deterministic)
+        torch.utils.deterministic.fill_uninitialized_memory = filling
         distributed.teardown(ctx)
 
 

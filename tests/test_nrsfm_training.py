@@ -122,6 +122,23 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
         train(replace(cfg, out_dir=str(tmp_path / "none")), progress=False, resume=True)
 
 
+def test_training_reads_no_uninitialised_memory_so_skipping_the_nan_fill_changes_nothing(tmp_path, monkeypatch):
+    import nrsfm_models.training as training
+
+    cfg = TrainConfig(**TINY, use_canonicalization=True, augment_inplane=0.39, hide_points=0.2,
+                      out_dir=str(tmp_path / "unfilled"))
+    before = torch.utils.deterministic.fill_uninitialized_memory
+    unfilled = train(cfg, progress=False)
+    assert torch.utils.deterministic.fill_uninitialized_memory == before  # restored
+    monkeypatch.setattr(training, "FILL_UNINITIALIZED_MEMORY", True)  # every new tensor starts as NaN
+    filled = train(replace(cfg, out_dir=str(tmp_path / "filled")), progress=False)
+    assert losses(tmp_path / "filled") == losses(tmp_path / "unfilled")  # bit-exact, every step
+    assert filled["mpjpe_best_flip"] == unfilled["mpjpe_best_flip"]
+    a = torch.load(tmp_path / "filled" / "model.pt", weights_only=True)
+    b = torch.load(tmp_path / "unfilled" / "model.pt", weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     cfg = TrainConfig(**TINY, out_dir=str(tmp_path / "run"))
     (tmp_path / "run").mkdir()
