@@ -143,7 +143,8 @@ def clear_run_folder(out_dir: Path) -> None:
 
 # Deterministic mode also fills every new tensor with NaN, a debugging aid that catches reads of
 # uninitialised memory. Training reads none (with it on, the trajectory is bit-identical:
-# tests/test_nrsfm_training.py), and on one CPU thread it costs about 11 % of a step.
+# tests/test_nrsfm_training.py), and on one CPU thread it costs 2-5 % of a step
+# (benchmarks/training_step.py).
 FILL_UNINITIALIZED_MEMORY = False
 
 
