@@ -258,6 +258,14 @@ def _baseline(args) -> None:
         print(f"wrote {args.animation}")
 
 
+def _choose_seed(args) -> None:
+    from .seed_selection import choose
+
+    picked = choose(args.runs)
+    for run, value in picked["nuclear"].items():
+        print(f"{value:.4f}  {run}{'  <- lowest nuclear term: keep this one' if run == picked['chosen'] else ''}")
+
+
 def _add_training_options(p, resume: bool = True) -> None:
     p.add_argument("--config", help="a bundled config's name (e.g. akhter, paper; a wrong name lists them) or a JSON "
                                     "file of config keys (below)")
@@ -320,6 +328,11 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="folder for eval_metrics.json and the plots (default: the run folder)")
     e.add_argument("--no-plots", action="store_true")
     _add_frame_signs(e)
+    c = sub.add_parser("choose-seed", help="of runs that differ only in the seed, the one to keep (no ground truth)",
+                       description="Of finished runs of one configuration trained from different seeds, name the one "
+                                   "whose logged nuclear term ended lowest: on the development takes that seed's 3-D "
+                                   "error is below the mean over the seeds (seed_selection.py, docs/results.md).")
+    c.add_argument("runs", nargs="+", help="run folders (config.json + log.csv) that differ only in the seed")
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
     d.add_argument("--sequence", default=TrainConfig.sequence, help="a file or a bundled name (default %(default)s)")
@@ -375,6 +388,8 @@ def _run(args) -> None:
         _train(args)
     elif args.command == "eval":
         _eval(args)
+    elif args.command == "choose-seed":
+        _choose_seed(args)
     elif args.command == "demo":
         _set_threads(args)
         experiments.demo(args.steps, args.sequence, args.out_dir)

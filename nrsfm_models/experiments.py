@@ -426,8 +426,8 @@ def replace_generated_block(text: str, block: str) -> str:
     return head + START + "\n" + block + "\n" + END + rest.split(END, 1)[1]
 
 
-def results_block(development: dict, signs: dict, depth: dict, missing: dict, report: dict, ablation: dict,
-                  gpa: dict, minutes: float, workers: int) -> str:
+def results_block(development: dict, signs: dict, depth: dict, missing: dict, report: dict, seeds: dict,
+                  ablation: dict, gpa: dict, minutes: float, workers: int) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "### The per-frame depth sign, chosen on the same runs", "", signs["table"], "",
@@ -435,6 +435,7 @@ def results_block(development: dict, signs: dict, depth: dict, missing: dict, re
         "### The depth sign where points are missing", "", missing["table"], "",
         "## Accuracy on the Akhter sequences: the default configuration, three seeds", "", report["table"], "",
         "### The depth's magnitude on the same runs", "", report["depth_table"], "",
+        "### Choosing among seeds without ground truth", "", seeds["table"], "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
         "### The GPA layer at the report's budget", "", gpa["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
@@ -444,7 +445,8 @@ def results_block(development: dict, signs: dict, depth: dict, missing: dict, re
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     """Runs the protocol (protocol.py: development, the per-frame sign rule and the rule for the
-    depth's magnitude chosen on its runs, the rule for missing points chosen on occluded development takes, the seeded report), the
+    depth's magnitude chosen on its runs, the rule for missing points chosen on occluded development takes, the seeded report,
+    the choice among seeds checked on the development takes), the
     seeded ablation and the GPA row at the report's budget (its full-model runs are the
     report's), and replaces the generated block of ``results_md``; the analysis
     around it is kept. Finished runs in ``out_dir`` are reused (experiments.run). The unseen
@@ -470,11 +472,12 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
         print(f"warning: the development rule chose {missing['chosen']!r} for missing points, which the evaluation's "
               "default does not match: the evaluation keeps its default", flush=True)
     report = protocol.report(str(out / "report"), workers)
+    seeds = protocol.seed_selection(str(out / "development"), report, str(out / "report"), workers)
     ablation = protocol.seeded_ablation(str(out / "ablation"), workers)
     gpa = protocol.seeded_ablation(str(out / "gpa_3000"), workers, steps=protocol.REPORT_STEPS,
                                    rows=protocol.GPA_AT_REPORT_BUDGET, full_runs=str(out / "report"))
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
     results_md.write_text(replace_generated_block(text, results_block(development, signs, depth, missing, report,
-                                                                      ablation, gpa, minutes, workers)))
+                                                                      seeds, ablation, gpa, minutes, workers)))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

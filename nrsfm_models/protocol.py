@@ -535,3 +535,56 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
             cells.append("" if name == full else f"{m - fm:+.4f}{'*' if separated else ''}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return {"table": "\n".join(lines), "errors": errors}
+
+
+def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1, steps: int = DEV_STEPS,
+                   seeds=SEEDS) -> dict:
+    """Whether the lowest final nuclear term (seed_selection.py) picks a better than average seed,
+    checked first on the development takes (the chosen candidate with every one of ``seeds``; seed 0
+    is ``development``'s run) and then shown on the report's runs. The rule is adopted as the way to
+    use several seeds only where, on every take, the chosen seed's error is at most the mean over
+    the seeds. Returns ``table``, ``adopted`` and ``rows``."""
+    from .experiments import _slug, run_all
+    from .seed_selection import choose
+
+    root = Path(dev_dir)
+    takes = dev_sequences(root / "data")
+
+    def dev_folder(take: str, seed: int) -> Path:
+        return root / _slug(CHOSEN) / take if seed == 0 else root / "seeds" / take / f"seed{seed}"
+
+    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, dev_folder(take, seed))
+            for take, path in takes.items() for seed in seeds]
+    print(f"seed selection: {len(jobs)} development runs of {steps} steps (seed 0 reused), {workers} at a time",
+          flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    rows = {}
+    for take in takes:
+        rows[take] = {"errors": [next(results)["akhter_error"] for _ in seeds],
+                      "folders": [dev_folder(take, seed) for seed in seeds], "development": True}
+    for name, row in report["rows"].items():
+        rows[name] = {"errors": [r["akhter_error"] for r in row["runs"]], "bmm": row["bmm"],
+                      "folders": [Path(report_dir) / name / f"seed{seed}" for seed in seeds], "development": False}
+    for row in rows.values():
+        picked = choose(row["folders"])
+        row["nuclear"] = [picked["nuclear"][str(f)] for f in row["folders"]]
+        row["chosen"] = row["errors"][[str(f) for f in row["folders"]].index(picked["chosen"])]
+    adopted = all(row["chosen"] <= mean_std(row["errors"])[0] for row in rows.values() if row["development"])
+    lines = [f"The chosen configuration ({CHOSEN}) with seeds {', '.join(map(str, seeds))}: on each development take "
+             "(seed 0 is the run in the table above), then on the report's runs. Nuclear: the training log's nuclear "
+             f"term, mean over the last steps (seed_selection.py); 'lowest nuclear' is the error of the seed where it "
+             "is lowest, chosen without ground truth. Akhter/Dai.", "",
+             "| sequence | per seed | nuclear per seed | mean ± std | lowest nuclear | best seed | BMM measured |",
+             "|---|---|---|---:|---:|---:|---:|"]
+    for name, row in rows.items():
+        label = f"{name} (development)" if row["development"] else name
+        bmm = "" if row["development"] else f"{row['bmm']:.4f}"
+        lines.append(f"| {label} | {' / '.join(f'{e:.4f}' for e in row['errors'])} | "
+                     f"{' / '.join(f'{v:.4f}' for v in row['nuclear'])} | {_pm(row['errors'])} | "
+                     f"{row['chosen']:.4f} | {min(row['errors']):.4f} | {bmm} |")
+    lines += ["", "The rule, on the development takes: " + (
+        "**adopted** (on every take the seed with the lowest nuclear term is at or below the mean over the seeds): "
+        "with several seeds, keep the one whose nuclear term ends lowest (`nrsfm choose-seed`). The report's "
+        "mean ± std stays the measure of one seed." if adopted else
+        "**not adopted** (on some take the seed with the lowest nuclear term is above the mean over the seeds).")]
+    return {"table": "\n".join(lines), "adopted": adopted, "rows": rows}

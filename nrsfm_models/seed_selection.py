@@ -1,0 +1,75 @@
+"""Choosing among runs that differ only in their seed, without ground truth: the lowest nuclear term.
+
+Training from some seeds lands in a worse reconstruction than from others (docs/results.md, "Choosing
+among seeds"), and the total loss does not tell them apart: the runs that failed fit the 2-D tracks a
+little better and pay for it with a higher-rank sequence of shapes, so their total loss is often the
+lower one. The nuclear term alone (the low-rank prior, |X|_* / |X|_F of each window's aligned shapes)
+ranks them: among runs of one configuration, the lower it ends, the lower the 3-D error has been on
+the development takes and on the finished runs it was checked on.
+
+A run's value is the mean of the logged nuclear term over its last ``LAST_STEPS`` training steps
+(``log.csv``): every finished run has it, and the mean over many batches evens out the batch-to-batch
+noise. Values are comparable only between runs of one configuration (the weight beta moves them);
+``choose`` refuses runs whose configurations differ in more than the seed and the output folder.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+from .errors import UserError
+
+LAST_STEPS = 200
+
+
+class SeedSelectionError(UserError, ValueError):
+    """Runs that cannot be compared, or a run without the logged nuclear term."""
+
+
+def final_nuclear(run_dir, last: int = LAST_STEPS) -> float:
+    """The mean logged nuclear term over the last ``last`` steps of the run in ``run_dir``."""
+    path = Path(run_dir) / "log.csv"
+    try:
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise SeedSelectionError(f"{run_dir}: no training log ({path}): {exc.strerror}") from exc
+    values = [float(r["nuclear"]) for r in rows[-last:] if r.get("nuclear") not in (None, "", "nan")]
+    if not values:
+        raise SeedSelectionError(f"{run_dir}: the log has no nuclear term (a run with use_nuclear off cannot be "
+                                 "ranked by it)")
+    value = sum(values) / len(values)
+    if not math.isfinite(value):
+        raise SeedSelectionError(f"{run_dir}: the logged nuclear term is not finite ({value})")
+    return value
+
+
+def _configuration(run_dir) -> dict:
+    path = Path(run_dir) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise SeedSelectionError(f"{run_dir} is not a run folder: no readable config.json") from exc
+    from .training import RESUME_FREE  # the keys that do not change a trajectory
+
+    return {k: v for k, v in saved.items() if k not in RESUME_FREE | {"seed", "out_dir"}}
+
+
+def choose(run_dirs) -> dict:
+    """``{"chosen": run folder, "nuclear": {run folder: value}}``: the run with the lowest final
+    nuclear term among ``run_dirs`` (ties to the earlier one). They must share one configuration
+    but for the seed (and output-only keys)."""
+    run_dirs = [str(d) for d in run_dirs]
+    if not run_dirs:
+        raise SeedSelectionError("choose: give at least one run folder")
+    first = _configuration(run_dirs[0])
+    for other in run_dirs[1:]:
+        config = _configuration(other)
+        differing = sorted(k for k in set(first) | set(config) if first.get(k) != config.get(k))
+        if differing:
+            raise SeedSelectionError(f"{run_dirs[0]} and {other} differ in {differing}, not only in the seed: their "
+                                     "nuclear terms are not comparable")
+    values = {d: final_nuclear(d) for d in run_dirs}
+    return {"chosen": min(run_dirs, key=lambda d: values[d]), "nuclear": values}
