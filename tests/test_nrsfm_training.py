@@ -139,6 +139,16 @@ def test_training_reads_no_uninitialised_memory_so_skipping_the_nan_fill_changes
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_the_training_step_benchmark_runs_and_its_variants_take_one_trajectory(tmp_path):
+    out = tmp_path / "step.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "training_step.py"), "--sequence", YOGA, "--rounds", "1",
+                    "--steps-per-round", "2", "--no-write", "--json", str(out)], check=True, capture_output=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    results = json.loads(out.read_text())["results"]
+    assert len(results) == 3 and all(r["steps"] == 3 for r in results.values())
+    assert len({r["last_loss"] for r in results.values()}) == 1
+
+
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     cfg = TrainConfig(**TINY, out_dir=str(tmp_path / "run"))
     (tmp_path / "run").mkdir()
