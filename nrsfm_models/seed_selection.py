@@ -58,10 +58,22 @@ def _configuration(run_dir) -> dict:
     return {k: v for k, v in saved.items() if k not in RESUME_FREE | {"seed", "out_dir"}}
 
 
+def _check_finished(run_dir) -> None:
+    """An unfinished run's term is from earlier in training, where it is higher: not comparable."""
+    steps = json.loads((Path(run_dir) / "config.json").read_text()).get("steps")
+    try:
+        with (Path(run_dir) / "log.csv").open() as f:
+            last = max((int(r["step"]) for r in csv.DictReader(f)), default=0)
+    except OSError as exc:
+        raise SeedSelectionError(f"{run_dir}: no training log ({exc.strerror})") from exc
+    if last != steps:
+        raise SeedSelectionError(f"{run_dir} is not finished: its log ends at step {last} of {steps}")
+
+
 def choose(run_dirs) -> dict:
     """``{"chosen": run folder, "nuclear": {run folder: value}}``: the run with the lowest final
-    nuclear term among ``run_dirs`` (ties to the earlier one). They must share one configuration
-    but for the seed (and output-only keys)."""
+    nuclear term among ``run_dirs`` (ties to the earlier one). They must be finished and share one
+    configuration but for the seed (and output-only keys)."""
     run_dirs = [str(d) for d in run_dirs]
     if not run_dirs:
         raise SeedSelectionError("choose: give at least one run folder")
@@ -72,5 +84,7 @@ def choose(run_dirs) -> dict:
         if differing:
             raise SeedSelectionError(f"{run_dirs[0]} and {other} differ in {differing}, not only in the seed: their "
                                      "nuclear terms are not comparable")
+    for run in run_dirs:
+        _check_finished(run)
     values = {d: final_nuclear(d) for d in run_dirs}
     return {"chosen": min(run_dirs, key=lambda d: values[d]), "nuclear": values}

@@ -15,10 +15,10 @@ from nrsfm_models.training import train
 
 
 def fake_run(folder: Path, nuclear: list, seed: int = 0, **config) -> Path:
-    """A run folder with a config.json of the defaults (``config`` changed) and a log.csv whose
-    nuclear column holds ``nuclear``, one value a step."""
+    """A run folder with a config.json of the defaults (``config`` changed; steps: as many as the
+    log has, a finished run) and a log.csv whose nuclear column holds ``nuclear``, one value a step."""
     folder.mkdir(parents=True, exist_ok=True)
-    cfg = asdict(TrainConfig(seed=seed, out_dir=str(folder), **config))
+    cfg = asdict(TrainConfig(seed=seed, out_dir=str(folder), **{"steps": len(nuclear), **config}))
     (folder / "config.json").write_text(json.dumps(cfg))
     rows = ["step,loss,reprojection,nuclear,canonicalization,mean_shape,lr,seconds"]
     rows += [f"{i + 1},1.0,0.1,{v},nan,nan,0.001,{i}" for i, v in enumerate(nuclear)]
@@ -54,6 +54,8 @@ def test_runs_of_different_configurations_or_without_the_term_are_refused(tmp_pa
         choose([tmp_path / "missing"])
     with pytest.raises(SeedSelectionError, match="at least one"):
         choose([])
+    with pytest.raises(SeedSelectionError, match="is not finished: its log ends at step 2 of 5"):
+        choose([fake_run(tmp_path / "e", [1.0] * 5, seed=0), fake_run(tmp_path / "d", [1.0, 1.0], seed=1, steps=5)])
 
 
 def test_real_runs_from_two_seeds_are_compared_and_the_command_names_the_choice(tmp_path, capsys):
