@@ -232,11 +232,14 @@ def _threads(n: int) -> str:
 
 
 def _budget(steps: int, workers: int, windows: dict = None, seeds=None) -> str:
-    seeds = (BASE.seed,) if seeds is None else tuple(seeds)
+    """The runs' budget line; ``windows`` are the overrides the runs trained with (any config key,
+    so that a caption never states a default the runs did not use)."""
+    cfg = replace(BASE, **(windows or {}))
+    seeds = (cfg.seed,) if seeds is None else tuple(seeds)
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (mean ± std)"
     return (f"{steps} steps, batch {windows_text(windows)}, Adam lr "
-            f"{BASE.lr} x{BASE.lr_gamma} at {BASE.lr_milestones[0]:.0%} of the run, width {BASE.width}, K = {BASE.n_basis}, "
-            f"alpha {BASE.alpha}, beta {BASE.beta} on the scale-free nuclear term, {seed_text}; "
+            f"{cfg.lr} x{cfg.lr_gamma} at {cfg.lr_milestones[0]:.0%} of the run, width {cfg.width}, K = {cfg.n_basis}, "
+            f"alpha {cfg.alpha}, beta {cfg.beta} on the scale-free nuclear term, {seed_text}; "
             + (f"one CPU thread per run, {workers} runs at a time" if workers > 1 else _threads(torch.get_num_threads()))
             + f" on {os.cpu_count()} cores ({platform.machine()})")
 

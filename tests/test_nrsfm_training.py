@@ -355,6 +355,14 @@ def test_unseen_table_over_seeds_gives_mean_and_spread_and_the_ratio_of_the_mean
     assert table[2].endswith("| 0.2000 ± 0.1414 | n/a | n/a |")
 
 
+def test_the_budget_line_states_the_overrides_the_runs_trained_with():
+    from nrsfm_models import experiments as e
+
+    line = e._budget(3000, 2, {**e.DEFAULT_WINDOWS, "beta": 3.0, "n_basis": 7})
+    assert "K = 7" in line and "beta 3.0 on" in line
+    assert f"beta {e.BASE.beta} on" in e._budget(3000, 2, e.DEFAULT_WINDOWS)
+
+
 def test_unseen_trains_every_model_once_per_seed_with_seed_0_where_it_always_was(monkeypatch, tmp_path):
     from nrsfm_models import experiments as e
 
