@@ -28,15 +28,14 @@ import torch
 
 from nrsfm_models.config import TrainConfig
 from nrsfm_models.data import concat_windows, make_windows
-from nrsfm_models.losses import nrsfm_loss
-from nrsfm_models.training import build_model, draw_batch, load_sequence
+from nrsfm_models.training import build_model, draw_batch, load_sequence, optimisation_step
 
 VARIANTS = {"deterministic, NaN fill": (True, True), "deterministic, no fill": (True, False),
             "not deterministic": (False, False)}
 
 
 class Trainer:
-    """A model, its optimiser and its batch generator, stepped as training.py steps them."""
+    """A model, its optimiser and its batch generator, stepped by training.py's own step."""
 
     def __init__(self, cfg: TrainConfig, windows):
         torch.manual_seed(cfg.seed)
@@ -45,16 +44,13 @@ class Trainer:
         self.model.train()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.loss = None
+        self.steps, self.loss = 0, None
 
     def step(self) -> None:
-        cfg = self.cfg
-        batch = draw_batch(self.windows, cfg, self.generator, 0)
-        terms = nrsfm_loss(self.model(batch["W"], batch["mask"]), batch["W"], batch["mask"], cfg.alpha, cfg.beta,
-                           cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free)
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.optimizer.step()
+        batch = draw_batch(self.windows, self.cfg, self.generator, 0)
+        self.steps += 1
+        terms = optimisation_step(self.model, self.optimizer, self.cfg, batch["W"], batch["mask"], batch["rotations"],
+                                  self.steps)
         self.loss = terms["loss"].item()
 
 

@@ -204,14 +204,27 @@ def _default_verdict(chosen: str, default: str) -> str:
             + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it."))
 
 
+def development_run_folder(root: Path, candidate: str, take: str, seed: int = 0) -> Path:
+    """Where ``development`` keeps a candidate's run on a take (seed 0), and where the seed check
+    (seed_selection) keeps the other seeds of the chosen candidate."""
+    from .experiments import _slug
+
+    return Path(root) / _slug(candidate) / take if seed == 0 else Path(root) / "seeds" / take / f"seed{seed}"
+
+
+def report_run_folder(root: Path, sequence: str, seed: int) -> Path:
+    """Where ``report`` keeps a sequence's run for one seed (the GPA row and the seed check read it)."""
+    return Path(root) / sequence / f"seed{seed}"
+
+
 def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
     """Trains every candidate on every development take (seed 0); returns ``table`` (markdown),
     ``scores`` {candidate: mean Akhter/Dai}, ``chosen`` and ``defaults_match``."""
-    from .experiments import _slug, run_all
+    from .experiments import run_all
 
     root = Path(out_dir)
     takes = dev_sequences(root / "data")
-    jobs = [({**overrides, "seed": 0}, path, steps, root / _slug(name) / take)
+    jobs = [({**overrides, "seed": 0}, path, steps, development_run_folder(root, name, take))
             for name, overrides in DEV_CANDIDATES.items() for take, path in takes.items()]
     print(f"development: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     results = iter(run_all(jobs, workers, reuse=True))
@@ -260,14 +273,13 @@ def _development_runs(out_dir: str):
     """(config, model, sequence) of every finished development run in ``out_dir``
     (``development``'s folder), candidate by candidate and take by take: what the rules that
     re-score those runs (sign_rules, depth_spread_rules) read."""
-    from .experiments import _slug
     from .training import load_run, load_sequence
 
     root = Path(out_dir)
     takes = dev_sequences(root / "data")
     for candidate in DEV_CANDIDATES:
         for take, path in takes.items():
-            cfg, model = load_run(root / _slug(candidate) / take)
+            cfg, model = load_run(development_run_folder(root, candidate, take))
             yield cfg, model, load_sequence(path)
 
 
@@ -410,16 +422,18 @@ def missing_point_rules(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) 
 def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEEDS) -> dict:
     """The TrainConfig defaults on the five Akhter sequences, ``seeds``; returns ``table`` and
     ``rows`` {sequence: {"runs": [...], "bmm": ..., "zero_depth": ...}}."""
-    from .experiments import BMM, _slug, run_all, windows_text
+    from .experiments import BMM, run_all, windows_text
 
     root = Path(out_dir)
-    jobs = [({"seed": seed}, f"akhter_{name}", steps, root / name / f"seed{seed}") for name in EVALUATION for seed in seeds]
+    jobs = [({"seed": seed}, f"akhter_{name}", steps, report_run_folder(root, name, seed))
+            for name in EVALUATION for seed in seeds]
     print(f"report: {len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
     results = iter(run_all(jobs, workers, reuse=True))
     rows = {name: {"runs": [next(results) for _ in seeds], **classical_scores(f"akhter_{name}")} for name in EVALUATION}
     for name, row in rows.items():
-        row["unrepaired"] = [without_sign_repair(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
-        per_seed = [depth_rule_errors(root / name / f"seed{seed}", f"akhter_{name}") for seed in seeds]
+        folders = [report_run_folder(root, name, seed) for seed in seeds]
+        row["unrepaired"] = [without_sign_repair(folder, f"akhter_{name}") for folder in folders]
+        per_seed = [depth_rule_errors(folder, f"akhter_{name}") for folder in folders]
         row["depth_rules"] = {rule: [errors[rule] for errors in per_seed] for rule in DEPTH_RULES}
     cfg = TrainConfig()
     lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
@@ -510,7 +524,7 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
 
     def folder(seq: str, name: str, seed: int) -> Path:
         if name == full and full_runs is not None:
-            return Path(full_runs) / seq / f"seed{seed}"
+            return report_run_folder(full_runs, seq, seed)
         return root / seq / _slug(name) / f"seed{seed}"
 
     jobs = [({**overrides, "seed": seed}, f"akhter_{seq}", steps, folder(seq, name, seed))
@@ -544,16 +558,13 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
     is ``development``'s run) and then shown on the report's runs. The rule is adopted as the way to
     use several seeds only where, on every take, the chosen seed's error is at most the mean over
     the seeds. Returns ``table``, ``adopted`` and ``rows``."""
-    from .experiments import _slug, run_all
+    from .experiments import run_all
     from .seed_selection import choose
 
     root = Path(dev_dir)
     takes = dev_sequences(root / "data")
 
-    def dev_folder(take: str, seed: int) -> Path:
-        return root / _slug(CHOSEN) / take if seed == 0 else root / "seeds" / take / f"seed{seed}"
-
-    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, dev_folder(take, seed))
+    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, development_run_folder(root, CHOSEN, take, seed))
             for take, path in takes.items() for seed in seeds]
     print(f"seed selection: {len(jobs)} development runs of {steps} steps (seed 0 reused), {workers} at a time",
           flush=True)
@@ -561,10 +572,11 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
     rows = {}
     for take in takes:
         rows[take] = {"errors": [next(results)["akhter_error"] for _ in seeds],
-                      "folders": [dev_folder(take, seed) for seed in seeds], "development": True}
+                      "folders": [development_run_folder(root, CHOSEN, take, seed) for seed in seeds],
+                      "development": True}
     for name, row in report["rows"].items():
         rows[name] = {"errors": [r["akhter_error"] for r in row["runs"]], "bmm": row["bmm"],
-                      "folders": [Path(report_dir) / name / f"seed{seed}" for seed in seeds], "development": False}
+                      "folders": [report_run_folder(report_dir, name, seed) for seed in seeds], "development": False}
     for row in rows.values():
         picked = choose(row["folders"])
         row["nuclear"] = [picked["nuclear"][str(f)] for f in row["folders"]]

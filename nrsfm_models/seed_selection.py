@@ -29,14 +29,16 @@ class SeedSelectionError(UserError, ValueError):
     """Runs that cannot be compared, or a run without the logged nuclear term."""
 
 
-def final_nuclear(run_dir, last: int = LAST_STEPS) -> float:
-    """The mean logged nuclear term over the last ``last`` steps of the run in ``run_dir``."""
+def _log_rows(run_dir) -> list:
     path = Path(run_dir) / "log.csv"
     try:
         with path.open() as f:
-            rows = list(csv.DictReader(f))
+            return list(csv.DictReader(f))
     except OSError as exc:
         raise SeedSelectionError(f"{run_dir}: no training log ({path}): {exc.strerror}") from exc
+
+
+def _mean_nuclear(rows: list, run_dir, last: int) -> float:
     values = [float(r["nuclear"]) for r in rows[-last:] if r.get("nuclear") not in (None, "", "nan")]
     if not values:
         raise SeedSelectionError(f"{run_dir}: the log has no nuclear term (a run with use_nuclear off cannot be "
@@ -47,27 +49,24 @@ def final_nuclear(run_dir, last: int = LAST_STEPS) -> float:
     return value
 
 
-def _configuration(run_dir) -> dict:
-    path = Path(run_dir) / "config.json"
+def final_nuclear(run_dir, last: int = LAST_STEPS) -> float:
+    """The mean logged nuclear term over the last ``last`` steps of the run in ``run_dir``."""
+    return _mean_nuclear(_log_rows(run_dir), run_dir, last)
+
+
+def _saved_config(run_dir) -> dict:
     try:
-        saved = json.loads(path.read_text())
+        return json.loads((Path(run_dir) / "config.json").read_text())
     except (OSError, ValueError) as exc:
         raise SeedSelectionError(f"{run_dir} is not a run folder: no readable config.json") from exc
-    from .training import RESUME_FREE  # the keys that do not change a trajectory
+
+
+def _trajectory_keys(saved: dict) -> dict:
+    """The configuration without the keys that differ between seeds of one run or leave the
+    trajectory alone."""
+    from .training import RESUME_FREE
 
     return {k: v for k, v in saved.items() if k not in RESUME_FREE | {"seed", "out_dir"}}
-
-
-def _check_finished(run_dir) -> None:
-    """An unfinished run's term is from earlier in training, where it is higher: not comparable."""
-    steps = json.loads((Path(run_dir) / "config.json").read_text()).get("steps")
-    try:
-        with (Path(run_dir) / "log.csv").open() as f:
-            last = max((int(r["step"]) for r in csv.DictReader(f)), default=0)
-    except OSError as exc:
-        raise SeedSelectionError(f"{run_dir}: no training log ({exc.strerror})") from exc
-    if last != steps:
-        raise SeedSelectionError(f"{run_dir} is not finished: its log ends at step {last} of {steps}")
 
 
 def choose(run_dirs) -> dict:
@@ -77,14 +76,20 @@ def choose(run_dirs) -> dict:
     run_dirs = [str(d) for d in run_dirs]
     if not run_dirs:
         raise SeedSelectionError("choose: give at least one run folder")
-    first = _configuration(run_dirs[0])
+    saved = {d: _saved_config(d) for d in run_dirs}
+    first = _trajectory_keys(saved[run_dirs[0]])
     for other in run_dirs[1:]:
-        config = _configuration(other)
+        config = _trajectory_keys(saved[other])
         differing = sorted(k for k in set(first) | set(config) if first.get(k) != config.get(k))
         if differing:
             raise SeedSelectionError(f"{run_dirs[0]} and {other} differ in {differing}, not only in the seed: their "
                                      "nuclear terms are not comparable")
+    values = {}
     for run in run_dirs:
-        _check_finished(run)
-    values = {d: final_nuclear(d) for d in run_dirs}
+        rows = _log_rows(run)
+        # an unfinished run's term is from earlier in training, where it is higher: not comparable
+        last, steps = max((int(r["step"]) for r in rows), default=0), saved[run].get("steps")
+        if last != steps:
+            raise SeedSelectionError(f"{run} is not finished: its log ends at step {last} of {steps}")
+        values[run] = _mean_nuclear(rows, run, LAST_STEPS)
     return {"chosen": min(run_dirs, key=lambda d: values[d]), "nuclear": values}

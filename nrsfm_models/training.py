@@ -111,6 +111,20 @@ def draw_batch(windows, cfg: TrainConfig, generator: torch.Generator, n_rotation
     return {"W": W, "mask": mask, "rotations": rotations}
 
 
+def optimisation_step(net, optimizer, cfg: TrainConfig, W: torch.Tensor, mask: torch.Tensor, rotations,
+                      step: int) -> dict:
+    """One step of training on a batch: the loss terms (tensors) after the optimiser's update."""
+    try:
+        terms = nrsfm_loss(net(W, mask, canonical_rotations=rotations), W, mask, cfg.alpha, cfg.beta,
+                           cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free)
+    except torch.linalg.LinAlgError as exc:  # the nuclear norm's SVD meets non-finite shapes
+        raise FloatingPointError(f"training diverged: non-finite shapes at step {step} ({exc})") from exc
+    optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    optimizer.step()
+    return terms
+
+
 def _device(cfg: TrainConfig, ctx: distributed.Context) -> torch.device:
     if ctx.world > 1:
         return ctx.device
@@ -223,14 +237,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
         batch = draw_batch(windows, cfg, generator, n_rotations)
         W, mask = batch["W"][local].to(device), batch["mask"][local].to(device)
         rotations = None if batch["rotations"] is None else batch["rotations"][local].to(device)
-        try:
-            terms = nrsfm_loss(net(W, mask, canonical_rotations=rotations), W, mask, cfg.alpha, cfg.beta,
-                               cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free)
-        except torch.linalg.LinAlgError as exc:  # the nuclear norm's SVD meets non-finite shapes
-            raise FloatingPointError(f"training diverged: non-finite shapes at step {step} ({exc})") from exc
-        optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        optimizer.step()
+        terms = optimisation_step(net, optimizer, cfg, W, mask, rotations, step)
         logged = {k: ctx.mean(v).item() for k, v in terms.items()}
         if not math.isfinite(logged["loss"]):
             raise FloatingPointError(f"training diverged: the loss is {logged['loss']} at step {step}")
