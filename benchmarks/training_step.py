@@ -111,6 +111,8 @@ def main() -> None:
     parser.add_argument("--steps-per-round", type=int, default=20, help="about how many steps one sample times")
     harness.add_standard_arguments(parser, threads=1)
     args = parser.parse_args()
+    if args.rounds < 1 or args.steps_per_round < 1:
+        parser.error(f"--rounds and --steps-per-round must be >= 1 (got {args.rounds}, {args.steps_per_round})")
     run = harness.Run()
     with harness.using_threads(args.threads):
         results = measure(args.sequence, args.rounds, args.steps_per_round)

@@ -39,13 +39,14 @@ def _log_rows(run_dir) -> list:
 
 
 def _mean_nuclear(rows: list, run_dir, last: int) -> float:
-    values = [float(r["nuclear"]) for r in rows[-last:] if r.get("nuclear") not in (None, "", "nan")]
-    if not values:
+    values = [float(r.get("nuclear") or "nan") for r in rows[-last:]]
+    if not values or all(math.isnan(v) for v in values):
         raise SeedSelectionError(f"{run_dir}: the log has no nuclear term (a run with use_nuclear off cannot be "
                                  "ranked by it)")
     value = sum(values) / len(values)
-    if not math.isfinite(value):
-        raise SeedSelectionError(f"{run_dir}: the logged nuclear term is not finite ({value})")
+    if not math.isfinite(value):  # some steps' terms missing or not finite: the mean would hide them
+        raise SeedSelectionError(f"{run_dir}: the logged nuclear term is not finite in some of the last "
+                                 f"{len(values)} steps")
     return value
 
 

@@ -48,6 +48,10 @@ def test_runs_of_different_configurations_or_without_the_term_are_refused(tmp_pa
         choose([a, fake_run(tmp_path / "b", [0.9], seed=1, beta=1.0)])
     with pytest.raises(SeedSelectionError, match="no nuclear term"):
         final_nuclear(fake_run(tmp_path / "c", ["nan"], use_nuclear=False))
+    with pytest.raises(SeedSelectionError, match="not finite in some of the last 3 steps"):
+        final_nuclear(fake_run(tmp_path / "partly", [1.0, "nan", 1.1]))
+    with pytest.raises(SeedSelectionError, match="not finite in some"):
+        final_nuclear(fake_run(tmp_path / "inf", [1.0, "inf"]))
     with pytest.raises(SeedSelectionError, match="no training log"):
         final_nuclear(tmp_path / "missing")
     with pytest.raises(SeedSelectionError, match="not a run folder"):
