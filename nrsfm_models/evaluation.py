@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from . import metrics, stitching
+from .arrays import as_tensor
 from .depth_spread import DEPTH_SPREAD_RULES, depth_norms, rescaled_depth, spread_factors
 from .frame_signs import consistent_frame_signs
 from .data import Sequence, fitting_dilation, windows_at
@@ -178,8 +179,8 @@ def reprojection_in_units(result: dict, sequence: Sequence) -> np.ndarray:
     translation output, so its reprojection is centred on them only as far as its loss got
     it), then the window normalisation undone with each frame's scale and visible 2-D centroid
     (a frame with no visible point keeps centroid 0; BMM centres every frame anyway)."""
-    W = torch.as_tensor(np.asarray(sequence.W), dtype=torch.float64)
-    visible = torch.as_tensor(np.asarray(sequence.mask)).double()[..., None]
+    W = as_tensor(sequence.W, dtype=torch.float64)
+    visible = as_tensor(sequence.mask).double()[..., None]
     seen = visible.sum(1).clamp_min(1.0)
     centroid = (W * visible).sum(1) / seen
     xy = result["camera_shape"][..., :2].double()

@@ -28,14 +28,16 @@ import torch
 
 import procrustes
 
+from .arrays import as_tensor
+
 FLIP_Z = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
 
 
 def _prepare(pred, gt, mask):
-    pred, gt = torch.as_tensor(pred, dtype=torch.float64), torch.as_tensor(gt, dtype=torch.float64)
+    pred, gt = as_tensor(pred, dtype=torch.float64), as_tensor(gt, dtype=torch.float64)
     if pred.shape != gt.shape or pred.shape[-1] != 3:
         raise ValueError(f"metrics: pred and gt must have one shape (F, P, 3); got {tuple(pred.shape)} and {tuple(gt.shape)}")
-    m = torch.ones(pred.shape[:-1], dtype=torch.float64) if mask is None else torch.as_tensor(mask, dtype=torch.float64)
+    m = torch.ones(pred.shape[:-1], dtype=torch.float64) if mask is None else as_tensor(mask, dtype=torch.float64)
     return pred, gt, m
 
 

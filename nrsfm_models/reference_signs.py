@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .arrays import as_tensor
 from .stitching import centred_depth
 
 MARGIN = 0.2  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
@@ -146,9 +147,9 @@ def signs_from_reference(camera_shape: torch.Tensor, reference: torch.Tensor, ma
                          f"got {tuple(mask.shape)}")
     if not 0 <= margin < 1:
         raise ValueError(f"signs_from_reference: margin must lie in [0, 1); got {margin}")
-    seen = torch.ones(camera_shape.shape[:2]) if mask is None else torch.as_tensor(mask).double()
+    seen = torch.ones(camera_shape.shape[:2]) if mask is None else as_tensor(mask).double()
     # an unseen point may hold anything, NaN included, and NaN * 0 would spoil its whole frame
-    hide = lambda x: torch.where(seen[..., None] > 0, torch.as_tensor(x).double(), 0.0)  # noqa: E731
+    hide = lambda x: torch.where(seen[..., None] > 0, as_tensor(x).double(), 0.0)  # noqa: E731
     a, b = centred_depth(hide(camera_shape), seen), centred_depth(hide(reference), seen)
     correlation = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
     known = torch.isfinite(correlation)
@@ -179,7 +180,7 @@ def factorisation_signs(camera_shape: torch.Tensor, mask: torch.Tensor, tracks, 
     if tracks.shape != tuple(camera_shape.shape[:2]) + (2,):
         raise ValueError(f"factorisation_signs: tracks must have shape (F, P, 2) = "
                          f"{tuple(camera_shape.shape[:2]) + (2,)}; got {tracks.shape}")
-    visible = torch.as_tensor(mask).bool()
+    visible = as_tensor(mask).bool()
     if tuple(visible.shape) != tracks.shape[:2]:
         raise ValueError(f"factorisation_signs: mask must have shape (F, P) = {tracks.shape[:2]}; got "
                          f"{tuple(visible.shape)}")

@@ -1,5 +1,6 @@
 """nrsfm_models.data: loaders against the bundled .npz copies and the data README's facts,
 the C3DPO JSON format, synthetic cameras and windowing."""
+import dataclasses
 import json
 from pathlib import Path
 
@@ -119,7 +120,9 @@ def test_synthetic_cameras_are_seeded_rotations(mode):
 
 def test_windows_shapes_normalisation_and_masks():
     seq = load_npz(bundled_path("npz/akhter_yoga.npz"))
-    seq.mask[5, 3] = False
+    mask = seq.mask.copy()
+    mask[5, 3] = False
+    seq = dataclasses.replace(seq, mask=mask)
     w = make_windows(seq, length=32, stride=16)
     assert len(w) == (307 - 32) // 16 + 1 and w.W.shape == (len(w), 32, 41, 2) and w.S.shape == (len(w), 32, 41, 3)
     assert w.mask[0, 5, 3] == 0 and torch.equal(w.start[:3], torch.tensor([0, 16, 32]))
@@ -163,3 +166,25 @@ def test_fitting_dilation_lowers_the_spacing_for_short_sequences():
     assert fitting_dilation(100, 32, 4) == 3
     assert fitting_dilation(40, 32, 4) == 1
     assert fitting_dilation(10, 32, 4) == 1  # shorter than a window: the window shrinks instead
+
+
+def test_a_sequence_cannot_be_changed_after_its_checks():
+    # A NaN written into W after construction used to reach the model and spoil its frame.
+    W = np.random.default_rng(0).normal(size=(4, 5, 2))
+    S = np.zeros((4, 5, 3))
+    seq = Sequence("s", W, np.ones((4, 5)), S)
+    for name in ("W", "mask", "S"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(seq, name)[0, 0] = np.nan
+        with pytest.raises(AttributeError, match=rf"Sequence\.{name} was checked.*dataclasses\.replace"):
+            setattr(seq, name, getattr(seq, name).copy())
+    # the caller's arrays are the caller's: copied, not frozen
+    assert W.flags.writeable and S.flags.writeable
+    W[0, 0] = 7.0
+    assert seq.W[0, 0, 0] != 7.0
+    # the way to change one is a new sequence, checked again: the NaN point becomes unobserved
+    spoiled = W.copy()
+    spoiled[1, 2] = np.nan
+    changed = dataclasses.replace(seq, W=spoiled)
+    assert not changed.mask[1, 2] and np.isfinite(changed.W).all() and changed.mask.sum() == 19
+    seq.extras["note"] = "metadata stays free"  # only the checked arrays are guarded

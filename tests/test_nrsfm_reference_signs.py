@@ -1,6 +1,7 @@
 """One depth sign per frame from a whole-sequence factorisation (nrsfm_models/reference_signs.py)."""
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import re
 
@@ -229,7 +230,9 @@ def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_through
     monkeypatch.setattr(importlib.import_module("nrsfm_models.reference_signs"), "MISSING", "common")
     S = _body()
     seq = _sequence(S)
-    seq.mask[np.arange(60), np.arange(60) % 12] = False
+    mask = seq.mask.copy()
+    mask[np.arange(60), np.arange(60) % 12] = False
+    seq = dataclasses.replace(seq, mask=mask)
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "mean_shape"
     assert frame_signs_summary(after).startswith("depth signs: from the sequence's GPA mean shape (BMM gave no")
@@ -285,7 +288,9 @@ def test_a_missing_point_policy_reaches_the_fallback_too(missing):
 
     S = _body()
     seq = _sequence(S)
-    seq.mask[np.arange(60), np.arange(60) % 12] = False
+    mask = seq.mask.copy()
+    mask[np.arange(60), np.arange(60) % 12] = False
+    seq = dataclasses.replace(seq, mask=mask)
     unsigned = reconstruct_sequence(SeeingOracle(seq, 16, 8, set(range(20, 29))), seq, 16, frame_signs="none")
     direct = with_frame_signs(unsigned, seq, "mean_shape", missing=missing)
     assert direct["frame_sign_rule"] == "mean_shape"

@@ -1,6 +1,7 @@
 """Overlapping windows with one depth sign (nrsfm_models/stitching.py)."""
 from __future__ import annotations
 
+import dataclasses
 import numpy as np
 import pytest
 import torch
@@ -148,6 +149,8 @@ def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation
 
 def test_a_dilated_subsequence_with_nothing_observed_falls_back_to_consecutive_frames():
     seq = _sequence(F=60)
-    seq.mask[1::2] = False  # every odd frame unobserved: the second subsequence at d = 2 is empty
+    mask = seq.mask.copy()
+    mask[1::2] = False  # every odd frame unobserved: the second subsequence at d = 2 is empty
+    seq = dataclasses.replace(seq, mask=mask)
     recon = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 8, frame_signs="none", dilation=2)
     assert recon["residue_signs"].shape == (1,) and recon["pred"].shape == (60, 9, 3)

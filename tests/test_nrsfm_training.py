@@ -1,5 +1,6 @@
 """nrsfm_models training infrastructure: configs, resume, distributed equivalence, evaluation, CLI."""
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -405,7 +406,9 @@ def test_hidden_points_leave_windows_normalised_as_windows_with_those_gaps_would
     from nrsfm_models.data import windows_at
 
     seq = load_sequence(YOGA)
-    seq.mask[::3, 5] = False  # a gap in the data stays a gap
+    mask = seq.mask.copy()
+    mask[::3, 5] = False  # a gap in the data stays a gap
+    seq = dataclasses.replace(seq, mask=mask)
     windows = windows_at(seq, 16, [0, 50, 200])
     W, mask = hide_points(windows.W, windows.mask, 0.3, torch.Generator().manual_seed(0))
     assert (mask <= windows.mask).all() and abs(float(1 - mask.sum() / windows.mask.sum()) - 0.3) < 0.05

@@ -51,6 +51,19 @@ class Sequence:
         self.W = np.where(finite[..., None], W, 0.0)
         if not self.mask.any():
             raise DataError(f"{self.name}: no observed point (every point is masked or NaN)")
+        # The checks above hold only for the arrays they saw: a NaN written into W later would
+        # reach the model and spoil its frame without a word. So the arrays are private,
+        # read-only copies, and a changed sequence is a new one (dataclasses.replace checks it).
+        self.W, self.mask = _read_only(self.W), _read_only(self.mask)
+        self.S = None if self.S is None else _read_only(np.array(self.S))
+        self.cameras = None if self.cameras is None else _read_only(np.array(self.cameras))
+        object.__setattr__(self, "_checked", True)
+
+    def __setattr__(self, name, value):
+        if name in CHECKED_ARRAYS and getattr(self, "_checked", False):
+            raise AttributeError(f"{self.name}: Sequence.{name} was checked when the sequence was made; make a new "
+                                 f"one instead, e.g. dataclasses.replace(sequence, {name}=...), which checks it again")
+        super().__setattr__(name, value)
 
     @property
     def n_frames(self) -> int:
@@ -69,6 +82,14 @@ class Sequence:
             digest.update(str(array.shape).encode())
             digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()
+
+
+CHECKED_ARRAYS = ("W", "mask", "S", "cameras")
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
 
 
 def guard_loader(load):
