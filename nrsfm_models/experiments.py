@@ -315,14 +315,14 @@ def unseen_member(name: str, folder: Path) -> str:
     or, for a sequence in another marker order (correspondence.MARKER_ORDERS), the path of a
     copy in its group's order written into ``folder`` (W, mask, S)."""
     from .data.correspondence import MARKER_ORDERS, reordered
-    from .protocol import write_if_changed
+    from .data.npz import save_npz_if_changed
     from .training import load_sequence
 
     if name not in MARKER_ORDERS:
         return name
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}_reordered.npz"
-    write_if_changed(path, reordered(load_sequence(name), MARKER_ORDERS[name]))
+    save_npz_if_changed(reordered(load_sequence(name), MARKER_ORDERS[name]), path)
     return str(path)
 
 

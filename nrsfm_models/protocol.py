@@ -41,9 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
 from .config import TrainConfig
-from .errors import UserError
 
 # name: (bundled BVH take, camera degrees per frame, camera seed)
 DEV_TAKES = {"cmu131_01_1deg": ("cmu_mocap_bvh/scaled_131_01.bvh", 1.0, 0),
@@ -121,37 +119,16 @@ CHOSEN_MISSING_RULE = "factorisation, points seen in every frame, else filled"
 def dev_sequences(folder: Path) -> dict:
     """{name: .npz path} of the development takes, written into ``folder`` (W, mask, S)."""
     from .data.mocap import mocap_sequence
+    from .data.npz import save_npz_if_changed
     from .resources import sequence_path
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, (take, degrees, seed) in DEV_TAKES.items():
         path = folder / f"{name}.npz"
-        write_if_changed(path, mocap_sequence(sequence_path(take), every=4, seed=seed, degrees_per_frame=degrees))
+        save_npz_if_changed(mocap_sequence(sequence_path(take), every=4, seed=seed, degrees_per_frame=degrees), path)
         paths[name] = str(path)
     return paths
-
-
-def write_if_changed(path: Path, seq) -> None:
-    """Writes ``seq`` (W, mask, S) to ``path`` unless the file already holds exactly that.
-    Generated data is always regenerated (it takes a tenth of a second), so a file left by an
-    older loader or camera never stands in for today's; leaving an identical file alone keeps
-    the runs trained on it reusable (experiments.finished_run checks their tracks)."""
-    from .data.tracks import load_sequence
-
-    if path.is_file():
-        try:
-            old = load_sequence(path)
-        except UserError:
-            old = None  # a torn or foreign file: replaced below
-        if old is not None and old.tracks_fingerprint() == seq.tracks_fingerprint() and _same_truth(old.S, seq.S):
-            return
-    arrays = {"W": seq.W, "mask": seq.mask} | ({} if seq.S is None else {"S": seq.S})
-    atomic.save_npz(path, **arrays)
-
-
-def _same_truth(a, b) -> bool:
-    return a is None and b is None if a is None or b is None else np.array_equal(a, b)
 
 
 def classical_scores(sequence_ref) -> dict:
@@ -357,6 +334,7 @@ def depth_spread_rules(out_dir: str) -> dict:
 def occluded_dev_sequences(folder: Path) -> dict:
     """{(take, pattern): .npz path}: each development take with the points of each occlusion
     pattern (data/occlusion.py, seed 0) hidden, written into ``folder``."""
+    from .data.npz import save_npz_if_changed
     from .data.occlusion import OCCLUSIONS, occluded
     from .data.tracks import load_sequence
 
@@ -364,7 +342,7 @@ def occluded_dev_sequences(folder: Path) -> dict:
     for take, path in dev_sequences(folder).items():
         for pattern in OCCLUSIONS:
             target = folder / f"{take}_{pattern}.npz"
-            write_if_changed(target, occluded(load_sequence(path), pattern))
+            save_npz_if_changed(occluded(load_sequence(path), pattern), target)
             paths[(take, pattern)] = str(target)
     return paths
 

@@ -9,7 +9,7 @@ import pytest
 
 from nrsfm_models import experiments, protocol
 from nrsfm_models.config import TrainConfig
-from nrsfm_models.data import Sequence
+from nrsfm_models.data import Sequence, save_npz_if_changed
 from nrsfm_models.data.tracks import load_sequence
 from nrsfm_models.evaluation import zero_depth_error
 from nrsfm_models.metrics import akhter_error
@@ -207,10 +207,10 @@ def test_generated_data_is_rewritten_only_where_it_differs(tmp_path):
     path = protocol.dev_sequences(tmp_path)["cmu131_02_3deg"]
     before = open(path, "rb").read()
     seq = load_sequence(path)
-    protocol.write_if_changed(Path(path), seq)
+    save_npz_if_changed(seq, Path(path))
     assert open(path, "rb").read() == before  # identical: the file (and the runs on it) stay
     stale = Sequence(name="old", W=seq.W + 0.5, mask=seq.mask, S=seq.S)
-    protocol.write_if_changed(Path(path), stale)  # what an older loader might have left
+    save_npz_if_changed(stale, Path(path))  # what an older loader might have left
     assert load_sequence(path).tracks_fingerprint() == stale.tracks_fingerprint()
     protocol.dev_sequences(tmp_path)  # regenerates today's data over it
     np.testing.assert_array_equal(load_sequence(path).W, seq.W)
@@ -218,10 +218,10 @@ def test_generated_data_is_rewritten_only_where_it_differs(tmp_path):
     protocol.dev_sequences(tmp_path)
     np.testing.assert_array_equal(load_sequence(path).W, seq.W)
     tracks_only = tmp_path / "tracks_only.npz"
-    protocol.write_if_changed(tracks_only, Sequence(name="2-D only", W=seq.W, mask=seq.mask))
+    save_npz_if_changed(Sequence(name="2-D only", W=seq.W, mask=seq.mask), tracks_only)
     assert load_sequence(tracks_only).S is None  # no truth: none written, and the file loads
     before = tracks_only.read_bytes()
-    protocol.write_if_changed(tracks_only, Sequence(name="2-D only", W=seq.W, mask=seq.mask))
+    save_npz_if_changed(Sequence(name="2-D only", W=seq.W, mask=seq.mask), tracks_only)
     assert tracks_only.read_bytes() == before
 
 

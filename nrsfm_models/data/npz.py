@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import atomic
 from .sequence import DataError, Sequence, guard_loader
 
 
@@ -46,3 +47,26 @@ def save_npz(sequence: Sequence, path) -> None:
     if sequence.S is not None:
         arrays["S"] = sequence.S
     np.savez(path, **arrays)
+
+
+def save_npz_if_changed(sequence: Sequence, path) -> None:
+    """Writes ``sequence`` (W, mask, and S where known) to ``path``, atomically, unless the file
+    already holds exactly that. Generated data is always regenerated (it takes a tenth of a
+    second), so a file left by an older loader or camera never stands in for today's; leaving an
+    identical file alone keeps the runs trained on it reusable (experiments.finished_run checks
+    their tracks). No ``S`` entry is written without ground truth: np.savez would pickle None,
+    which load_npz (allow_pickle=False) cannot read back."""
+    path = Path(path)
+    if path.is_file():
+        try:
+            old = load_npz(path)
+        except DataError:
+            old = None  # a torn or foreign file: replaced below
+        if old is not None and old.tracks_fingerprint() == sequence.tracks_fingerprint() and _same_truth(old.S, sequence.S):
+            return
+    arrays = {"W": sequence.W, "mask": sequence.mask} | ({} if sequence.S is None else {"S": sequence.S})
+    atomic.save_npz(path, **arrays)
+
+
+def _same_truth(a, b) -> bool:
+    return a is None and b is None if a is None or b is None else np.array_equal(a, b)
