@@ -14,5 +14,5 @@ import torch
 def as_tensor(x, dtype=None) -> torch.Tensor:
     """``torch.as_tensor(x, dtype)``, copying a read-only NumPy array first."""
     if isinstance(x, np.ndarray) and not x.flags.writeable:
-        x = x.copy()
+        return torch.tensor(x, dtype=dtype)
     return torch.as_tensor(x, dtype=dtype)

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from nrsfm_models import metrics, stitching
+from nrsfm_models.arrays import as_tensor
 from nrsfm_models.baselines.bmm import default_rank, shapes_from_rotations
 from nrsfm_models.data import windows_at
 from nrsfm_models.evaluation import predict, reconstruct_sequence
@@ -77,7 +78,7 @@ def _rotation(v: torch.Tensor) -> torch.Tensor:
 
 
 def bundle_adjustment(seq, recon: dict, K: int, iterations: int = 300) -> torch.Tensor:
-    W = torch.as_tensor(seq.W, dtype=torch.float64)
+    W = as_tensor(seq.W, dtype=torch.float64)
     W = W - W.mean(1, keepdim=True)
     R = _cameras(recon)
     camera = recon["camera_shape"].double() * recon["scale"].double()[:, None, None]
@@ -108,7 +109,7 @@ def trial(run_dir: str) -> str:
     cfg, model = load_run(run_dir)
     seq = load_sequence(cfg.sequence_paths()[0])
     recon = reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation)
-    truth = torch.as_tensor(seq.S)
+    truth = as_tensor(seq.S)
     as_is = _with_depth(recon, stitching.centred_depth(_in_units(recon), recon["mask"]))
     errors = [metrics.akhter_error(x, truth) for x in
               (as_is, window_ensemble(model, seq, cfg.window, recon), bmm_shapes(seq, recon),

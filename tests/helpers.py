@@ -1,6 +1,7 @@
 """The tests' builders and measures live in the library, in ``procrustes.testing``; this module
 re-exports them for the test files that import ``helpers``, beside the 2-D sequence builder the
 2-D kernel tests share."""
+import dataclasses
 import math
 
 import torch
@@ -36,3 +37,11 @@ def planar_sequences(seed, B, F, P, deformation=0.2):
     S = base + deformation * torch.randn(B, F, P, 2, dtype=torch.float64, generator=g)
     R = rotations_2d(B * F, g).reshape(B, F, 2, 2)
     return S @ R.mT + torch.randn(B, F, 1, 2, dtype=torch.float64, generator=g)
+
+
+def with_points_hidden(sequence, index):
+    """``sequence`` with the points at ``index`` (into its (F, P) mask) unobserved: a new
+    Sequence, since a checked one is read-only."""
+    mask = sequence.mask.copy()
+    mask[index] = False
+    return dataclasses.replace(sequence, mask=mask)

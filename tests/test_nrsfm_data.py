@@ -1,7 +1,9 @@
 """nrsfm_models.data: loaders against the bundled .npz copies and the data README's facts,
 the C3DPO JSON format, synthetic cameras and windowing."""
+import copy
 import dataclasses
 import json
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ from nrsfm_models.data import (fitting_dilation, load_akhter_mat, load_bvh, load
 from nrsfm_models.data.sequence import DataError, Sequence
 
 from nrsfm_models.resources import bundled_path
+from helpers import with_points_hidden
 
 SHARED_NPZ = Path(__file__).resolve().parents[2] / "shared" / "data" / "npz"
 AKHTER_COUNTS = {"drink": (1102, 41), "pickup": (357, 41), "stretch": (370, 41), "yoga": (307, 41), "dance": (264, 75)}
@@ -120,9 +123,7 @@ def test_synthetic_cameras_are_seeded_rotations(mode):
 
 def test_windows_shapes_normalisation_and_masks():
     seq = load_npz(bundled_path("npz/akhter_yoga.npz"))
-    mask = seq.mask.copy()
-    mask[5, 3] = False
-    seq = dataclasses.replace(seq, mask=mask)
+    seq = with_points_hidden(seq, np.s_[5, 3])
     w = make_windows(seq, length=32, stride=16)
     assert len(w) == (307 - 32) // 16 + 1 and w.W.shape == (len(w), 32, 41, 2) and w.S.shape == (len(w), 32, 41, 3)
     assert w.mask[0, 5, 3] == 0 and torch.equal(w.start[:3], torch.tensor([0, 16, 32]))
@@ -188,3 +189,6 @@ def test_a_sequence_cannot_be_changed_after_its_checks():
     changed = dataclasses.replace(seq, W=spoiled)
     assert not changed.mask[1, 2] and np.isfinite(changed.W).all() and changed.mask.sum() == 19
     seq.extras["note"] = "metadata stays free"  # only the checked arrays are guarded
+    for copied in (pickle.loads(pickle.dumps(seq, protocol=4)), copy.deepcopy(seq)):
+        assert not any(getattr(copied, name).flags.writeable for name in ("W", "mask", "S"))
+        np.testing.assert_array_equal(copied.W, seq.W)

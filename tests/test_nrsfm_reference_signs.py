@@ -1,7 +1,6 @@
 """One depth sign per frame from a whole-sequence factorisation (nrsfm_models/reference_signs.py)."""
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import re
 
@@ -18,6 +17,7 @@ from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, r
 from nrsfm_models.frame_signs import MIRROR
 from nrsfm_models.reference_signs import chained_unsure_signs, factorisation_signs, signs_from_reference
 from test_nrsfm_frame_signs import FrameMirroringOracle, _body, _flip_pattern, _mirror
+from helpers import with_points_hidden
 
 
 def _tracks(S):
@@ -230,9 +230,7 @@ def test_reconstruction_falls_back_to_the_mean_shape_without_points_seen_through
     monkeypatch.setattr(importlib.import_module("nrsfm_models.reference_signs"), "MISSING", "common")
     S = _body()
     seq = _sequence(S)
-    mask = seq.mask.copy()
-    mask[np.arange(60), np.arange(60) % 12] = False
-    seq = dataclasses.replace(seq, mask=mask)
+    seq = with_points_hidden(seq, (np.arange(60), np.arange(60) % 12))
     after = reconstruct_sequence(FrameMirroringOracle(seq, 16, 8, set(range(20, 29))), seq, 16)
     assert after["frame_sign_rule"] == "mean_shape"
     assert frame_signs_summary(after).startswith("depth signs: from the sequence's GPA mean shape (BMM gave no")
@@ -288,9 +286,7 @@ def test_a_missing_point_policy_reaches_the_fallback_too(missing):
 
     S = _body()
     seq = _sequence(S)
-    mask = seq.mask.copy()
-    mask[np.arange(60), np.arange(60) % 12] = False
-    seq = dataclasses.replace(seq, mask=mask)
+    seq = with_points_hidden(seq, (np.arange(60), np.arange(60) % 12))
     unsigned = reconstruct_sequence(SeeingOracle(seq, 16, 8, set(range(20, 29))), seq, 16, frame_signs="none")
     direct = with_frame_signs(unsigned, seq, "mean_shape", missing=missing)
     assert direct["frame_sign_rule"] == "mean_shape"

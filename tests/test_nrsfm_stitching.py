@@ -1,7 +1,6 @@
 """Overlapping windows with one depth sign (nrsfm_models/stitching.py)."""
 from __future__ import annotations
 
-import dataclasses
 import numpy as np
 import pytest
 import torch
@@ -11,6 +10,7 @@ from hypothesis import strategies as st
 from nrsfm_models import metrics, stitching
 from nrsfm_models.data import Sequence, windows_at
 from nrsfm_models.evaluation import reconstruct_sequence, reprojection_in_units, score
+from helpers import with_points_hidden
 
 
 def _sequence(F=50, P=9, seed=0):
@@ -149,8 +149,6 @@ def test_dilated_reconstruction_gives_interleaved_subsequences_one_sign(dilation
 
 def test_a_dilated_subsequence_with_nothing_observed_falls_back_to_consecutive_frames():
     seq = _sequence(F=60)
-    mask = seq.mask.copy()
-    mask[1::2] = False  # every odd frame unobserved: the second subsequence at d = 2 is empty
-    seq = dataclasses.replace(seq, mask=mask)
+    seq = with_points_hidden(seq, np.s_[1::2])  # every odd frame unobserved: the second subsequence at d = 2 is empty
     recon = reconstruct_sequence(FrameMatchingOracle(seq, {}), seq, 8, frame_signs="none", dilation=2)
     assert recon["residue_signs"].shape == (1,) and recon["pred"].shape == (60, 9, 3)

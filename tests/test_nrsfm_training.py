@@ -1,6 +1,5 @@
 """nrsfm_models training infrastructure: configs, resume, distributed equivalence, evaluation, CLI."""
 import csv
-import dataclasses
 import json
 import math
 import os
@@ -22,6 +21,7 @@ from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
 from nrsfm_models.progress import ProgressBar
 from nrsfm_models.resources import list_configs, list_sequences, sequence_path
 from nrsfm_models.training import draw_batch, hide_points, learning_rate, load_run, load_sequence, rotate_inplane, train
+from helpers import with_points_hidden
 
 ROOT = Path(__file__).resolve().parents[1]  # on PYTHONPATH for the subprocesses
 YOGA = "akhter_yoga"  # a bundled name (resources.py), as configs use
@@ -406,9 +406,7 @@ def test_hidden_points_leave_windows_normalised_as_windows_with_those_gaps_would
     from nrsfm_models.data import windows_at
 
     seq = load_sequence(YOGA)
-    mask = seq.mask.copy()
-    mask[::3, 5] = False  # a gap in the data stays a gap
-    seq = dataclasses.replace(seq, mask=mask)
+    seq = with_points_hidden(seq, np.s_[::3, 5])  # a gap in the data stays a gap
     windows = windows_at(seq, 16, [0, 50, 200])
     W, mask = hide_points(windows.W, windows.mask, 0.3, torch.Generator().manual_seed(0))
     assert (mask <= windows.mask).all() and abs(float(1 - mask.sum() / windows.mask.sum()) - 0.3) < 0.05

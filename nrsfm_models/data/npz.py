@@ -43,10 +43,11 @@ def load_npz(path, *, camera_frame: bool = True) -> Sequence:
 
 
 def save_npz(sequence: Sequence, path) -> None:
-    arrays = {"W": sequence.W, "mask": sequence.mask}
-    if sequence.S is not None:
-        arrays["S"] = sequence.S
-    np.savez(path, **arrays)
+    """Writes W, mask and, where known, S to ``path`` (compressed, atomically: a reader never
+    sees half a file). No ``S`` entry without ground truth: np.savez would pickle None, which
+    load_npz (allow_pickle=False) cannot read back."""
+    arrays = {"W": sequence.W, "mask": sequence.mask} | ({} if sequence.S is None else {"S": sequence.S})
+    atomic.save_npz(path, **arrays)
 
 
 def save_npz_if_changed(sequence: Sequence, path) -> None:
@@ -54,8 +55,7 @@ def save_npz_if_changed(sequence: Sequence, path) -> None:
     already holds exactly that. Generated data is always regenerated (it takes a tenth of a
     second), so a file left by an older loader or camera never stands in for today's; leaving an
     identical file alone keeps the runs trained on it reusable (experiments.finished_run checks
-    their tracks). No ``S`` entry is written without ground truth: np.savez would pickle None,
-    which load_npz (allow_pickle=False) cannot read back."""
+    their tracks)."""
     path = Path(path)
     if path.is_file():
         try:
@@ -64,8 +64,7 @@ def save_npz_if_changed(sequence: Sequence, path) -> None:
             old = None  # a torn or foreign file: replaced below
         if old is not None and old.tracks_fingerprint() == sequence.tracks_fingerprint() and _same_truth(old.S, sequence.S):
             return
-    arrays = {"W": sequence.W, "mask": sequence.mask} | ({} if sequence.S is None else {"S": sequence.S})
-    atomic.save_npz(path, **arrays)
+    save_npz(sequence, path)
 
 
 def _same_truth(a, b) -> bool:

@@ -59,6 +59,13 @@ class Sequence:
         self.cameras = None if self.cameras is None else _read_only(np.array(self.cameras))
         object.__setattr__(self, "_checked", True)
 
+    def __setstate__(self, state):
+        # pickle and copy.deepcopy rebuild the arrays writeable (before protocol 5)
+        self.__dict__.update(state)
+        for name in CHECKED_ARRAYS:
+            if state.get(name) is not None:
+                _read_only(state[name])
+
     def __setattr__(self, name, value):
         if name in CHECKED_ARRAYS and getattr(self, "_checked", False):
             raise AttributeError(f"{self.name}: Sequence.{name} was checked when the sequence was made; make a new "
