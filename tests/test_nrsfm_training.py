@@ -150,6 +150,19 @@ def test_the_training_step_benchmark_runs_and_its_variants_take_one_trajectory(t
     assert len({r["last_loss"] for r in results.values()}) == 1
 
 
+def test_the_matrix_product_benchmark_finds_the_products_of_a_real_step(tmp_path):
+    out = tmp_path / "gemm.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "training_gemm.py"), "--sequence", YOGA, "--steps", "1",
+                    "--no-write", "--json", str(out)], check=True, capture_output=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    r = json.loads(out.read_text())["results"]
+    # every Linear of the network runs forward and backward: dozens of products, about 5 GFLOP
+    assert r["products_per_step"]["aten::addmm"] >= 30 and r["products_per_step"]["aten::mm"] >= 30
+    assert 1.0 < r["products_gflop_per_step"] < 20.0 and 0.0 < r["products_ms"] <= 1.5 * r["step_ms"]
+    assert r["square_gflops"] > 0 and r["run_3000_steps_products_s"] == pytest.approx(3 * r["products_ms"])
+    assert r["top_shapes"] and sum(s["share_of_flops"] for s in r["top_shapes"]) <= 1.0 + 1e-9
+
+
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     cfg = TrainConfig(**TINY, out_dir=str(tmp_path / "run"))
     (tmp_path / "run").mkdir()
