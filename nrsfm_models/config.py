@@ -91,7 +91,7 @@ FIELD_HELP = {
     "hide_points": "probability of hiding each visible point of a training window (0: off)",
     "steps": "training steps", "batch": "windows per step (over all processes)", "lr": "Adam learning rate",
     "lr_milestones": "fractions of the run where lr *= lr_gamma", "lr_gamma": "lr decay factor",
-    "weight_decay": "Adam weight decay", "seed": "random seed (same seed, same run on CPU)",
+    "weight_decay": "Adam weight decay", "seed": "random seed (same seed, same run on the same CPU)",
     "device": "cpu, cuda or auto", "alpha": "weight of the reprojection term", "beta": "weight of the nuclear term",
     "use_nuclear": "use the nuclear-norm term", "nuclear_scale_free": "nuclear norm / Frobenius norm (else / F)",
     "mean_loss_weight": "weight of the paper's mean-shape loss (0: off)",

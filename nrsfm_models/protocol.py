@@ -476,8 +476,8 @@ def _run_and_sequence(run_dir: Path, sequence: str) -> tuple:
     return cfg, model, load_sequence(sequence)
 
 
-# The ablation with seeds: the paper's two layers, each removed, at a budget that fits
-# `nrsfm results` into about two hours on 2 cores (the C3DPO baseline is the demo's third row).
+# The ablation with seeds: the paper's two layers, each removed, at 1000 steps, a budget chosen
+# to keep `nrsfm results` near two hours on 2 cores (the C3DPO baseline is the demo's third row).
 SEEDED_ABLATION = {"Ours (full)": {}, "w/o GPA layer": {"use_gpa": False}, "w/o context layer": {"use_context": False}}
 SEEDED_ABLATION_SEQUENCES = ("drink", "pickup", "stretch")
 SEEDED_ABLATION_STEPS = 1000
