@@ -26,9 +26,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from nrsfm_models.config import TrainConfig
-from nrsfm_models.data import concat_windows, make_windows
-from nrsfm_models.training import load_sequence
-from training_step import Trainer, in_mode
+from training_step import Trainer, in_mode, training_windows
 
 MATRIX_PRODUCTS = ("aten::mm", "aten::addmm", "aten::bmm")
 TRAINING_MODE = (True, False)  # deterministic, without the NaN fill: what nrsfm train runs
@@ -55,8 +53,7 @@ def _mm_shape(event) -> tuple:
 
 
 def measure(cfg: TrainConfig, steps: int) -> dict:
-    windows = concat_windows([make_windows(load_sequence(cfg.sequence), cfg.window, cfg.stride)])
-    trainer = Trainer(cfg, windows)
+    trainer = Trainer(cfg, training_windows(cfg))
     # the median step: the window draws vary a little from step to step
     step_s = in_mode(*TRAINING_MODE, lambda: harness.time_call(trainer.step, repeats=steps, min_repeat_s=0.0,
                                                                  warmup=3).median_s)

@@ -54,6 +54,11 @@ class Trainer:
         self.loss = terms["loss"].item()
 
 
+def training_windows(cfg: TrainConfig):
+    """The windows training draws its batches from, for ``cfg.sequence``."""
+    return concat_windows([make_windows(load_sequence(cfg.sequence), cfg.window, cfg.stride)])
+
+
 def in_mode(deterministic: bool, fill: bool, fn):
     before = torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(deterministic)
@@ -69,8 +74,7 @@ def measure(sequence: str, rounds: int, steps_per_round: int) -> dict:
     """Every variant steps the same number of times (one warm-up step, then ``rounds`` samples of
     ``steps_per_round`` steps each), so their final losses are comparable."""
     cfg = TrainConfig(sequence=sequence, plots=False)
-    seq = load_sequence(sequence)
-    windows = concat_windows([make_windows(seq, cfg.window, cfg.stride)])
+    windows = training_windows(cfg)
     trainers = {name: Trainer(cfg, windows) for name in VARIANTS}
     for name, (deterministic, fill) in VARIANTS.items():
         in_mode(deterministic, fill, trainers[name].step)
