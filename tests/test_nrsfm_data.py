@@ -4,6 +4,7 @@ import copy
 import dataclasses
 import json
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -192,3 +193,19 @@ def test_a_sequence_cannot_be_changed_after_its_checks():
     for copied in (pickle.loads(pickle.dumps(seq, protocol=4)), copy.deepcopy(seq)):
         assert not any(getattr(copied, name).flags.writeable for name in ("W", "mask", "S"))
         np.testing.assert_array_equal(copied.W, seq.W)
+
+
+@pytest.mark.parametrize("name, shape", [("S", (4, 5, 3)), ("cameras", (4, 2, 3))])
+def test_ground_truth_must_be_complete_and_say_where_it_is_not(name, shape):
+    W, mask = np.zeros((4, 5, 2)), np.ones((4, 5))
+    truth = np.random.default_rng(1).normal(size=shape)
+    Sequence("t", W, mask, **{name: truth})  # complete truth is accepted
+    spoiled = truth.copy()
+    spoiled[2].flat[1] = np.nan
+    spoiled[3].flat[0] = np.inf
+    with pytest.raises(DataError, match=rf"t: {name} \(ground truth\) is NaN or infinite in 2 of 4 frames \(frames 2, 3\)"):
+        Sequence("t", W, mask, **{name: spoiled})
+    with pytest.raises(DataError, match=rf"{name} must have shape {re.escape(str(shape))}"):
+        Sequence("t", W, mask, **{name: truth[:, :1]})
+    with pytest.raises(DataError, match=f"{name} must be a real numeric array"):
+        Sequence("t", W, mask, **{name: truth.astype(str)})

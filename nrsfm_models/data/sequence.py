@@ -42,8 +42,8 @@ class Sequence:
             raise DataError(f"{self.name}: mask must have shape (F, P) = ({F}, {P}); got {self.mask.shape}")
         if not (np.issubdtype(self.mask.dtype, np.number) or self.mask.dtype == bool):
             raise DataError(f"{self.name}: mask must be boolean or numeric; got {self.mask.dtype}")
-        if self.S is not None and np.shape(self.S) != (F, P, 3):
-            raise DataError(f"{self.name}: S must have shape (F, P, 3) = ({F}, {P}, 3); got {np.shape(self.S)}")
+        self.S = _checked_truth(self.name, "S", self.S, (F, P, 3))
+        self.cameras = _checked_truth(self.name, "cameras", self.cameras, (F, 2, 3))
         W = self.W.astype(np.float64)
         self.mask = np.nan_to_num(self.mask.astype(np.float64), nan=0.0) > 0
         finite = np.isfinite(W).all(-1)
@@ -55,8 +55,8 @@ class Sequence:
         # reach the model and spoil its frame without a word. So the arrays are private,
         # read-only copies, and a changed sequence is a new one (dataclasses.replace checks it).
         self.W, self.mask = _read_only(self.W), _read_only(self.mask)
-        self.S = None if self.S is None else _read_only(np.array(self.S))
-        self.cameras = None if self.cameras is None else _read_only(np.array(self.cameras))
+        self.S = None if self.S is None else _read_only(self.S)
+        self.cameras = None if self.cameras is None else _read_only(self.cameras)
         object.__setattr__(self, "_checked", True)
 
     def __setstate__(self, state):
@@ -92,6 +92,27 @@ class Sequence:
 
 
 CHECKED_ARRAYS = ("W", "mask", "S", "cameras")
+
+
+def _checked_truth(name: str, field_name: str, array, shape: tuple) -> Optional[np.ndarray]:
+    """A private copy of the ground truth ``S`` or ``cameras``, or None. Unlike W, whose
+    NaN points become unobserved, the truth has no mask: every metric scores every point of
+    every frame, so one NaN would make a whole sequence's error NaN, with no word of why."""
+    if array is None:
+        return None
+    array = np.array(array)
+    if array.shape != shape:
+        raise DataError(f"{name}: {field_name} must have shape {shape}; got {array.shape}")
+    if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
+        raise DataError(f"{name}: {field_name} must be a real numeric array; got {array.dtype}")
+    bad = ~np.isfinite(array).reshape(shape[0], -1).all(-1)
+    if bad.any():
+        frames = np.flatnonzero(bad)
+        shown = ", ".join(map(str, frames[:5])) + (", ..." if len(frames) > 5 else "")
+        raise DataError(f"{name}: {field_name} (ground truth) is NaN or infinite in {len(frames)} of {shape[0]} "
+                        f"frames (frames {shown}); the metrics need it complete. Leave {field_name} out to "
+                        "train and reconstruct without scores")
+    return array
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
