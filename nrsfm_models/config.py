@@ -19,6 +19,7 @@ from .errors import ConfigError
 from .resources import config_path
 
 GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
+LINEAR_BACKENDS = ("aten", "onednn")
 
 
 @dataclass
@@ -62,6 +63,7 @@ class TrainConfig:
     gpa_backward: str = "one_step"
     n_basis: int = 5
     width: int = 256
+    linear_backend: str = "aten"  # "onednn": the float32 CPU products in oneDNN (models/onednn_linear.py)
     # outputs
     out_dir: str = "runs/demo"
     log_every: int = 25
@@ -98,7 +100,9 @@ FIELD_HELP = {
     "use_canonicalization": "C3DPO's canonicalisation loss", "use_gpa": "the GPA layer in training",
     "use_context": "the context (sequence) layer", "all_one_series": "context layer with an all-one series vector",
     "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
-    "width": "hidden width of the networks", "out_dir": "the run folder", "log_every": "progress line every N steps",
+    "width": "hidden width of the networks",
+    "linear_backend": "aten (torch's BLAS) or onednn: the library of the linear layers' float32 CPU products",
+    "out_dir": "the run folder", "log_every": "progress line every N steps",
     "eval_every": "evaluate every N steps (0: at the end only)", "checkpoint_every": "checkpoint every N steps (0: off)",
     "checkpoint_seconds": "checkpoint at least every T seconds (0: off)", "plots": "write PNG plots",
     "extras": "free-form notes kept in config.json",
@@ -135,6 +139,8 @@ def _check(cfg, name: str):
         return None if ok else f"lr_milestones must be a list of fractions of the run in (0, 1) (got {v!r})"
     if name == "gpa_backward":
         return None if v in GPA_BACKWARDS else f"gpa_backward must be one of {GPA_BACKWARDS} (got {v!r})"
+    if name == "linear_backend":
+        return None if v in LINEAR_BACKENDS else f"linear_backend must be one of {LINEAR_BACKENDS} (got {v!r})"
     if name == "device":
         return None if v in ("cpu", "cuda", "auto") else f"device must be 'cpu', 'cuda' or 'auto' (got {v!r})"
     if name == "sequence":
@@ -157,7 +163,7 @@ def help_text() -> str:
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 # Keys added after run folders had been saved, with the value every run saved before them used.
 # A saved run's config.json lacks them, and must not pick up today's default instead.
-ADDED_LATER = {"dilation": 1, "hide_points": 0.0}
+ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten"}
 
 
 def saved_run_values(values: dict) -> dict:

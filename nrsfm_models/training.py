@@ -40,7 +40,7 @@ RUN_FILES = ("config.json", "log.csv", "eval.csv", "checkpoint.pt", "model.pt", 
 def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:
     return NRSfMNet(n_points, n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
                     all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width,
-                    use_canonicalization=cfg.use_canonicalization)
+                    use_canonicalization=cfg.use_canonicalization, linear_backend=cfg.linear_backend)
 
 
 def load_model(cfg: TrainConfig, path, n_points: int) -> NRSfMNet:

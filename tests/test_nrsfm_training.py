@@ -18,6 +18,7 @@ from nrsfm_models.data import Sequence, concat_windows, make_windows
 from nrsfm_models.data.sequence import DataError
 from nrsfm_models.evaluation import reconstruct_sequence
 from nrsfm_models.models.batchnorm import GlobalBatchNorm1d
+from nrsfm_models.models.onednn_linear import onednn_available
 from nrsfm_models.progress import ProgressBar
 from nrsfm_models.resources import list_configs, list_sequences, sequence_path
 from nrsfm_models.training import draw_batch, hide_points, learning_rate, load_run, load_sequence, rotate_inplane, train
@@ -63,6 +64,7 @@ def test_a_saved_run_keeps_the_value_of_keys_newer_than_it(tmp_path, monkeypatch
 
     assert config.ADDED_LATER["dilation"] == 1
     assert config.ADDED_LATER["hide_points"] == 0.0  # every run before it hid nothing
+    assert config.ADDED_LATER["linear_backend"] == "aten"  # every run before it multiplied in torch's BLAS
     monkeypatch.setattr(config, "ADDED_LATER", {"dilation": 2})
     old = {k: v for k, v in asdict(TrainConfig()).items() if k != "dilation"}
     (tmp_path / "config.json").write_text(json.dumps(old))
@@ -104,9 +106,11 @@ def test_global_batchnorm_is_plain_batchnorm_in_one_process():
     torch.testing.assert_close(ours.running_var, plain.running_var, rtol=0, atol=0)
 
 
-def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("linear_backend", ["aten", pytest.param("onednn", marks=pytest.mark.skipif(
+    not onednn_available(), reason="torch built without oneDNN"))])
+def test_resume_reproduces_the_uninterrupted_run(tmp_path, linear_backend):
     cfg = TrainConfig(**TINY, checkpoint_every=3, use_canonicalization=True, augment_inplane=0.39, hide_points=0.2,
-                      lr_milestones=[0.5], out_dir=str(tmp_path / "whole"))
+                      lr_milestones=[0.5], linear_backend=linear_backend, out_dir=str(tmp_path / "whole"))
     whole = train(cfg, progress=False)
     split = replace(cfg, out_dir=str(tmp_path / "split"))
     assert train(split, progress=False, until=5) == {"stopped_at": 5}
@@ -153,7 +157,7 @@ def test_the_training_step_benchmark_runs_and_its_variants_take_one_trajectory(t
 def test_the_matrix_product_benchmark_finds_the_products_of_a_real_step(tmp_path):
     out = tmp_path / "gemm.json"
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "training_gemm.py"), "--sequence", YOGA, "--steps", "1",
-                    "--no-write", "--json", str(out)], check=True, capture_output=True,
+                    "--rounds", "1", "--no-write", "--json", str(out)], check=True, capture_output=True,
                    env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
     r = json.loads(out.read_text())["results"]
     # every Linear of the network runs forward and backward: dozens of products, about 5 GFLOP
@@ -161,6 +165,9 @@ def test_the_matrix_product_benchmark_finds_the_products_of_a_real_step(tmp_path
     assert 1.0 < r["products_gflop_per_step"] < 20.0 and 0.0 < r["products_ms"] <= 1.5 * r["step_ms"]
     assert r["square_gflops"] > 0 and r["run_3000_steps_products_s"] == pytest.approx(3 * r["products_ms"])
     assert r["top_shapes"] and sum(s["share_of_flops"] for s in r["top_shapes"]) <= 1.0 + 1e-9
+    if onednn_available():  # the same products timed in the other library
+        assert all(r["square"][key] > 0 for key in ("mm_gflops", "onednn_gflops", "onednn_converted_gflops"))
+        assert all(v["ms_per_step"] > 0 for v in r["interleaved"].values())
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):

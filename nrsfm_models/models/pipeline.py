@@ -10,6 +10,7 @@ import procrustes
 
 from .canonical import CanonicalizationNet
 from .context import ContextLayer
+from .onednn_linear import route_linear_layers_through_onednn
 from .predictor import C3DPOPredictor
 
 
@@ -19,11 +20,12 @@ class NRSfMNet(nn.Module):
     ``camera_shape`` = S~ R^T (the reconstruction in the camera frame), and, when the GPA layer
     is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights.
     ``canonical_rotations`` (B, F, n, 3, 3), optional, are the random rotations of the
-    canonicalisation loss (drawn inside when not given)."""
+    canonicalisation loss (drawn inside when not given). ``linear_backend`` "onednn" runs the
+    float32 CPU products of every linear layer in oneDNN (onednn_linear.py)."""
 
     def __init__(self, n_points: int, *, n_basis: int = 10, use_context: bool = True, use_gpa: bool = True,
                  all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024,
-                 use_canonicalization: bool = False):
+                 use_canonicalization: bool = False, linear_backend: str = "aten"):
         super().__init__()
         self.predictor = C3DPOPredictor(n_points, n_basis, width)
         # C3DPO's psi, sharing the predictor's shape basis ("Ours Canonical" and the C3DPO baseline)
@@ -32,6 +34,10 @@ class NRSfMNet(nn.Module):
         self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
+        if linear_backend == "onednn":
+            route_linear_layers_through_onednn(self)
+        elif linear_backend != "aten":
+            raise ValueError(f"NRSfMNet: linear_backend must be 'aten' or 'onednn'; got {linear_backend!r}")
 
     def forward(self, W: torch.Tensor, mask: torch.Tensor, with_gpa: Optional[bool] = None,
                 canonical_rotations: Optional[torch.Tensor] = None):

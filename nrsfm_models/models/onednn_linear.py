@@ -1,0 +1,76 @@
+"""nn.Linear layers whose float32 CPU products run in oneDNN (``TrainConfig.linear_backend``).
+
+Why: torch's x86 wheels multiply float32 matrices with MKL, and on this project's AMD EPYC
+machine MKL runs the network's shapes (512 x 256 x 256 and the like) at under half the rate of
+oneDNN, the other matrix library inside the same torch (benchmarks/training_gemm.py). The
+products are nearly all of a training step's arithmetic, so the backend sets the speed of
+``nrsfm train``.
+
+What changes is rounding only: each product is the same float32 product, summed in another
+order. A run is therefore repeatable bit for bit with either backend on one machine, but the two
+backends' runs drift apart step by step, as two CPUs' runs do.
+
+The route covers float32 tensors on the CPU when torch was built with oneDNN; anything else
+(float64, CUDA) takes nn.Linear's own path, so gradcheck in float64 sees plain nn.Linear. The
+backward is not differentiable again: a double backward through the route raises, where
+nn.Linear's would have run.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+
+def onednn_available() -> bool:
+    return torch.backends.mkldnn.is_available() and hasattr(torch._C._nn, "mkldnn_linear")
+
+
+def _product(a: torch.Tensor, b_t: torch.Tensor) -> torch.Tensor:
+    """a @ b_t.T of two dense float32 matrices, computed by oneDNN (its linear primitive takes
+    the weight as out x in, so the second factor comes transposed)."""
+    return torch._C._nn.mkldnn_linear(a.contiguous().to_mkldnn(), b_t.contiguous().to_mkldnn(), None).to_dense()
+
+
+class _LinearFunction(torch.autograd.Function):
+    """y = x W^T + b for x (N, in); its three products (y, dL/dx = g W, dL/dW = g^T x) in oneDNN."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        y = _product(x, weight)
+        return y if bias is None else y + bias
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad_x = _product(grad, weight.t()) if ctx.needs_input_grad[0] else None
+        grad_weight = _product(grad.t(), x.t()) if ctx.needs_input_grad[1] else None
+        grad_bias = grad.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
+
+
+class OneDnnLinear(nn.Linear):
+    """nn.Linear, with the same parameters and state dict, whose float32 CPU products run in oneDNN."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        routed = (x.device.type == "cpu" and x.dtype == torch.float32 and self.weight.dtype == torch.float32
+                  and x.shape[-1] == self.in_features and x.numel() > 0)
+        if not routed:
+            return super().forward(x)
+        y = _LinearFunction.apply(x.reshape(-1, self.in_features), self.weight, self.bias)
+        return y.reshape(*x.shape[:-1], self.out_features)
+
+
+def route_linear_layers_through_onednn(module: nn.Module) -> nn.Module:
+    """Every plain nn.Linear inside ``module`` becomes a OneDnnLinear, in place: the same
+    parameters, already initialised, so the weights a seed draws do not depend on the backend."""
+    if not onednn_available():
+        raise RuntimeError("linear_backend 'onednn' needs torch built with oneDNN "
+                           "(torch.backends.mkldnn.is_available() is False here); use linear_backend 'aten'")
+    for layer in module.modules():
+        if type(layer) is nn.Linear:
+            layer.__class__ = OneDnnLinear
+    return module
