@@ -14,9 +14,10 @@ addmm, bmm; the profiler counts 2 * m * n * k for each), and sets their rate bes
 If the step's products already run at about the square product's rate, no rewrite of the code
 around them makes a step cheaper than their time. That bound is the rate of torch's own BLAS
 (MKL in the x86 wheels), not of the core: so the same shapes are also timed through oneDNN,
-the other matrix-product library inside the same torch (``torch._C._nn.mkldnn_linear``), both
-on its own tensor layout (the kernel alone) and from and back to ordinary tensors (what a
-drop-in would pay), and the whole step is timed with each ``TrainConfig.linear_backend``
+the other matrix-product library inside the same torch: as models/onednn_linear.py calls it
+(``_linear_pointwise``, ordinary tensors in and out) and through ``mkldnn_linear`` (which
+converts to oneDNN's own tensors and back in each call), and the whole step is timed with each
+``TrainConfig.linear_backend``
 (models/onednn_linear.py: "aten", the default, and "onednn"), interleaved round by round. The
 two round differently, so their losses drift apart, as two CPUs' runs do. Run:
     python benchmarks/training_gemm.py [--sequence NAME] [--threads 1] [--steps 20] [--rounds 6] [--json PATH]
@@ -34,6 +35,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from nrsfm_models.config import TrainConfig
+from nrsfm_models.models import onednn_linear
 from nrsfm_models.models.onednn_linear import onednn_available
 from training_step import Trainer, in_mode, training_windows
 
@@ -49,15 +51,15 @@ def product_rate(m: int, k: int, n: int) -> float:
     return 2 * m * k * n / harness.time_call(lambda: a @ b, repeats=7, min_repeat_s=0.1).median_s / 1e9
 
 
-def onednn_rate(m: int, k: int, n: int, *, convert: bool) -> float:
-    """GFLOP/s of the same product through oneDNN: (m, k) @ (k, n) as ``mkldnn_linear`` of the
-    input and the transposed weight. ``convert``: from and back to dense tensors in each call."""
+def onednn_rate(m: int, k: int, n: int, *, route: bool) -> float:
+    """GFLOP/s of the same product, (m, k) @ (k, n), in oneDNN: ``route``, as
+    models/onednn_linear.py calls it (``_linear_pointwise`` on ordinary tensors); else through
+    ``mkldnn_linear``, which takes oneDNN's own tensors, converted to and back in each call."""
     a, w = torch.randn(m, k), torch.randn(n, k)
-    if convert:
-        call = lambda: torch._C._nn.mkldnn_linear(a.to_mkldnn(), w.to_mkldnn(), None).to_dense()  # noqa: E731
+    if route:
+        call = lambda: onednn_linear._product(a, w)  # noqa: E731
     else:
-        a_dnn, w_dnn = a.to_mkldnn(), w.to_mkldnn()
-        call = lambda: torch._C._nn.mkldnn_linear(a_dnn, w_dnn, None)  # noqa: E731
+        call = lambda: torch._C._nn.mkldnn_linear(a.to_mkldnn(), w.to_mkldnn(), None).to_dense()  # noqa: E731
     return 2 * m * k * n / harness.time_call(call, repeats=7, min_repeat_s=0.1).median_s / 1e9
 
 
@@ -125,8 +127,8 @@ def measure(cfg: TrainConfig, steps: int, rounds: int) -> dict:
 
     def rates(shape):
         return {"mm_gflops": product_rate(*shape),
-                "onednn_gflops": onednn_rate(*shape, convert=False) if onednn else None,
-                "onednn_converted_gflops": onednn_rate(*shape, convert=True) if onednn else None}
+                "onednn_gflops": onednn_rate(*shape, route=True) if onednn else None,
+                "onednn_converted_gflops": onednn_rate(*shape, route=False) if onednn else None}
 
     square_rates = rates((1024, 1024, 1024))
     square = square_rates["mm_gflops"]
@@ -162,11 +164,11 @@ def markdown(cfg: TrainConfig, r: dict, env: dict) -> str:
              f"| the step's products against the square product | {r['products_vs_square']:.2f} |",
              f"| a 3000-step run, as timed | {r['run_3000_steps_s']:.0f} s |",
              f"| of it in the products alone | {r['run_3000_steps_products_s']:.0f} s |",
-             "", "The square product and the shapes with the most work, each timed alone: torch.mm (torch's BLAS), "
-             "and oneDNN's `mkldnn_linear` on its own tensors (the kernel) and from and back to dense tensors "
-             "(what a drop-in pays), GFLOP/s:", "",
-             "| m x k x n | calls per step | share of the step's product FLOPs | torch.mm | oneDNN kernel "
-             "| oneDNN from dense |", "|---|---:|---:|---:|---:|---:|",
+             "", "The square product and the shapes with the most work, each timed alone, GFLOP/s: torch.mm (torch's "
+             "BLAS); oneDNN as `linear_backend = \"onednn\"` calls it (`_linear_pointwise` on ordinary tensors); "
+             "oneDNN through `mkldnn_linear`, which converts to its own tensors and back in each call:", "",
+             "| m x k x n | calls per step | share of the step's product FLOPs | torch.mm | oneDNN, the route "
+             "| oneDNN, converting |", "|---|---:|---:|---:|---:|---:|",
              f"| 1024 x 1024 x 1024 | | | {_rates_cells(r['square'])} |"]
     lines += [f"| {' x '.join(map(str, s['m_k_n']))} | {s['calls_per_step']} | {s['share_of_flops']:.0%} "
               f"| {_rates_cells(s)} |" for s in r["top_shapes"]]

@@ -23,13 +23,16 @@ from torch.autograd.function import once_differentiable
 
 
 def onednn_available() -> bool:
-    return torch.backends.mkldnn.is_available() and hasattr(torch._C._nn, "mkldnn_linear")
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
-def _product(a: torch.Tensor, b_t: torch.Tensor) -> torch.Tensor:
-    """a @ b_t.T of two dense float32 matrices, computed by oneDNN (its linear primitive takes
-    the weight as out x in, so the second factor comes transposed)."""
-    return torch._C._nn.mkldnn_linear(a.contiguous().to_mkldnn(), b_t.contiguous().to_mkldnn(), None).to_dense()
+def _product(a: torch.Tensor, b_t: torch.Tensor, bias=None) -> torch.Tensor:
+    """a @ b_t.T (+ bias) of two float32 matrices, computed by oneDNN. Its linear primitive
+    takes the weight as out x in, so the second factor comes transposed; it reads strided
+    views, so no transpose is copied. The op is the one torch.compile's CPU backend calls;
+    ordinary tensors in and out, where ``mkldnn_linear`` would convert each to oneDNN's own
+    tensors and back (a fifth of a product's time at the network's shapes)."""
+    return torch.ops.mkldnn._linear_pointwise(a, b_t, bias, "none", [], "")
 
 
 class _LinearFunction(torch.autograd.Function):
@@ -39,8 +42,7 @@ class _LinearFunction(torch.autograd.Function):
     def forward(ctx, x, weight, bias):
         ctx.save_for_backward(x, weight)
         ctx.has_bias = bias is not None
-        y = _product(x, weight)
-        return y if bias is None else y + bias
+        return _product(x, weight, bias)
 
     @staticmethod
     @once_differentiable
