@@ -98,7 +98,8 @@ def _mm_shape(event) -> tuple:
 
 
 def measure(cfg: TrainConfig, steps: int, rounds: int) -> dict:
-    trainer = Trainer(cfg, training_windows(cfg))
+    # the profile needs torch's own products: the profiler counts the FLOPs of aten's only
+    trainer = Trainer(replace(cfg, linear_backend="aten"), training_windows(cfg))
     # the median step: the window draws vary a little from step to step
     step_s = in_mode(*TRAINING_MODE, lambda: harness.time_call(trainer.step, repeats=steps, min_repeat_s=0.0,
                                                                  warmup=3).median_s)
@@ -151,7 +152,8 @@ def markdown(cfg: TrainConfig, r: dict, env: dict) -> str:
     lines = ["# Matrix products in one training step (CPU)", "",
              f"TrainConfig defaults on `{cfg.sequence}` (batch {cfg.batch} windows of {cfg.window} frames, "
              f"K = {cfg.n_basis}, width {cfg.width}), deterministic mode without the NaN fill (what `nrsfm train` "
-             f"runs), {env['threads']} thread(s). The median of {r['steps']} timed steps; then {r['steps']} steps "
+             f"runs), {env['threads']} thread(s), with `linear_backend = \"aten\"` (torch's BLAS: the profiler counts "
+             f"the FLOPs of aten's products only). The median of {r['steps']} timed steps; then {r['steps']} steps "
              f"profiled (torch.profiler with FLOP counts). Products: {calls} per step. Their time is the profiler's "
              "self time: it leaves out the bias copy under addmm and the products inside the procrustes ops (Eigen, "
              "not aten); their share is of the profiled step.", "",
