@@ -12,7 +12,8 @@ import io
 import math
 import sys
 import time
-from dataclasses import asdict
+import warnings
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Optional
 
@@ -26,7 +27,7 @@ from .data.tracks import load_sequence
 from .errors import CheckpointError, ConfigError, Interrupted, NotARunFolder, RunFolderError
 from .evaluation import evaluate, reconstruct_sequence, report
 from .losses import nrsfm_loss
-from .models import NRSfMNet
+from .models import NRSfMNet, onednn_linear
 from .models.canonical import random_rotations
 from .progress import ProgressBar
 from .stopping import StopSignals
@@ -61,9 +62,19 @@ def load_run(run_dir) -> tuple:
     weights = run_dir / "model.pt" if (run_dir / "model.pt").is_file() else run_dir / "checkpoint.pt"
     state = load_weights(weights)
     n_points = state["predictor.shape_basis.bias"].numel() // 3
-    model = build_model(cfg, n_points)
+    model = build_model(_buildable_here(cfg, run_dir), n_points)
     model.load_state_dict(state)
     return cfg, model
+
+
+def _buildable_here(cfg: TrainConfig, run_dir: Path) -> TrainConfig:
+    """A finished run trained with linear_backend "onednn" still evaluates where torch has no
+    oneDNN: its weights are the same, and its products round differently, as on another CPU."""
+    if cfg.linear_backend == "onednn" and not onednn_linear.onednn_available():
+        warnings.warn(f"{run_dir}: trained with linear_backend 'onednn', which this torch lacks; evaluating with "
+                      "'aten' (the same weights; float32 rounding differs)", stacklevel=3)
+        return replace(cfg, linear_backend="aten")
+    return cfg
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:

@@ -1,5 +1,7 @@
 """The oneDNN route of the network's linear layers (models/onednn_linear.py) against nn.Linear,
 its plain-PyTorch reference."""
+from dataclasses import replace
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -11,6 +13,7 @@ from nrsfm_models.errors import ConfigError
 from nrsfm_models.models import NRSfMNet
 from nrsfm_models.models import onednn_linear
 from nrsfm_models.models.onednn_linear import OneDnnLinear, onednn_available, route_linear_layers_through_onednn
+from nrsfm_models.training import load_run, train
 
 needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch built without oneDNN")
 
@@ -103,7 +106,17 @@ def test_the_backend_is_checked_by_name():
         NRSfMNet(5, width=16, linear_backend="mkl")
 
 
-def test_without_onednn_the_route_is_refused_with_the_way_out(monkeypatch):
+def test_without_onednn_training_is_refused_and_a_finished_run_still_evaluates(tmp_path, monkeypatch):
+    cfg = TrainConfig(sequence="akhter_yoga", steps=2, batch=2, width=16, plots=False, out_dir=str(tmp_path / "run"),
+                      linear_backend="onednn" if onednn_available() else "aten")
+    train(cfg, progress=False)
     monkeypatch.setattr(onednn_linear, "onednn_available", lambda: False)
-    with pytest.raises(RuntimeError, match="needs torch built with oneDNN.*use linear_backend 'aten'"):
+    with pytest.raises(ConfigError, match="needs torch built with oneDNN.*use linear_backend 'aten'"):
         NRSfMNet(5, width=16, linear_backend="onednn")
+    with pytest.raises(ConfigError, match="needs torch built with oneDNN"):
+        train(replace(cfg, out_dir=str(tmp_path / "again"), linear_backend="onednn"), progress=False)
+    if cfg.linear_backend == "onednn":
+        with pytest.warns(UserWarning, match="trained with linear_backend 'onednn', which this torch lacks"):
+            saved, model = load_run(tmp_path / "run")
+        assert saved.linear_backend == "onednn"  # the run's record is unchanged
+        assert not any(type(m) is OneDnnLinear for m in model.modules())

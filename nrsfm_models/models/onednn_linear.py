@@ -21,6 +21,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from ..errors import ConfigError
+
 
 def onednn_available() -> bool:
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
@@ -70,7 +72,7 @@ def route_linear_layers_through_onednn(module: nn.Module) -> nn.Module:
     """Every plain nn.Linear inside ``module`` becomes a OneDnnLinear, in place: the same
     parameters, already initialised, so the weights a seed draws do not depend on the backend."""
     if not onednn_available():
-        raise RuntimeError("linear_backend 'onednn' needs torch built with oneDNN "
+        raise ConfigError("linear_backend 'onednn' needs torch built with oneDNN "
                            "(torch.backends.mkldnn.is_available() is False here); use linear_backend 'aten'")
     for layer in module.modules():
         if type(layer) is nn.Linear:
