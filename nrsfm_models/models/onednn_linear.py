@@ -3,8 +3,7 @@
 Why: torch's x86 wheels multiply float32 matrices with MKL, and on this project's AMD EPYC
 machine MKL runs the network's shapes (512 x 256 x 256 and the like) at under half the rate of
 oneDNN, the other matrix library inside the same torch (benchmarks/training_gemm.py). The
-products are nearly all of a training step's arithmetic, so the backend sets the speed of
-``nrsfm train``.
+products are nearly all of a training step's arithmetic and about half of its time.
 
 What changes is rounding only: each product is the same float32 product, summed in another
 order. A run is therefore repeatable bit for bit with either backend on one machine, but the two
@@ -72,8 +71,9 @@ def route_linear_layers_through_onednn(module: nn.Module) -> nn.Module:
     """Every plain nn.Linear inside ``module`` becomes a OneDnnLinear, in place: the same
     parameters, already initialised, so the weights a seed draws do not depend on the backend."""
     if not onednn_available():
-        raise ConfigError("linear_backend 'onednn' needs torch built with oneDNN "
-                           "(torch.backends.mkldnn.is_available() is False here); use linear_backend 'aten'")
+        raise ConfigError("linear_backend 'onednn' needs torch built with oneDNN (here "
+                          "torch.backends.mkldnn.is_available() is False, or it lacks torch.ops.mkldnn._linear_pointwise); "
+                          "use linear_backend 'aten'")
     for layer in module.modules():
         if type(layer) is nn.Linear:
             layer.__class__ = OneDnnLinear
