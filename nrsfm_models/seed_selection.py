@@ -56,8 +56,12 @@ def final_nuclear(run_dir, last: int = LAST_STEPS) -> float:
 
 
 def _saved_config(run_dir) -> dict:
+    """The run's config.json, with the keys it predates at the value it ran with: a run saved
+    before a key existed trained as every run then did, and compares equal to one saved after."""
+    from .config import saved_run_values
+
     try:
-        return json.loads((Path(run_dir) / "config.json").read_text())
+        return saved_run_values(json.loads((Path(run_dir) / "config.json").read_text()))
     except (OSError, ValueError) as exc:
         raise SeedSelectionError(f"{run_dir} is not a run folder: no readable config.json") from exc
 

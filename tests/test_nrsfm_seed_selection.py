@@ -117,3 +117,17 @@ def test_the_protocol_adopts_the_rule_only_where_it_beats_the_seed_mean_on_every
     assert "**adopted**" in result["table"]
     dev_errors["cmu131_02_3deg"] = [0.20, 0.30, 0.40]  # now the lowest nuclear term (seed 2) is the worst seed
     assert not protocol.seed_selection(str(dev), report, str(rep), workers=2, steps=5)["adopted"]
+
+
+def test_a_run_saved_before_a_key_existed_compares_equal_to_one_saved_after(tmp_path):
+    # `nrsfm results` reuses old finished seeds and trains the missing ones anew: the old
+    # config.json lacks the newer keys, which it ran at their ADDED_LATER values
+    from nrsfm_models.config import ADDED_LATER
+
+    old = fake_run(tmp_path / "old", [1.0] * 5, seed=0)
+    saved = json.loads((old / "config.json").read_text())
+    (old / "config.json").write_text(json.dumps({k: v for k, v in saved.items() if k not in ADDED_LATER}))
+    new = fake_run(tmp_path / "new", [0.9] * 5, seed=1, **ADDED_LATER)
+    assert choose([old, new])["chosen"] == str(new)
+    with pytest.raises(SeedSelectionError, match=r"differ in \['linear_backend'\]"):
+        choose([old, fake_run(tmp_path / "onednn", [0.9] * 5, seed=1, linear_backend="onednn")])
