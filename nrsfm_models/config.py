@@ -16,10 +16,10 @@ from procrustes import gpa_modes
 from . import atomic
 
 from .errors import ConfigError
+from .models.onednn_linear import LINEAR_BACKENDS
 from .resources import config_path
 
 GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
-LINEAR_BACKENDS = ("aten", "onednn")
 
 
 @dataclass

@@ -45,7 +45,7 @@ def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:
 
 
 def load_model(cfg: TrainConfig, path, n_points: int) -> NRSfMNet:
-    model = build_model(cfg, n_points)
+    model = build_model(_buildable_here(cfg, path), n_points)
     model.load_state_dict(load_weights(path))
     return model
 
@@ -67,11 +67,11 @@ def load_run(run_dir) -> tuple:
     return cfg, model
 
 
-def _buildable_here(cfg: TrainConfig, run_dir: Path) -> TrainConfig:
+def _buildable_here(cfg: TrainConfig, where) -> TrainConfig:
     """A finished run trained with linear_backend "onednn" still evaluates where torch has no
     oneDNN: its weights are the same, and its products round differently, as on another CPU."""
     if cfg.linear_backend == "onednn" and not onednn_linear.onednn_available():
-        warnings.warn(f"{run_dir}: trained with linear_backend 'onednn', which this torch lacks; evaluating with "
+        warnings.warn(f"{where}: trained with linear_backend 'onednn', which this torch lacks; evaluating with "
                       "'aten' (the same weights; float32 rounding differs)", stacklevel=3)
         return replace(cfg, linear_backend="aten")
     return cfg

@@ -4,6 +4,7 @@ re-exports them for the test files that import ``helpers``, beside the 2-D seque
 import dataclasses
 import math
 
+import pytest
 import torch
 
 from procrustes.testing import (  # noqa: F401
@@ -45,3 +46,15 @@ def with_points_hidden(sequence, index):
     mask = sequence.mask.copy()
     mask[index] = False
     return dataclasses.replace(sequence, mask=mask)
+
+
+def _onednn_available() -> bool:
+    try:  # the packaging check runs the procrustes tests where nrsfm_models may be absent
+        from nrsfm_models.models.onednn_linear import onednn_available
+    except ImportError:
+        return False
+    return onednn_available()
+
+
+# linear_backend "onednn" (nrsfm_models/models/onednn_linear.py) needs torch built with oneDNN
+needs_onednn = pytest.mark.skipif(not _onednn_available(), reason="torch built without oneDNN")

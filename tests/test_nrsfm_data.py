@@ -203,9 +203,10 @@ def test_ground_truth_must_be_complete_and_say_where_it_is_not(name, shape):
     spoiled = truth.copy()
     spoiled[2].flat[1] = np.nan
     spoiled[3].flat[0] = np.inf
-    with pytest.raises(DataError, match=rf"t: {name} \(ground truth\) is NaN or infinite in 2 of 4 frames \(frames 2, 3\)"):
+    with pytest.raises(DataError, match=rf"t: {name} \(ground truth\) is NaN or infinite in 2 of 4 frames \(frames 2, 3, counted from 0\)"):
         Sequence("t", W, mask, **{name: spoiled})
     with pytest.raises(DataError, match=rf"{name} must have shape {re.escape(str(shape))}"):
         Sequence("t", W, mask, **{name: truth[:, :1]})
-    with pytest.raises(DataError, match=f"{name} must be a real numeric array"):
-        Sequence("t", W, mask, **{name: truth.astype(str)})
+    for wrong in (truth.astype(str), truth.astype(complex)):
+        with pytest.raises(DataError, match=f"{name} must be a real numeric array"):
+            Sequence("t", W, mask, **{name: wrong})

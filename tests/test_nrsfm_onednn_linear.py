@@ -15,7 +15,7 @@ from nrsfm_models.models import onednn_linear
 from nrsfm_models.models.onednn_linear import OneDnnLinear, onednn_available, route_linear_layers_through_onednn
 from nrsfm_models.training import load_run, train
 
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch built without oneDNN")
+from helpers import needs_onednn
 
 
 def _pair(in_features, out_features, bias, seed=0):
@@ -24,6 +24,14 @@ def _pair(in_features, out_features, bias, seed=0):
     routed = route_linear_layers_through_onednn(nn.Sequential(nn.Linear(in_features, out_features, bias=bias)))[0]
     routed.load_state_dict(plain.state_dict())
     return plain, routed
+
+
+def _made_by_the_route(y: torch.Tensor) -> bool:
+    """Whether y came out of the route's autograd Function (under the reshapes back to x's shape)."""
+    node = y.grad_fn
+    while node is not None and type(node).__name__.startswith(("View", "Reshape", "UnsafeView")):
+        node = node.next_functions[0][0]
+    return node is not None and type(node).__name__ == "_LinearFunctionBackward"
 
 
 def _forward_backward(layer, x, grad):
@@ -48,10 +56,23 @@ def test_the_route_computes_nn_linear_to_float32_rounding(rows, in_features, out
     grad = torch.randn(*rows, out_features, generator=generator)
     # a transposed (non-contiguous) input takes the same route
     x_t = torch.randn(in_features, *rows, generator=generator).movedim(0, -1)
+    assert _made_by_the_route(routed(x)) and not _made_by_the_route(plain(x))
     for inp in (x, x_t):
         for ours, reference in zip(_forward_backward(routed, inp, grad), _forward_backward(plain, inp, grad)):
             assert ours.shape == reference.shape
             torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5 * (1 + reference.abs().max().item()))
+
+
+@needs_onednn
+def test_only_what_needs_a_gradient_gets_one():
+    plain, routed = _pair(6, 4, True)
+    routed.weight.requires_grad_(False)
+    plain.weight.requires_grad_(False)
+    x = torch.randn(3, 6)  # the input needs none either: only the bias learns
+    routed(x).sum().backward()
+    plain(x).sum().backward()
+    assert routed.weight.grad is None
+    torch.testing.assert_close(routed.bias.grad, plain.bias.grad)
 
 
 @needs_onednn
@@ -102,7 +123,7 @@ def test_the_network_with_either_backend_starts_from_the_same_weights():
 def test_the_backend_is_checked_by_name():
     with pytest.raises(ConfigError, match=r"linear_backend must be one of \('aten', 'onednn'\) \(got 'mkl'\)"):
         TrainConfig(linear_backend="mkl")
-    with pytest.raises(ValueError, match="linear_backend must be 'aten' or 'onednn'"):
+    with pytest.raises(ValueError, match=r"NRSfMNet: linear_backend must be one of \('aten', 'onednn'\); got 'mkl'"):
         NRSfMNet(5, width=16, linear_backend="mkl")
 
 

@@ -22,7 +22,7 @@ from nrsfm_models.models.onednn_linear import onednn_available
 from nrsfm_models.progress import ProgressBar
 from nrsfm_models.resources import list_configs, list_sequences, sequence_path
 from nrsfm_models.training import draw_batch, hide_points, learning_rate, load_run, load_sequence, rotate_inplane, train
-from helpers import with_points_hidden
+from helpers import needs_onednn, with_points_hidden
 
 ROOT = Path(__file__).resolve().parents[1]  # on PYTHONPATH for the subprocesses
 YOGA = "akhter_yoga"  # a bundled name (resources.py), as configs use
@@ -106,8 +106,7 @@ def test_global_batchnorm_is_plain_batchnorm_in_one_process():
     torch.testing.assert_close(ours.running_var, plain.running_var, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("linear_backend", ["aten", pytest.param("onednn", marks=pytest.mark.skipif(
-    not onednn_available(), reason="torch built without oneDNN"))])
+@pytest.mark.parametrize("linear_backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, linear_backend):
     cfg = TrainConfig(**TINY, checkpoint_every=3, use_canonicalization=True, augment_inplane=0.39, hide_points=0.2,
                       lr_milestones=[0.5], linear_backend=linear_backend, out_dir=str(tmp_path / "whole"))

@@ -110,7 +110,7 @@ def _checked_truth(name: str, field_name: str, array, shape: tuple) -> Optional[
         frames = np.flatnonzero(bad)
         shown = ", ".join(map(str, frames[:5])) + (", ..." if len(frames) > 5 else "")
         raise DataError(f"{name}: {field_name} (ground truth) is NaN or infinite in {len(frames)} of {shape[0]} "
-                        f"frames (frames {shown}); the metrics need it complete. Leave {field_name} out to "
+                        f"frames (frames {shown}, counted from 0); the metrics need it complete. Leave {field_name} out to "
                         "train and reconstruct without scores")
     return array
 

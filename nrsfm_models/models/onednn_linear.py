@@ -16,6 +16,8 @@ nn.Linear's would have run.
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
@@ -23,16 +25,34 @@ from torch.autograd.function import once_differentiable
 from ..errors import ConfigError
 
 
+LINEAR_BACKENDS = ("aten", "onednn")
+
+
+@functools.lru_cache(maxsize=None)
 def onednn_available() -> bool:
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    """Whether this torch has oneDNN and its ``_linear_pointwise`` op computes what the route
+    needs. The op is private to torch, so its meaning is checked once against F.linear, in each
+    form the route calls it in, rather than trusted from its name."""
+    if not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
+        return False
+    generator = torch.Generator().manual_seed(0)
+    a, b, bias = (torch.randn(shape, generator=generator) for shape in ((7, 5), (3, 5), (3,)))
+    try:
+        cases = [(_product(a, b, bias), nn.functional.linear(a, b, bias)),
+                 (_product(a.t(), a.t()), a.t() @ a),  # both factors transposed views, as in dL/dW
+                 (_product(b.t().contiguous(), b.t()), b.t() @ b)]  # a transposed weight, as in dL/dx
+    except RuntimeError:
+        return False
+    return all(ours.shape == ref.shape and torch.allclose(ours, ref, rtol=1e-5, atol=1e-5) for ours, ref in cases)
 
 
 def _product(a: torch.Tensor, b_t: torch.Tensor, bias=None) -> torch.Tensor:
     """a @ b_t.T (+ bias) of two float32 matrices, computed by oneDNN. Its linear primitive
-    takes the weight as out x in, so the second factor comes transposed; it reads strided
-    views, so no transpose is copied. The op is the one torch.compile's CPU backend calls;
-    ordinary tensors in and out, where ``mkldnn_linear`` would convert each to oneDNN's own
-    tensors and back (a fifth of a product's time at the network's shapes)."""
+    takes the weight as out x in, so the second factor comes transposed, and reads it as a
+    strided view; the op makes the first factor contiguous (a copy when it is a transpose, as
+    in dL/dW). It is the op torch.compile's CPU backend calls: ordinary tensors in and out,
+    where ``mkldnn_linear`` would convert each to oneDNN's own tensors and back (a fifth of a
+    product's time at the network's shapes)."""
     return torch.ops.mkldnn._linear_pointwise(a, b_t, bias, "none", [], "")
 
 

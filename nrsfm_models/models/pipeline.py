@@ -10,7 +10,7 @@ import procrustes
 
 from .canonical import CanonicalizationNet
 from .context import ContextLayer
-from .onednn_linear import route_linear_layers_through_onednn
+from .onednn_linear import LINEAR_BACKENDS, route_linear_layers_through_onednn
 from .predictor import C3DPOPredictor
 
 
@@ -34,10 +34,10 @@ class NRSfMNet(nn.Module):
         self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
+        if linear_backend not in LINEAR_BACKENDS:
+            raise ValueError(f"NRSfMNet: linear_backend must be one of {LINEAR_BACKENDS}; got {linear_backend!r}")
         if linear_backend == "onednn":
             route_linear_layers_through_onednn(self)
-        elif linear_backend != "aten":
-            raise ValueError(f"NRSfMNet: linear_backend must be 'aten' or 'onednn'; got {linear_backend!r}")
 
     def forward(self, W: torch.Tensor, mask: torch.Tensor, with_gpa: Optional[bool] = None,
                 canonical_rotations: Optional[torch.Tensor] = None):
