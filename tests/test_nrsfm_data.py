@@ -210,3 +210,22 @@ def test_ground_truth_must_be_complete_and_say_where_it_is_not(name, shape):
     for wrong in (truth.astype(str), truth.astype(complex)):
         with pytest.raises(DataError, match=f"{name} must be a real numeric array"):
             Sequence("t", W, mask, **{name: wrong})
+
+
+@pytest.mark.parametrize("key", ["S_world", "S_akhter_recon"])
+def test_world_frame_truth_in_extras_gets_the_same_checks(key):
+    W, mask = np.zeros((4, 5, 2)), np.ones((4, 5))
+    truth = np.random.default_rng(2).normal(size=(4, 5, 3))
+    given = {key: truth, "edges": [(0, 1)]}
+    seq = Sequence("t", W, mask, extras=given)
+    np.testing.assert_array_equal(seq.extras[key], truth)
+    assert not seq.extras[key].flags.writeable and given[key] is truth  # a private copy, as for S
+    spoiled = truth.copy()
+    spoiled[1, 4, 2] = np.nan
+    with pytest.raises(DataError, match=rf"t: extras\['{key}'\] \(ground truth\) is NaN or infinite in 1 of 4 frames "
+                                        r"\(frames 1, counted from 0\)"):
+        Sequence("t", W, mask, extras={key: spoiled})
+    with pytest.raises(DataError, match=rf"extras\['{key}'\] must have shape \(4, 5, 3\)"):
+        Sequence("t", W, mask, extras={key: truth[:3]})
+    for copied in (pickle.loads(pickle.dumps(seq, protocol=4)), copy.deepcopy(seq)):
+        assert not copied.extras[key].flags.writeable

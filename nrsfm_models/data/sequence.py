@@ -44,6 +44,12 @@ class Sequence:
             raise DataError(f"{self.name}: mask must be boolean or numeric; got {self.mask.dtype}")
         self.S = _checked_truth(self.name, "S", self.S, (F, P, 3))
         self.cameras = _checked_truth(self.name, "cameras", self.cameras, (F, 2, 3))
+        # the world-frame truth and Akhter et al.'s reconstruction are scored like S (evaluation.
+        # reference_scores, the CLI's world-frame line), so they need S's checks
+        self.extras = dict(self.extras)
+        for key in SHAPE_EXTRAS:
+            if self.extras.get(key) is not None:
+                self.extras[key] = _read_only(_checked_truth(self.name, f"extras['{key}']", self.extras[key], (F, P, 3)))
         W = self.W.astype(np.float64)
         self.mask = np.nan_to_num(self.mask.astype(np.float64), nan=0.0) > 0
         finite = np.isfinite(W).all(-1)
@@ -62,9 +68,11 @@ class Sequence:
     def __setstate__(self, state):
         # pickle and copy.deepcopy rebuild the arrays writeable (before protocol 5)
         self.__dict__.update(state)
-        for name in CHECKED_ARRAYS:
-            if state.get(name) is not None:
-                _read_only(state[name])
+        checked = [state.get(name) for name in CHECKED_ARRAYS]
+        checked += [state.get("extras", {}).get(key) for key in SHAPE_EXTRAS]
+        for array in checked:
+            if isinstance(array, np.ndarray):
+                _read_only(array)
 
     def __setattr__(self, name, value):
         if name in CHECKED_ARRAYS and getattr(self, "_checked", False):
@@ -92,6 +100,7 @@ class Sequence:
 
 
 CHECKED_ARRAYS = ("W", "mask", "S", "cameras")
+SHAPE_EXTRAS = ("S_world", "S_akhter_recon")  # (F, P, 3) arrays that some loaders add to extras
 
 
 def _checked_truth(name: str, field_name: str, array, shape: tuple) -> Optional[np.ndarray]:
