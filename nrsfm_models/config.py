@@ -101,7 +101,8 @@ FIELD_HELP = {
     "use_context": "the context (sequence) layer", "all_one_series": "context layer with an all-one series vector",
     "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
     "width": "hidden width of the networks",
-    "linear_backend": "aten (torch's BLAS) or onednn: the library of the linear layers' float32 CPU products",
+    "linear_backend": "aten (torch's BLAS) or onednn: the library of the linear layers' float32 CPU products "
+                      "(on a GPU both run torch's own kernels)",
     "out_dir": "the run folder", "log_every": "progress line every N steps",
     "eval_every": "evaluate every N steps (0: at the end only)", "checkpoint_every": "checkpoint every N steps (0: off)",
     "checkpoint_seconds": "checkpoint at least every T seconds (0: off)", "plots": "write PNG plots",

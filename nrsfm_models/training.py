@@ -136,6 +136,14 @@ def optimisation_step(net, optimizer, cfg: TrainConfig, W: torch.Tensor, mask: t
     return terms
 
 
+def warn_if_linear_backend_idle(cfg: TrainConfig, device: torch.device) -> None:
+    """linear_backend 'onednn' routes CPU products only; on a GPU it would change nothing, and a
+    run whose config names it should not be read as having used it."""
+    if cfg.linear_backend == "onednn" and device.type != "cpu":
+        warnings.warn(f"linear_backend 'onednn' covers float32 products on the CPU only; on {device} the linear "
+                      "layers run torch's own kernels, as with 'aten'", stacklevel=2)
+
+
 def _device(cfg: TrainConfig, ctx: distributed.Context) -> torch.device:
     if ctx.world > 1:
         return ctx.device
@@ -205,6 +213,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     out_dir = Path(cfg.out_dir)
     check_run_folder(out_dir, resume, overwrite)
     device = _device(cfg, ctx)
+    warn_if_linear_backend_idle(cfg, device)
     local = ctx.shard(cfg.batch)
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
     windows = concat_windows([make_windows(s, cfg.window, cfg.stride, dilation=fitting_dilation(s.n_frames, cfg.window, cfg.dilation))

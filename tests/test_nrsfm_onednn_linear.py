@@ -1,5 +1,6 @@
 """The oneDNN route of the network's linear layers (models/onednn_linear.py) against nn.Linear,
 its plain-PyTorch reference."""
+import warnings
 from dataclasses import replace
 
 import pytest
@@ -141,3 +142,13 @@ def test_without_onednn_training_is_refused_and_a_finished_run_still_evaluates(t
             saved, model = load_run(tmp_path / "run")
         assert saved.linear_backend == "onednn"  # the run's record is unchanged
         assert not any(type(m) is OneDnnLinear for m in model.modules())
+
+
+def test_naming_onednn_for_a_gpu_run_warns_that_it_changes_nothing():
+    from nrsfm_models.training import warn_if_linear_backend_idle
+    with pytest.warns(UserWarning, match=r"on cuda:0 the linear layers run torch's own kernels"):
+        warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cuda", 0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cpu"))
+        warn_if_linear_backend_idle(TrainConfig(linear_backend="aten"), torch.device("cuda", 0))
