@@ -63,7 +63,7 @@ class TrainConfig:
     gpa_backward: str = "one_step"
     n_basis: int = 5
     width: int = 256
-    linear_backend: str = "aten"  # "onednn": the float32 CPU products in oneDNN (models/onednn_linear.py)
+    linear_backend: str = "aten"  # every reported run used aten; onednn rounds differently (docs/nrsfm.md)
     # outputs
     out_dir: str = "runs/demo"
     log_every: int = 25

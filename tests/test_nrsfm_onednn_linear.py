@@ -65,20 +65,27 @@ def test_the_route_computes_nn_linear_to_float32_rounding(rows, in_features, out
 
 
 @needs_onednn
-def test_only_what_needs_a_gradient_gets_one():
+def test_only_what_needs_a_gradient_gets_one(monkeypatch):
     plain, routed = _pair(6, 4, True)
+    products = []
+    real_product = onednn_linear._product
+    monkeypatch.setattr(onednn_linear, "_product", lambda *args: products.append(args) or real_product(*args))
     routed.weight.requires_grad_(False)
     plain.weight.requires_grad_(False)
     x = torch.randn(3, 6)  # the input needs none either: only the bias learns
     routed(x).sum().backward()
     plain(x).sum().backward()
+    assert len(products) == 1  # the forward only: neither dL/dx nor dL/dW is computed
     assert routed.weight.grad is None
     torch.testing.assert_close(routed.bias.grad, plain.bias.grad)
+    products.clear()
+    routed(x.requires_grad_()).sum().backward()
+    assert len(products) == 2  # the forward and dL/dx, not dL/dW
 
 
 @needs_onednn
 def test_the_route_repeats_bit_for_bit():
-    plain, routed = _pair(256, 128, True)
+    _, routed = _pair(256, 128, True)
     x, grad = torch.randn(512, 256), torch.randn(512, 128)
     first, second = _forward_backward(routed, x, grad), _forward_backward(routed, x, grad)
     assert all(torch.equal(a, b) for a, b in zip(first, second))
@@ -144,11 +151,29 @@ def test_without_onednn_training_is_refused_and_a_finished_run_still_evaluates(t
         assert not any(type(m) is OneDnnLinear for m in model.modules())
 
 
-def test_naming_onednn_for_a_gpu_run_warns_that_it_changes_nothing():
+def test_naming_onednn_for_a_gpu_run_warns_that_it_changes_nothing(tmp_path, monkeypatch):
+    from nrsfm_models import training
     from nrsfm_models.training import warn_if_linear_backend_idle
+
+    checked = []
+    monkeypatch.setattr(training, "warn_if_linear_backend_idle", lambda cfg, device: checked.append(device))
+    train(TrainConfig(sequence="akhter_yoga", steps=1, batch=2, width=16, plots=False, out_dir=str(tmp_path / "run")),
+          progress=False)
+    assert checked == [torch.device("cpu")]  # training asks, with the device it trains on
+    monkeypatch.undo()
     with pytest.warns(UserWarning, match=r"on cuda:0 the linear layers run torch's own kernels"):
         warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cuda", 0))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cpu"))
         warn_if_linear_backend_idle(TrainConfig(linear_backend="aten"), torch.device("cuda", 0))
+
+
+@needs_onednn
+def test_under_cpu_autocast_the_layer_casts_as_nn_linear_does():
+    plain, routed = _pair(6, 4, True)
+    x = torch.randn(3, 6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ours, reference = routed(x), plain(x)
+    assert ours.dtype == reference.dtype == torch.bfloat16 and not _made_by_the_route(ours)
+    assert torch.equal(ours, reference)

@@ -3,14 +3,14 @@
 Why: torch's x86 wheels multiply float32 matrices with MKL, and on this project's AMD EPYC
 machine MKL runs the network's shapes (512 x 256 x 256 and the like) at under half the rate of
 oneDNN, the other matrix library inside the same torch (benchmarks/training_gemm.py). The
-products are nearly all of a training step's arithmetic and about half of its time.
+products are nearly all of a training step's arithmetic and over half of its time.
 
 What changes is rounding only: each product is the same float32 product, summed in another
 order. A run is therefore repeatable bit for bit with either backend on one machine, but the two
 backends' runs drift apart step by step, as two CPUs' runs do.
 
 The route covers float32 tensors on the CPU when torch was built with oneDNN; anything else
-(float64, CUDA) takes nn.Linear's own path, so gradcheck in float64 sees plain nn.Linear. The
+(float64, CUDA, CPU autocast) takes nn.Linear's own path, so gradcheck in float64 sees plain nn.Linear. The
 backward is not differentiable again: a double backward through the route raises, where
 nn.Linear's would have run.
 """
@@ -79,8 +79,9 @@ class OneDnnLinear(nn.Linear):
     """nn.Linear, with the same parameters and state dict, whose float32 CPU products run in oneDNN."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # under autocast nn.Linear would cast to bfloat16; the route must not skip that cast
         routed = (x.device.type == "cpu" and x.dtype == torch.float32 and self.weight.dtype == torch.float32
-                  and x.shape[-1] == self.in_features and x.numel() > 0)
+                  and x.shape[-1] == self.in_features and x.numel() > 0 and not torch.is_autocast_enabled("cpu"))
         if not routed:
             return super().forward(x)
         y = _LinearFunction.apply(x.reshape(-1, self.in_features), self.weight, self.bias)
