@@ -228,4 +228,13 @@ def test_world_frame_truth_in_extras_gets_the_same_checks(key):
     with pytest.raises(DataError, match=rf"extras\['{key}'\] must have shape \(4, 5, 3\)"):
         Sequence("t", W, mask, extras={key: truth[:3]})
     for copied in (pickle.loads(pickle.dumps(seq, protocol=4)), copy.deepcopy(seq)):
-        assert not copied.extras[key].flags.writeable
+        assert not copied.extras[key].flags.writeable and copied.extras["edges"] == [(0, 1)]
+    for change in (lambda e: e.__setitem__(key, spoiled), lambda e: e.update({key: spoiled}), lambda e: e.pop(key),
+                   lambda e: e.setdefault(key, spoiled), lambda e: e.__delitem__(key), lambda e: e.clear()):
+        with pytest.raises(TypeError, match=rf"extras\['{key}'\] was checked when the sequence was made"):
+            change(seq.extras)
+    with pytest.raises(AttributeError, match="Sequence.extras was checked"):
+        seq.extras = {key: spoiled}
+    seq.extras["note"] = "other keys stay free"
+    changed = dataclasses.replace(seq, extras={**seq.extras, key: truth + 1})
+    np.testing.assert_array_equal(changed.extras[key], truth + 1)

@@ -46,10 +46,11 @@ class Sequence:
         self.cameras = _checked_truth(self.name, "cameras", self.cameras, (F, 2, 3))
         # the world-frame truth and Akhter et al.'s reconstruction are scored like S (evaluation.
         # reference_scores, the CLI's world-frame line), so they need S's checks
-        self.extras = dict(self.extras)
+        extras = dict(self.extras)
         for key in SHAPE_EXTRAS:
-            if self.extras.get(key) is not None:
-                self.extras[key] = _read_only(_checked_truth(self.name, f"extras['{key}']", self.extras[key], (F, P, 3)))
+            if extras.get(key) is not None:
+                extras[key] = _read_only(_checked_truth(self.name, f"extras['{key}']", extras[key], (F, P, 3)))
+        self.extras = CheckedExtras(extras)
         W = self.W.astype(np.float64)
         self.mask = np.nan_to_num(self.mask.astype(np.float64), nan=0.0) > 0
         finite = np.isfinite(W).all(-1)
@@ -75,7 +76,7 @@ class Sequence:
                 _read_only(array)
 
     def __setattr__(self, name, value):
-        if name in CHECKED_ARRAYS and getattr(self, "_checked", False):
+        if name in CHECKED_ARRAYS + ("extras",) and getattr(self, "_checked", False):
             raise AttributeError(f"{self.name}: Sequence.{name} was checked when the sequence was made; make a new "
                                  f"one instead, e.g. dataclasses.replace(sequence, {name}=...), which checks it again")
         super().__setattr__(name, value)
@@ -101,6 +102,52 @@ class Sequence:
 
 CHECKED_ARRAYS = ("W", "mask", "S", "cameras")
 SHAPE_EXTRAS = ("S_world", "S_akhter_recon")  # (F, P, 3) arrays that some loaders add to extras
+
+
+class CheckedExtras(dict):
+    """A sequence's extras: free-form metadata, except the checked arrays of SHAPE_EXTRAS, which
+    cannot be replaced once the sequence has checked them (a NaN put there later would reach the
+    world-frame scores unchecked)."""
+
+    def _refuse(self, key):
+        if key in SHAPE_EXTRAS:
+            raise TypeError(f"extras['{key}'] was checked when the sequence was made; make a new sequence instead, "
+                            f"e.g. dataclasses.replace(sequence, extras={{**sequence.extras, '{key}': ...}})")
+
+    def __setitem__(self, key, value):
+        self._refuse(key)
+        super().__setitem__(key, value)
+
+    def __delitem__(self, key):
+        self._refuse(key)
+        super().__delitem__(key)
+
+    def update(self, *args, **kwargs):
+        for key in dict(*args, **kwargs):
+            self._refuse(key)
+        super().update(*args, **kwargs)
+
+    def setdefault(self, key, default=None):
+        self._refuse(key)
+        return super().setdefault(key, default)
+
+    def pop(self, key, *default):
+        self._refuse(key)
+        return super().pop(key, *default)
+
+    def popitem(self):
+        if any(key in SHAPE_EXTRAS for key in self):
+            raise TypeError("popitem could remove a checked extras array; delete other keys by name")
+        return super().popitem()
+
+    def clear(self):
+        for key in self:
+            self._refuse(key)
+        super().clear()
+
+    def __reduce__(self):
+        # unpickling fills a dict subclass through __setitem__, which would refuse the checked keys
+        return (CheckedExtras, (dict(self),))
 
 
 def _checked_truth(name: str, field_name: str, array, shape: tuple) -> Optional[np.ndarray]:
