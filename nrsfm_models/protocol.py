@@ -211,7 +211,7 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
     chosen = chosen_candidate(scores)
     match = DEV_CANDIDATES[chosen] == defaults_overrides()
     header = " | ".join(f"{t}: Akhter/Dai | {t}: e3D (orth.) | {t}: mirrored" for t in takes)
-    lines = [f"Development takes (never reported as results): " + "; ".join(
+    lines = ["Development takes (never reported as results): " + "; ".join(
                  f"{t} = {Path(take).stem}, every 4th frame, camera circling at {deg:g}°/frame (seed {seed})"
                  for t, (take, deg, seed) in DEV_TAKES.items()) + f". {steps} steps, seed 0, one CPU thread per run.", "",
              f"| candidate | {header} | mean Akhter/Dai |", "|---|" + "---:|---:|---:|" * len(takes) + "---:|"]
@@ -529,6 +529,23 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
     return {"table": "\n".join(lines), "errors": errors}
 
 
+def chosen_on_development_takes(dev_dir: str, seeds, workers: int = 1, steps: int = DEV_STEPS) -> dict:
+    """{take: {"errors": Akhter/Dai per seed, "folders": run folders}}: the chosen candidate
+    trained on every development take with each of ``seeds``, where ``development`` keeps them
+    (seed 0 is its own run); finished runs are read back."""
+    from .experiments import run_all
+
+    root = Path(dev_dir)
+    takes = dev_sequences(root / "data")
+    folders = {take: [development_run_folder(root, CHOSEN, take, seed) for seed in seeds] for take in takes}
+    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, folder)
+            for take, path in takes.items() for seed, folder in zip(seeds, folders[take])]
+    print(f"seed selection: {len(jobs)} development runs of {steps} steps (finished ones reused), {workers} at a time",
+          flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    return {take: {"errors": [next(results)["akhter_error"] for _ in seeds], "folders": folders[take]} for take in takes}
+
+
 def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1, steps: int = DEV_STEPS,
                    seeds=SEEDS) -> dict:
     """Whether the lowest final nuclear term (seed_selection.py) picks a better than average seed,
@@ -536,22 +553,10 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
     is ``development``'s run) and then shown on the report's runs. The rule is adopted as the way to
     use several seeds only where, on every take, the chosen seed's error is at most the mean over
     the seeds. Returns ``table``, ``adopted`` and ``rows``."""
-    from .experiments import run_all
     from .seed_selection import choose
 
-    root = Path(dev_dir)
-    takes = dev_sequences(root / "data")
-
-    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, development_run_folder(root, CHOSEN, take, seed))
-            for take, path in takes.items() for seed in seeds]
-    print(f"seed selection: {len(jobs)} development runs of {steps} steps (seed 0 reused), {workers} at a time",
-          flush=True)
-    results = iter(run_all(jobs, workers, reuse=True))
-    rows = {}
-    for take in takes:
-        rows[take] = {"errors": [next(results)["akhter_error"] for _ in seeds],
-                      "folders": [development_run_folder(root, CHOSEN, take, seed) for seed in seeds],
-                      "development": True}
+    rows = {take: {**row, "development": True}
+            for take, row in chosen_on_development_takes(dev_dir, seeds, workers, steps).items()}
     for name, row in report["rows"].items():
         rows[name] = {"errors": [r["akhter_error"] for r in row["runs"]], "bmm": row["bmm"],
                       "folders": [report_run_folder(report_dir, name, seed) for seed in seeds], "development": False}

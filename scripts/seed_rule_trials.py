@@ -21,7 +21,6 @@ import argparse
 import itertools
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -30,24 +29,17 @@ import numpy as np
 from scipy import stats
 
 from nrsfm_models import protocol
-from nrsfm_models.experiments import run_all
 from nrsfm_models.seed_selection import choose
 
 
 def train_seeds(root: Path, seeds: range, workers: int, steps: int) -> dict:
-    """{take: {"errors": [...], "nuclear": [...]}} for every development take and seed."""
-    takes = protocol.dev_sequences(root / "data")
-    candidate = protocol.DEV_CANDIDATES[protocol.CHOSEN]
-    folders = {take: [root / take / f"seed{seed}" for seed in seeds] for take in takes}
-    jobs = [({**candidate, "seed": seed}, path, steps, folder)
-            for take, path in takes.items() for seed, folder in zip(seeds, folders[take])]
-    print(f"{len(jobs)} runs of {steps} steps, {workers} at a time", flush=True)
-    results = iter(run_all(jobs, workers, reuse=True))
-    rows = {}
-    for take in takes:
-        errors = [next(results)["akhter_error"] for _ in seeds]
-        nuclear = choose(folders[take])["nuclear"]
-        rows[take] = {"errors": errors, "nuclear": [nuclear[str(f)] for f in folders[take]]}
+    """{take: {"errors": [...], "nuclear": [...]}} for every development take and seed, in the
+    protocol's own folders (so a protocol run folder's seeds 0-2 are reused)."""
+    rows = protocol.chosen_on_development_takes(root, seeds, workers, steps)
+    for row in rows.values():
+        nuclear = choose(row["folders"])["nuclear"]
+        row["nuclear"] = [nuclear[str(f)] for f in row["folders"]]
+        row["folders"] = [str(f) for f in row["folders"]]
     return rows
 
 
@@ -68,7 +60,7 @@ def subsets_of_three(errors: list, nuclear: list) -> dict:
 def markdown(rows: dict, seeds: range, steps: int, env: dict) -> str:
     lines = [f"The TrainConfig defaults ({protocol.CHOSEN}) on each development take, seeds "
              f"{seeds.start}-{seeds.stop - 1}, {steps} steps, one thread per run, {env['workers']} at a time "
-             f"({env['cpu']}; load {env['load_start']:.2f} at the start). Akhter/Dai error; nuclear: the logged term, "
+             f"(load {env['load_start']:.2f} at the start, {env['load_end']:.2f} at the end; {env['wall_s']:.0f} s). Akhter/Dai error; nuclear: the logged term, "
              "mean over the last steps (seed_selection.py).", "",
              "| take | seed | Akhter/Dai | nuclear |", "|---|---:|---:|---:|"]
     for take, row in rows.items():
@@ -86,14 +78,6 @@ def markdown(rows: dict, seeds: range, steps: int, env: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.machine()
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out_dir", type=Path)
@@ -103,7 +87,9 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path, help="also write the tables and the raw numbers here (.md, .json)")
     args = parser.parse_args(argv)
     seeds = range(args.seeds)
-    env = {"workers": args.workers, "cpu": _cpu_name(),
+    if args.seeds < 3:
+        parser.error(f"--seeds: the trios need at least 3 seeds (got {args.seeds})")
+    env = {"workers": args.workers,
            "load_start": os.getloadavg()[0], "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     started = time.perf_counter()
     rows = train_seeds(args.out_dir, seeds, args.workers, args.steps)

@@ -2,6 +2,7 @@
 a run's log, the choice, the refusals, the command, and the protocol's table."""
 from __future__ import annotations
 
+import importlib.util
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -131,3 +132,40 @@ def test_a_run_saved_before_a_key_existed_compares_equal_to_one_saved_after(tmp_
     assert choose([old, new])["chosen"] == str(new)
     with pytest.raises(SeedSelectionError, match=r"differ in \['linear_backend'\]"):
         choose([old, fake_run(tmp_path / "onednn", [0.9] * 5, seed=1, linear_backend="onednn")])
+
+
+def _seed_rule_trials():
+    path = Path(__file__).resolve().parents[1] / "scripts" / "seed_rule_trials.py"
+    spec = importlib.util.spec_from_file_location("seed_rule_trials", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_seed_trials_train_in_the_protocols_folders_and_score_every_trio(monkeypatch, tmp_path):
+    trials = _seed_rule_trials()
+    errors, nuclear = [0.50, 0.40, 0.60, 0.30], [1.30, 1.25, 1.35, 1.20]
+    monkeypatch.setattr(protocol, "dev_sequences", lambda folder: {"cmu131_01_1deg": "cmu131_01_1deg.npz"})
+
+    def run_all(jobs, workers, reuse=False):
+        assert reuse and workers == 2
+        for overrides, path, steps, folder in jobs:
+            fake_run(folder, [nuclear[overrides["seed"]]], seed=overrides["seed"])
+        return [{"akhter_error": errors[job[0]["seed"]]} for job in jobs]
+
+    monkeypatch.setattr(experiments, "run_all", run_all)
+    rows = trials.train_seeds(tmp_path, range(4), workers=2, steps=5)
+    row = rows["cmu131_01_1deg"]
+    assert row["errors"] == errors and row["nuclear"] == nuclear
+    assert row["folders"][0] == str(protocol.development_run_folder(tmp_path, protocol.CHOSEN, "cmu131_01_1deg"))
+    trio = trials.subsets_of_three(errors, nuclear)
+    # the lowest term picks seed 1 in (0, 1, 2) and seed 3 in the other three trios
+    assert trio["trios"] == 4 and trio["at_or_below_mean"] == 4
+    assert trio["pick"] == pytest.approx((0.40 + 3 * 0.30) / 4)
+    assert trio["best"] == pytest.approx((0.40 + 3 * 0.30) / 4)
+    assert trials.subsets_of_three([0.3, 0.4, 0.5], [1.3, 1.2, 1.1])["at_or_below_mean"] == 0
+    env = {"workers": 2, "load_start": 1.0, "load_end": 2.0, "wall_s": 3.0}
+    assert "| cmu131_01_1deg | 0.4500 ± 0.1291 | 0.3000 | 0.3000 | +1.00, 0.00 | 4 of 4 |" in trials.markdown(
+        rows, range(4), 5, env)
+    with pytest.raises(SystemExit):
+        trials.main([str(tmp_path), "--seeds", "2"])
