@@ -529,16 +529,18 @@ def seeded_ablation(out_dir: str, workers: int = 1, steps: int = SEEDED_ABLATION
     return {"table": "\n".join(lines), "errors": errors}
 
 
-def chosen_on_development_takes(dev_dir: str, seeds, workers: int = 1, steps: int = DEV_STEPS) -> dict:
+def chosen_on_development_takes(dev_dir: str, seeds, workers: int = 1, steps: int = DEV_STEPS,
+                                changes: dict = None) -> dict:
     """{take: {"errors": Akhter/Dai per seed, "folders": run folders}}: the chosen candidate
     trained on every development take with each of ``seeds``, where ``development`` keeps them
-    (seed 0 is its own run); finished runs are read back."""
+    (seed 0 is its own run); finished runs are read back. ``changes``: TrainConfig keys set on
+    top of the candidate (a trial's, never the protocol's: give it a folder of its own)."""
     from .experiments import run_all
 
     root = Path(dev_dir)
     takes = dev_sequences(root / "data")
     folders = {take: [development_run_folder(root, CHOSEN, take, seed) for seed in seeds] for take in takes}
-    jobs = [({**DEV_CANDIDATES[CHOSEN], "seed": seed}, path, steps, folder)
+    jobs = [({**DEV_CANDIDATES[CHOSEN], **(changes or {}), "seed": seed}, path, steps, folder)
             for take, path in takes.items() for seed, folder in zip(seeds, folders[take])]
     print(f"seed selection: {len(jobs)} development runs of {steps} steps (finished ones reused), {workers} at a time",
           flush=True)

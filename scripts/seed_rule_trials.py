@@ -2,7 +2,8 @@
 ends lowest), on the development takes only: the measurements behind docs/results.md, "The seed
 rule with nine seeds".
 
-    python scripts/seed_rule_trials.py OUT_DIR [--seeds 9] [--workers 2] [--steps 3000] [--results FILE.md]
+    python scripts/seed_rule_trials.py OUT_DIR [--seeds 9] [--workers 2] [--steps 3000] [--linear-backend B]
+        [--results FILE.md]
 
 The protocol checks the rule with three seeds per take (protocol.seed_selection), none of which
 failed there. This trains the protocol's chosen candidate (the TrainConfig defaults) on both
@@ -29,13 +30,14 @@ import numpy as np
 from scipy import stats
 
 from nrsfm_models import protocol
+from nrsfm_models.models.onednn_linear import LINEAR_BACKENDS
 from nrsfm_models.seed_selection import choose
 
 
-def train_seeds(root: Path, seeds: range, workers: int, steps: int) -> dict:
+def train_seeds(root: Path, seeds: range, workers: int, steps: int, changes: dict = None) -> dict:
     """{take: {"errors": [...], "nuclear": [...]}} for every development take and seed, in the
     protocol's own folders (so a protocol run folder's seeds 0-2 are reused)."""
-    rows = protocol.chosen_on_development_takes(root, seeds, workers, steps)
+    rows = protocol.chosen_on_development_takes(root, seeds, workers, steps, changes)
     for row in rows.values():
         nuclear = choose(row["folders"])["nuclear"]
         row["nuclear"] = [nuclear[str(f)] for f in row["folders"]]
@@ -58,7 +60,8 @@ def subsets_of_three(errors: list, nuclear: list) -> dict:
 
 
 def markdown(rows: dict, seeds: range, steps: int, env: dict) -> str:
-    lines = [f"The TrainConfig defaults ({protocol.CHOSEN}) on each development take, seeds "
+    changed = "".join(f", {k} = {v}" for k, v in env.get("changes", {}).items())
+    lines = [f"The TrainConfig defaults ({protocol.CHOSEN}{changed}) on each development take, seeds "
              f"{seeds.start}-{seeds.stop - 1}, {steps} steps, one thread per run, {env['workers']} at a time "
              f"(load {env['load_start']:.2f} at the start, {env['load_end']:.2f} at the end; {env['wall_s']:.0f} s). Akhter/Dai error; nuclear: the logged term, "
              "mean over the last steps (seed_selection.py).", "",
@@ -84,15 +87,18 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=9)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--steps", type=int, default=protocol.DEV_STEPS, help="the protocol's, unless smoke-testing")
+    parser.add_argument("--linear-backend", choices=LINEAR_BACKENDS, default=None,
+                        help="train with this TrainConfig.linear_backend (default: the TrainConfig default)")
     parser.add_argument("--results", type=Path, help="also write the tables and the raw numbers here (.md, .json)")
     args = parser.parse_args(argv)
     seeds = range(args.seeds)
     if args.seeds < 3:
         parser.error(f"--seeds: the trios need at least 3 seeds (got {args.seeds})")
-    env = {"workers": args.workers,
+    changes = {} if args.linear_backend is None else {"linear_backend": args.linear_backend}
+    env = {"workers": args.workers, "changes": changes,
            "load_start": os.getloadavg()[0], "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     started = time.perf_counter()
-    rows = train_seeds(args.out_dir, seeds, args.workers, args.steps)
+    rows = train_seeds(args.out_dir, seeds, args.workers, args.steps, changes)
     env["wall_s"] = round(time.perf_counter() - started, 1)
     env["load_end"] = os.getloadavg()[0]
     text = markdown(rows, seeds, args.steps, env)
