@@ -262,8 +262,14 @@ def _choose_seed(args) -> None:
     from .seed_selection import choose
 
     picked = choose(args.runs)
-    for run, value in picked["nuclear"].items():
-        print(f"{value:.4f}  {run}{'  <- lowest nuclear term: keep this one' if run == picked['chosen'] else ''}")
+    values = picked["nuclear"]
+    for run, value in values.items():
+        print(f"{value:.4f}  {run}{'  <- lowest nuclear term' if run == picked['chosen'] else ''}")
+    # nine development seeds showed the lowest term to be no better than chance where the terms
+    # do not split into groups, so the command says what its pick rests on
+    print(f"The terms span {max(values.values()) - min(values.values()):.4f}. A seed whose term ends clearly above "
+          "the others' (a few hundredths) is likely a failed one; among the rest the lowest term is no better than "
+          "chance (docs/results.md, \"The seed rule with nine seeds\").")
 
 
 def _add_training_options(p, resume: bool = True) -> None:
@@ -328,10 +334,12 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="folder for eval_metrics.json and the plots (default: the run folder)")
     e.add_argument("--no-plots", action="store_true")
     _add_frame_signs(e)
-    c = sub.add_parser("choose-seed", help="of runs that differ only in the seed, the one to keep (no ground truth)",
-                       description="Of finished runs of one configuration trained from different seeds, name the one "
-                                   "whose logged nuclear term ended lowest: on the development takes that seed's 3-D "
-                                   "error is below the mean over the seeds (seed_selection.py, docs/results.md).")
+    c = sub.add_parser("choose-seed", help="of runs that differ only in the seed, their nuclear terms: a failed seed's "
+                                           "ends clearly higher (no ground truth)",
+                       description="Of finished runs of one configuration trained from different seeds, print each "
+                                   "one's logged nuclear term and mark the lowest. A term clearly above the others "
+                                   "marks a failed seed; among the rest the lowest is no better than chance (nine "
+                                   "seeds on the development takes: seed_selection.py, docs/results.md).")
     c.add_argument("runs", nargs="+", help="run folders (config.json + log.csv) that differ only in the seed")
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)

@@ -4,9 +4,10 @@ Training from some seeds lands in a worse reconstruction than from others (docs/
 among seeds"), and the total loss does not tell them apart: the runs that failed fit the 2-D tracks a
 little better and pay for it with a higher-rank sequence of shapes, so their total loss is often the
 lower one. The nuclear term alone (the low-rank prior, |X|_* / |X|_F of each window's aligned shapes)
-tells them apart: a failed seed ends with its term clearly above the good ones'. Among seeds whose
-terms end within a few thousandths of each other the pick is no better than chance, and the term,
-measured on the training sequences, says nothing about how a model does on others.
+tells them apart: a failed seed ends with its term clearly above the good ones'. Among the rest the
+lowest term is no better than chance: with nine seeds on the development takes it went with a
+higher error on one take (docs/results.md, "The seed rule with nine seeds"). The term, measured
+on the training sequences, also says nothing about how a model does on others.
 
 A run's value is the mean of the logged nuclear term over its last ``LAST_STEPS`` training steps
 (``log.csv``): every finished run has it, and the mean over many batches evens out the batch-to-batch

@@ -75,8 +75,9 @@ def test_real_runs_from_two_seeds_are_compared_and_the_command_names_the_choice(
     assert values[0] != values[1] and picked["chosen"] == str(runs[values.index(min(values))])
     cli.main(["choose-seed", *map(str, runs)])
     out = capsys.readouterr().out.splitlines()
-    assert len(out) == 2 and [line.endswith("keep this one") for line in out] == [r == picked["chosen"] for r in
-                                                                                   map(str, runs)]
+    assert len(out) == 3 and [line.endswith("<- lowest nuclear term") for line in out[:2]] == [
+        r == picked["chosen"] for r in map(str, runs)]
+    assert out[2].startswith(f"The terms span {abs(values[0] - values[1]):.4f}.") and "no better than chance" in out[2]
     with pytest.raises(SystemExit) as exit_:
         cli.main(["choose-seed", str(runs[0]), str(tmp_path / "nothing")])
     assert exit_.value.code == 2 and "not a run folder" in capsys.readouterr().err
