@@ -581,7 +581,9 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
                      f"{row['chosen']:.4f} | {min(row['errors']):.4f} | {bmm} |")
     lines += ["", "The rule, on the development takes: " + (
         "**adopted** (on every take the seed with the lowest nuclear term is at or below the mean over the seeds): "
-        "with several seeds, keep the one whose nuclear term ends lowest (`nrsfm choose-seed`). The report's "
-        "mean ± std stays the measure of one seed." if adopted else
-        "**not adopted** (on some take the seed with the lowest nuclear term is above the mean over the seeds).")]
+        "with several seeds, keep the one whose nuclear term ends lowest (`nrsfm choose-seed`)." if adopted else
+        "**not adopted** (on some take the seed with the lowest nuclear term is above the mean over the seeds).")
+        + " Three seeds are a weak test: with nine per take (scripts/seed_rule_trials.py) the lowest term was no "
+        "better than chance among seeds that did not fail (docs/results.md, \"The seed rule with nine seeds\"). "
+        "The report's mean ± std stays the measure of one seed."]
     return {"table": "\n".join(lines), "adopted": adopted, "rows": rows}
