@@ -265,11 +265,14 @@ def _choose_seed(args) -> None:
     values = picked["nuclear"]
     for run, value in values.items():
         print(f"{value:.4f}  {run}{'  <- lowest nuclear term' if run == picked['chosen'] else ''}")
-    # nine development seeds showed the lowest term to be no better than chance where the terms
-    # do not split into groups, so the command says what its pick rests on
-    print(f"The terms span {max(values.values()) - min(values.values()):.4f}. A seed whose term ends clearly above "
-          "the others' (a few hundredths) is likely a failed one; among the rest the lowest term is no better than "
-          "chance (docs/results.md, \"The seed rule with nine seeds\").")
+    # nine development seeds showed the lowest term to be no better than chance among seeds that
+    # did not fail, so the command shows what the evidence is about: the top of the order
+    ordered = sorted(values.values())
+    if len(ordered) > 1:
+        print(f"The highest term is {ordered[-1] - ordered[-2]:.4f} above the next (all span "
+              f"{ordered[-1] - ordered[0]:.4f}). In the runs measured so far, seeds whose terms ended apart above the "
+              "rest had failed; among the rest the lowest term was no better than chance (docs/results.md, "
+              "\"The seed rule with nine seeds\").")
 
 
 def _add_training_options(p, resume: bool = True) -> None:
@@ -334,12 +337,13 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="folder for eval_metrics.json and the plots (default: the run folder)")
     e.add_argument("--no-plots", action="store_true")
     _add_frame_signs(e)
-    c = sub.add_parser("choose-seed", help="of runs that differ only in the seed, their nuclear terms: a failed seed's "
-                                           "ends clearly higher (no ground truth)",
+    c = sub.add_parser("choose-seed", help="of runs that differ only in the seed, their final nuclear terms (no ground "
+                                           "truth): a failed seed's tends to end apart above the rest",
                        description="Of finished runs of one configuration trained from different seeds, print each "
-                                   "one's logged nuclear term and mark the lowest. A term clearly above the others "
-                                   "marks a failed seed; among the rest the lowest is no better than chance (nine "
-                                   "seeds on the development takes: seed_selection.py, docs/results.md).")
+                                   "one's logged nuclear term and mark the lowest. In the runs measured so far, terms "
+                                   "ending apart above the rest belonged to failed seeds, and among the rest the lowest "
+                                   "was no better than chance (nine seeds on each development take: "
+                                   "seed_selection.py, docs/results.md).")
     c.add_argument("runs", nargs="+", help="run folders (config.json + log.csv) that differ only in the seed")
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)

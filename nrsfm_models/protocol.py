@@ -534,11 +534,13 @@ def chosen_on_development_takes(dev_dir: str, seeds, workers: int = 1, steps: in
     """{take: {"errors": Akhter/Dai per seed, "folders": run folders}}: the chosen candidate
     trained on every development take with each of ``seeds``, where ``development`` keeps them
     (seed 0 is its own run); finished runs are read back. ``changes``: TrainConfig keys set on
-    top of the candidate (a trial's, never the protocol's: give it a folder of its own)."""
-    from .experiments import run_all
+    top of the candidate, for a trial: its runs go under ``dev_dir/changed/<the changes>``."""
+    from .experiments import _slug, run_all
 
+    takes = dev_sequences(Path(dev_dir) / "data")
     root = Path(dev_dir)
-    takes = dev_sequences(root / "data")
+    if changes:  # never into the protocol's own folders: run() would replace its runs with these
+        root = root / "changed" / _slug(", ".join(f"{k}={v}" for k, v in sorted(changes.items())))
     folders = {take: [development_run_folder(root, CHOSEN, take, seed) for seed in seeds] for take in takes}
     jobs = [({**DEV_CANDIDATES[CHOSEN], **(changes or {}), "seed": seed}, path, steps, folder)
             for take, path in takes.items() for seed, folder in zip(seeds, folders[take])]
@@ -580,8 +582,8 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
                      f"{' / '.join(f'{v:.4f}' for v in row['nuclear'])} | {_pm(row['errors'])} | "
                      f"{row['chosen']:.4f} | {min(row['errors']):.4f} | {bmm} |")
     lines += ["", "The rule, on the development takes: " + (
-        "**adopted** (on every take the seed with the lowest nuclear term is at or below the mean over the seeds): "
-        "with several seeds, keep the one whose nuclear term ends lowest (`nrsfm choose-seed`)." if adopted else
+        "**adopted** (on every take the seed with the lowest nuclear term is at or below the mean over the seeds)."
+        if adopted else
         "**not adopted** (on some take the seed with the lowest nuclear term is above the mean over the seeds).")
         + " Three seeds are a weak test: with nine per take (scripts/seed_rule_trials.py) the lowest term was no "
         "better than chance among seeds that did not fail (docs/results.md, \"The seed rule with nine seeds\"). "

@@ -219,7 +219,7 @@ def test_world_frame_truth_in_extras_gets_the_same_checks(key):
     given = {key: truth, "edges": [(0, 1)]}
     seq = Sequence("t", W, mask, extras=given)
     np.testing.assert_array_equal(seq.extras[key], truth)
-    assert not seq.extras[key].flags.writeable and given[key] is truth  # a private copy, as for S
+    assert seq.extras[key] is not truth and truth.flags.writeable and not seq.extras[key].flags.writeable  # as for S
     spoiled = truth.copy()
     spoiled[1, 4, 2] = np.nan
     with pytest.raises(DataError, match=rf"t: extras\['{key}'\] \(ground truth\) is NaN or infinite in 1 of 4 frames "
@@ -230,11 +230,16 @@ def test_world_frame_truth_in_extras_gets_the_same_checks(key):
     for copied in (pickle.loads(pickle.dumps(seq, protocol=4)), copy.deepcopy(seq)):
         assert not copied.extras[key].flags.writeable and copied.extras["edges"] == [(0, 1)]
     for change in (lambda e: e.__setitem__(key, spoiled), lambda e: e.update({key: spoiled}), lambda e: e.pop(key),
-                   lambda e: e.setdefault(key, spoiled), lambda e: e.__delitem__(key), lambda e: e.clear()):
+                   lambda e: e.setdefault(key, spoiled), lambda e: e.__delitem__(key), lambda e: e.clear(),
+                   lambda e: e.__ior__({key: spoiled}), lambda e: e.update((k, v) for k, v in [(key, spoiled)])):
         with pytest.raises(TypeError, match=rf"extras\['{key}'\] was checked when the sequence was made"):
             change(seq.extras)
     with pytest.raises(AttributeError, match="Sequence.extras was checked"):
         seq.extras = {key: spoiled}
     seq.extras["note"] = "other keys stay free"
+    extras = seq.extras
+    extras |= {"fps": 30}
+    extras.update((k, v) for k, v in [("units", "mm")])  # an iterator is read once, not lost
+    assert seq.extras["fps"] == 30 and seq.extras["units"] == "mm" and seq.extras[key] is not spoiled
     changed = dataclasses.replace(seq, extras={**seq.extras, key: truth + 1})
     np.testing.assert_array_equal(changed.extras[key], truth + 1)

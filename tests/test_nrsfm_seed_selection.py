@@ -77,7 +77,9 @@ def test_real_runs_from_two_seeds_are_compared_and_the_command_names_the_choice(
     out = capsys.readouterr().out.splitlines()
     assert len(out) == 3 and [line.endswith("<- lowest nuclear term") for line in out[:2]] == [
         r == picked["chosen"] for r in map(str, runs)]
-    assert out[2].startswith(f"The terms span {abs(values[0] - values[1]):.4f}.") and "no better than chance" in out[2]
+    gap = abs(values[0] - values[1])
+    assert out[2].startswith(f"The highest term is {gap:.4f} above the next (all span {gap:.4f}).")
+    assert "no better than chance" in out[2]
     with pytest.raises(SystemExit) as exit_:
         cli.main(["choose-seed", str(runs[0]), str(tmp_path / "nothing")])
     assert exit_.value.code == 2 and "not a run folder" in capsys.readouterr().err
@@ -145,28 +147,40 @@ def _seed_rule_trials():
 
 def test_the_seed_trials_train_in_the_protocols_folders_and_score_every_trio(monkeypatch, tmp_path):
     trials = _seed_rule_trials()
-    errors, nuclear = [0.50, 0.40, 0.60, 0.30], [1.30, 1.25, 1.35, 1.20]
-    monkeypatch.setattr(protocol, "dev_sequences", lambda folder: {"cmu131_01_1deg": "cmu131_01_1deg.npz"})
+    # the term's order is not the error's: the lowest term (seed 3) is the best seed, the next (seed 2) the worst
+    errors, nuclear = [0.50, 0.40, 0.60, 0.30], [1.30, 1.35, 1.25, 1.20]
+    take = "cmu131_01_1deg"
+    monkeypatch.setattr(protocol, "dev_sequences", lambda folder: {take: f"{take}.npz"})
+    jobs_seen = []
 
     def run_all(jobs, workers, reuse=False):
         assert reuse and workers == 2
+        jobs_seen.extend(jobs)
         for overrides, path, steps, folder in jobs:
             fake_run(folder, [nuclear[overrides["seed"]]], seed=overrides["seed"])
         return [{"akhter_error": errors[job[0]["seed"]]} for job in jobs]
 
     monkeypatch.setattr(experiments, "run_all", run_all)
     rows = trials.train_seeds(tmp_path, range(4), workers=2, steps=5)
-    row = rows["cmu131_01_1deg"]
+    row = rows[take]
     assert row["errors"] == errors and row["nuclear"] == nuclear
-    assert row["folders"][0] == str(protocol.development_run_folder(tmp_path, protocol.CHOSEN, "cmu131_01_1deg"))
+    assert row["folders"] == [str(protocol.development_run_folder(tmp_path, protocol.CHOSEN, take, seed))
+                              for seed in range(4)]
+    assert row["folders"][1] == str(tmp_path / "seeds" / take / "seed1")
     trio = trials.subsets_of_three(errors, nuclear)
-    # the lowest term picks seed 1 in (0, 1, 2) and seed 3 in the other three trios
-    assert trio["trios"] == 4 and trio["at_or_below_mean"] == 4
-    assert trio["pick"] == pytest.approx((0.40 + 3 * 0.30) / 4)
+    # (0, 1, 2) picks seed 2, the worst of the three; the other three trios pick seed 3, their best
+    assert trio["trios"] == 4 and trio["at_or_below_mean"] == 3
+    assert trio["pick"] == pytest.approx((0.60 + 3 * 0.30) / 4)
+    assert trio["mean"] == pytest.approx((0.50 + 0.40 + 1.40 / 3 + 1.30 / 3) / 4)
     assert trio["best"] == pytest.approx((0.40 + 3 * 0.30) / 4)
-    assert trials.subsets_of_three([0.3, 0.4, 0.5], [1.3, 1.2, 1.1])["at_or_below_mean"] == 0
     env = {"workers": 2, "load_start": 1.0, "load_end": 2.0, "wall_s": 3.0}
-    assert "| cmu131_01_1deg | 0.4500 ± 0.1291 | 0.3000 | 0.3000 | +1.00, 0.00 | 4 of 4 |" in trials.markdown(
-        rows, range(4), 5, env)
+    assert "| cmu131_01_1deg | 0.4500 ± 0.1291 | 0.3000 | 0.3000 | +0.20, 0.80 | 3 of 4 | 0.3750 / 0.4500 / 0.3250 |" in (
+        trials.markdown(rows, range(4), 5, env))
+    # a trial's changes never land in the protocol's folders, where run() would replace its runs
+    jobs_seen.clear()
+    changed = trials.train_seeds(tmp_path, range(3), workers=2, steps=5, changes={"linear_backend": "onednn"})
+    assert all(job[0]["linear_backend"] == "onednn" for job in jobs_seen)
+    assert changed[take]["folders"][0] == str(protocol.development_run_folder(
+        tmp_path / "changed" / "linear_backend_onednn", protocol.CHOSEN, take))
     with pytest.raises(SystemExit):
         trials.main([str(tmp_path), "--seeds", "2"])

@@ -123,9 +123,15 @@ class CheckedExtras(dict):
         super().__delitem__(key)
 
     def update(self, *args, **kwargs):
-        for key in dict(*args, **kwargs):
+        items = dict(*args, **kwargs)  # once: an iterator given twice would be empty the second time
+        for key in items:
             self._refuse(key)
-        super().update(*args, **kwargs)
+        super().update(items)
+
+    def __ior__(self, other):
+        # dict's own |= does not go through update
+        self.update(other)
+        return self
 
     def setdefault(self, key, default=None):
         self._refuse(key)
