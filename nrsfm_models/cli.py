@@ -266,13 +266,16 @@ def _choose_seed(args) -> None:
     for run, value in values.items():
         print(f"{value:.4f}  {run}{'  <- lowest nuclear term' if run == picked['chosen'] else ''}")
     # nine development seeds showed the lowest term to be no better than chance among seeds that
-    # did not fail, so the command shows what the evidence is about: the top of the order
+    # did not fail, and the failed ones ending apart above the rest: so the command shows the gap
     ordered = sorted(values.values())
     if len(ordered) > 1:
-        print(f"The highest term is {ordered[-1] - ordered[-2]:.4f} above the next (all span "
-              f"{ordered[-1] - ordered[0]:.4f}). In the runs measured so far, seeds whose terms ended apart above the "
-              "rest had failed; among the rest the lowest term was no better than chance (docs/results.md, "
-              "\"The seed rule with nine seeds\").")
+        gaps = [high - low for low, high in zip(ordered, ordered[1:])]
+        widest = max(range(len(gaps)), key=gaps.__getitem__)
+        above = len(ordered) - 1 - widest
+        print(f"The widest gap between consecutive terms is {gaps[widest]:.4f}, with {above} run(s) above it (all "
+              f"span {ordered[-1] - ordered[0]:.4f}). In the runs measured so far, seeds whose terms ended a few "
+              "hundredths above the rest had failed; among the rest the lowest term was no better than chance "
+              "(docs/results.md, \"The seed rule with nine seeds\").")
 
 
 def _add_training_options(p, resume: bool = True) -> None:

@@ -78,7 +78,8 @@ def test_real_runs_from_two_seeds_are_compared_and_the_command_names_the_choice(
     assert len(out) == 3 and [line.endswith("<- lowest nuclear term") for line in out[:2]] == [
         r == picked["chosen"] for r in map(str, runs)]
     gap = abs(values[0] - values[1])
-    assert out[2].startswith(f"The highest term is {gap:.4f} above the next (all span {gap:.4f}).")
+    assert out[2].startswith(f"The widest gap between consecutive terms is {gap:.4f}, with 1 run(s) above it (all "
+                             f"span {gap:.4f}).")
     assert "no better than chance" in out[2]
     with pytest.raises(SystemExit) as exit_:
         cli.main(["choose-seed", str(runs[0]), str(tmp_path / "nothing")])
@@ -184,3 +185,13 @@ def test_the_seed_trials_train_in_the_protocols_folders_and_score_every_trio(mon
         tmp_path / "changed" / "linear_backend_onednn", protocol.CHOSEN, take))
     with pytest.raises(SystemExit):
         trials.main([str(tmp_path), "--seeds", "2"])
+
+
+def test_the_command_shows_the_widest_gap_and_how_many_runs_lie_above_it(tmp_path, capsys):
+    terms = [1.175, 1.205, 1.170, 1.200]  # two seeds apart above the rest, as the failed ones were
+    runs = [fake_run(tmp_path / f"seed{seed}", [v], seed=seed) for seed, v in enumerate(terms)]
+    cli.main(["choose-seed", *map(str, runs)])
+    out = capsys.readouterr().out.splitlines()
+    assert [line.endswith("<- lowest nuclear term") for line in out[:4]] == [False, False, True, False]
+    assert out[4].startswith("The widest gap between consecutive terms is 0.0250, with 2 run(s) above it (all span "
+                             "0.0350).")
