@@ -10,9 +10,9 @@ order. A run is therefore repeatable bit for bit with either backend on one mach
 backends' runs drift apart step by step, as two CPUs' runs do.
 
 The route covers float32 tensors on the CPU when torch was built with oneDNN; anything else
-(float64, CUDA, CPU autocast) takes nn.Linear's own path, so gradcheck in float64 sees plain nn.Linear. The
-backward is not differentiable again: a double backward through the route raises, where
-nn.Linear's would have run.
+(float64, CUDA, CPU autocast) takes nn.Linear's own path, so gradcheck in float64 sees plain
+nn.Linear. The backward is not differentiable again: a double backward through the route
+raises, where nn.Linear's would have run.
 """
 from __future__ import annotations
 
