@@ -63,7 +63,7 @@ class TrainConfig:
     gpa_backward: str = "one_step"
     n_basis: int = 5
     width: int = 256
-    linear_backend: str = "aten"  # every reported run used aten; onednn rounds differently (docs/nrsfm.md)
+    linear_backend: str = "onednn"  # 0.68-0.89 of aten's step time here; the two round differently (docs/nrsfm.md)
     # outputs
     out_dir: str = "runs/demo"
     log_every: int = 25
@@ -102,7 +102,7 @@ FIELD_HELP = {
     "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
     "width": "hidden width of the networks",
     "linear_backend": "aten (torch's BLAS) or onednn: the library of the linear layers' float32 CPU products "
-                      "(on a GPU both run torch's own kernels)",
+                      "(on a GPU both run torch's own kernels; where torch lacks oneDNN, onednn trains as aten)",
     "out_dir": "the run folder", "log_every": "progress line every N steps",
     "eval_every": "evaluate every N steps (0: at the end only)", "checkpoint_every": "checkpoint every N steps (0: off)",
     "checkpoint_seconds": "checkpoint at least every T seconds (0: off)", "plots": "write PNG plots",

@@ -414,7 +414,8 @@ def report(out_dir: str, workers: int = 1, steps: int = REPORT_STEPS, seeds=SEED
         per_seed = [depth_rule_errors(folder, f"akhter_{name}") for folder in folders]
         row["depth_rules"] = {rule: [errors[rule] for errors in per_seed] for rule in DEPTH_RULES}
     cfg = TrainConfig()
-    lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}; seeds "
+    lines = [f"The TrainConfig defaults, unchanged for every sequence: {steps} steps, batch {windows_text()}, K = {cfg.n_basis}, lr {cfg.lr}, beta {cfg.beta}, "
+             f"linear layers' products in {cfg.linear_backend}; seeds "
              f"{', '.join(map(str, seeds))}, mean ± std; one CPU thread per run, {workers} at a time. Akhter/Dai metric, "
              "camera frame. BMM measured: `nrsfm_models.baselines.bmm` on the same tracks, K without ground truth. "
              "Zero depth: observed x, y with depth 0. Mirrored: fraction of frames whose depth sign disagrees with the "

@@ -67,11 +67,12 @@ def load_run(run_dir) -> tuple:
     return cfg, model
 
 
-def _buildable_here(cfg: TrainConfig, where) -> TrainConfig:
-    """A finished run trained with linear_backend "onednn" still evaluates where torch has no
-    oneDNN: its weights are the same, and its products round differently, as on another CPU."""
+def _buildable_here(cfg: TrainConfig, where, doing: str = "evaluating") -> TrainConfig:
+    """linear_backend "onednn" where torch has no oneDNN becomes "aten", with a warning: the
+    weights are the same and only the float32 rounding differs, as on another CPU, so neither a
+    finished run nor the default configuration should be refused for it."""
     if cfg.linear_backend == "onednn" and not onednn_linear.onednn_available():
-        warnings.warn(f"{where}: trained with linear_backend 'onednn', which this torch lacks; evaluating with "
+        warnings.warn(f"{where}: linear_backend 'onednn', which this torch lacks; {doing} with "
                       "'aten' (the same weights; float32 rounding differs)", stacklevel=3)
         return replace(cfg, linear_backend="aten")
     return cfg
@@ -134,14 +135,6 @@ def optimisation_step(net, optimizer, cfg: TrainConfig, W: torch.Tensor, mask: t
     terms["loss"].backward()
     optimizer.step()
     return terms
-
-
-def warn_if_linear_backend_idle(cfg: TrainConfig, device: torch.device) -> None:
-    """linear_backend 'onednn' routes CPU products only; on a GPU it would change nothing, and a
-    run whose config names it should not be read as having used it."""
-    if cfg.linear_backend == "onednn" and device.type != "cpu":
-        warnings.warn(f"linear_backend 'onednn' covers float32 products on the CPU only; on {device} the linear "
-                      "layers run torch's own kernels, as with 'aten'", stacklevel=2)
 
 
 def _device(cfg: TrainConfig, ctx: distributed.Context) -> torch.device:
@@ -213,7 +206,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     out_dir = Path(cfg.out_dir)
     check_run_folder(out_dir, resume, overwrite)
     device = _device(cfg, ctx)
-    warn_if_linear_backend_idle(cfg, device)
+    cfg = _buildable_here(cfg, out_dir, doing="training")  # the run's config.json records what it trained with
     local = ctx.shard(cfg.batch)
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
     windows = concat_windows([make_windows(s, cfg.window, cfg.stride, dilation=fitting_dilation(s.n_frames, cfg.window, cfg.dilation))

@@ -1,6 +1,5 @@
 """The oneDNN route of the network's linear layers (models/onednn_linear.py) against nn.Linear,
 its plain-PyTorch reference."""
-import warnings
 from dataclasses import replace
 
 import pytest
@@ -135,38 +134,24 @@ def test_the_backend_is_checked_by_name():
         NRSfMNet(5, width=16, linear_backend="mkl")
 
 
-def test_without_onednn_training_is_refused_and_a_finished_run_still_evaluates(tmp_path, monkeypatch):
-    cfg = TrainConfig(sequence="akhter_yoga", steps=2, batch=2, width=16, plots=False, out_dir=str(tmp_path / "run"),
-                      linear_backend="onednn" if onednn_available() else "aten")
-    train(cfg, progress=False)
+def test_without_onednn_a_run_trains_and_evaluates_as_aten_and_says_so(tmp_path, monkeypatch):
+    cfg = TrainConfig(sequence="akhter_yoga", steps=2, batch=2, width=16, plots=False, out_dir=str(tmp_path / "run"))
+    assert cfg.linear_backend == "onednn"  # the default: a torch without oneDNN must still train it
+    if onednn_available():
+        train(cfg, progress=False)
     monkeypatch.setattr(onednn_linear, "onednn_available", lambda: False)
     with pytest.raises(ConfigError, match="needs torch built with oneDNN.*use linear_backend 'aten'"):
-        NRSfMNet(5, width=16, linear_backend="onednn")
-    with pytest.raises(ConfigError, match="needs torch built with oneDNN"):
-        train(replace(cfg, out_dir=str(tmp_path / "again"), linear_backend="onednn"), progress=False)
-    if cfg.linear_backend == "onednn":
-        with pytest.warns(UserWarning, match="trained with linear_backend 'onednn', which this torch lacks"):
+        NRSfMNet(5, width=16, linear_backend="onednn")  # asked for by name, the layer itself refuses
+    with pytest.warns(UserWarning, match="linear_backend 'onednn', which this torch lacks; training with 'aten'"):
+        train(replace(cfg, out_dir=str(tmp_path / "here")), progress=False)
+    saved, model = load_run(tmp_path / "here")
+    assert saved.linear_backend == "aten"  # the record says what it trained with
+    assert not any(type(m) is OneDnnLinear for m in model.modules())
+    if (tmp_path / "run").is_dir():  # trained above with oneDNN
+        with pytest.warns(UserWarning, match="linear_backend 'onednn', which this torch lacks; evaluating with 'aten'"):
             saved, model = load_run(tmp_path / "run")
         assert saved.linear_backend == "onednn"  # the run's record is unchanged
         assert not any(type(m) is OneDnnLinear for m in model.modules())
-
-
-def test_naming_onednn_for_a_gpu_run_warns_that_it_changes_nothing(tmp_path, monkeypatch):
-    from nrsfm_models import training
-    from nrsfm_models.training import warn_if_linear_backend_idle
-
-    checked = []
-    monkeypatch.setattr(training, "warn_if_linear_backend_idle", lambda cfg, device: checked.append(device))
-    train(TrainConfig(sequence="akhter_yoga", steps=1, batch=2, width=16, plots=False, out_dir=str(tmp_path / "run")),
-          progress=False)
-    assert checked == [torch.device("cpu")]  # training asks, with the device it trains on
-    monkeypatch.undo()
-    with pytest.warns(UserWarning, match=r"on cuda:0 the linear layers run torch's own kernels"):
-        warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cuda", 0))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        warn_if_linear_backend_idle(TrainConfig(linear_backend="onednn"), torch.device("cpu"))
-        warn_if_linear_backend_idle(TrainConfig(linear_backend="aten"), torch.device("cuda", 0))
 
 
 @needs_onednn
