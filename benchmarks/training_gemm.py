@@ -17,7 +17,7 @@ around them makes a step cheaper than their time. That bound is the rate of torc
 the other matrix-product library inside the same torch: as models/onednn_linear.py calls it
 (``_linear_pointwise``, ordinary tensors in and out) and through ``mkldnn_linear`` (which
 converts to oneDNN's own tensors and back in each call), and the whole step is timed with each
-``TrainConfig.linear_backend`` (models/onednn_linear.py: "aten", the default, and "onednn"), interleaved round by round. The
+``TrainConfig.linear_backend`` (models/onednn_linear.py: "onednn", the default, and "aten"), interleaved round by round. The
 two round differently, so their losses drift apart, as two CPUs' runs do. Run:
     python benchmarks/training_gemm.py [--sequence NAME] [--threads 1] [--steps 20] [--rounds 6] [--json PATH]
         [--no-write]

@@ -130,6 +130,7 @@ def finished_run(cfg: TrainConfig):
     from dataclasses import asdict
 
     from .config import saved_run_values
+    from .models.onednn_linear import backend_here
     from .training import RESUME_FREE, load_sequence
 
     folder = Path(cfg.out_dir)
@@ -138,7 +139,8 @@ def finished_run(cfg: TrainConfig):
         metrics = json.loads((folder / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
-    wanted = asdict(cfg)
+    # where torch lacks oneDNN an "onednn" run trains, and records itself, as "aten"
+    wanted = {**asdict(cfg), "linear_backend": backend_here(cfg.linear_backend)}
     # out_dir names the folder being read: a run folder moved or copied is still the same run
     same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE | {"out_dir"})
     if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):

@@ -71,7 +71,7 @@ def _buildable_here(cfg: TrainConfig, where, doing: str = "evaluating") -> Train
     """linear_backend "onednn" where torch has no oneDNN becomes "aten", with a warning: the
     weights are the same and only the float32 rounding differs, as on another CPU, so neither a
     finished run nor the default configuration should be refused for it."""
-    if cfg.linear_backend == "onednn" and not onednn_linear.onednn_available():
+    if onednn_linear.backend_here(cfg.linear_backend) != cfg.linear_backend:
         warnings.warn(f"{where}: linear_backend 'onednn', which this torch lacks; {doing} with "
                       "'aten' (the same weights; float32 rounding differs)", stacklevel=3)
         return replace(cfg, linear_backend="aten")

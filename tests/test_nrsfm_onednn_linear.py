@@ -11,6 +11,7 @@ from torch import nn
 from nrsfm_models.config import TrainConfig
 from nrsfm_models.errors import ConfigError
 from nrsfm_models.models import NRSfMNet
+from nrsfm_models.experiments import finished_run
 from nrsfm_models.models import onednn_linear
 from nrsfm_models.models.onednn_linear import OneDnnLinear, onednn_available, route_linear_layers_through_onednn
 from nrsfm_models.training import load_run, train
@@ -147,6 +148,9 @@ def test_without_onednn_a_run_trains_and_evaluates_as_aten_and_says_so(tmp_path,
     saved, model = load_run(tmp_path / "here")
     assert saved.linear_backend == "aten"  # the record says what it trained with
     assert not any(type(m) is OneDnnLinear for m in model.modules())
+    # and a fixed experiment asking for the default again reads that run back instead of retraining it
+    assert finished_run(replace(cfg, out_dir=str(tmp_path / "here"))) is not None
+    assert finished_run(replace(cfg, out_dir=str(tmp_path / "here"), seed=1)) is None
     if (tmp_path / "run").is_dir():  # trained above with oneDNN
         with pytest.warns(UserWarning, match="linear_backend 'onednn', which this torch lacks; evaluating with 'aten'"):
             saved, model = load_run(tmp_path / "run")

@@ -88,6 +88,12 @@ class OneDnnLinear(nn.Linear):
         return y.reshape(*x.shape[:-1], self.out_features)
 
 
+def backend_here(requested: str) -> str:
+    """The backend a run asking for ``requested`` trains with on this torch: "onednn" becomes
+    "aten" where oneDNN is missing (training.py warns; experiments.py compares saved runs by it)."""
+    return "aten" if requested == "onednn" and not onednn_available() else requested
+
+
 def route_linear_layers_through_onednn(module: nn.Module) -> nn.Module:
     """Every plain nn.Linear inside ``module`` becomes a OneDnnLinear, in place: the same
     parameters, already initialised, so the weights a seed draws do not depend on the backend."""
