@@ -82,6 +82,15 @@ DEV_CANDIDATES = {
 CHOSEN = "K = 5, beta 0.3"
 DEV_STEPS = REPORT_STEPS = 3000
 SEEDS = (0, 1, 2)
+# Seed 0 alone cannot rank candidates that lie closer than the seeds scatter. The nine-seed
+# trials (session 17, the chosen candidate on both takes) put the standard deviation of one
+# seed's mean over the two takes at 0.034 with aten and 0.029 with onednn; session 18 saw
+# the rule's pick flip with the backend (beta 0.3 with aten, beta 0.1 with onednn). So every
+# candidate whose seed-0 mean lies within two of those deviations of the best is trained with
+# the other SEEDS too, and the lowest mean over all SEEDS wins. Fixed in session 18, after the
+# flip had been seen and before the finalists' other seeds were.
+SEED_NOISE = 0.03
+SCREEN_BAND = 2 * SEED_NOISE
 EVALUATION = ("drink", "pickup", "yoga", "stretch", "dance")  # the five Akhter sequences
 # name: (evaluation.reconstruct_sequence's frame_signs, its margin (None: its module's MARGIN),
 # what a frame within the margin gets (reference_signs.UNSURE_POLICIES; None: the module's))
@@ -176,17 +185,24 @@ def chosen_candidate(scores: dict) -> str:
     return lowest(scores, DEV_CANDIDATES)
 
 
+def finalists(scores: dict, band: float = SCREEN_BAND) -> list:
+    """The candidates whose seed-0 score lies within ``band`` of the lowest, in candidate order:
+    the ones seed 0 cannot tell apart, which the rule then compares over every seed."""
+    best = min(scores.values())
+    return [name for name in DEV_CANDIDATES if scores[name] <= best + band]
+
+
 def _default_verdict(chosen: str, default: str) -> str:
     return (f"Chosen by the rule: **{chosen}**. The evaluation's default "
             + ("matches it." if chosen == default else f"is {default!r}, which does NOT match it."))
 
 
 def development_run_folder(root: Path, candidate: str, take: str, seed: int = 0) -> Path:
-    """Where ``development`` keeps a candidate's run on a take (seed 0), and where the seed check
-    (seed_selection) keeps the other seeds of the chosen candidate."""
+    """Where ``development`` keeps a candidate's run on a take with ``seed``; the seed check
+    (seed_selection) reads and trains the chosen candidate's other seeds there too."""
     from .experiments import _slug
 
-    return Path(root) / _slug(candidate) / take if seed == 0 else Path(root) / "seeds" / take / f"seed{seed}"
+    return Path(root) / _slug(candidate) / take if seed == 0 else Path(root) / "seeds" / _slug(candidate) / take / f"seed{seed}"
 
 
 def report_run_folder(root: Path, sequence: str, seed: int) -> Path:
@@ -194,9 +210,11 @@ def report_run_folder(root: Path, sequence: str, seed: int) -> Path:
     return Path(root) / sequence / f"seed{seed}"
 
 
-def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
-    """Trains every candidate on every development take (seed 0); returns ``table`` (markdown),
-    ``scores`` {candidate: mean Akhter/Dai}, ``chosen`` and ``defaults_match``."""
+def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS, seeds=SEEDS) -> dict:
+    """Trains every candidate on every development take with seed 0, then the finalists (within
+    SCREEN_BAND of the best) with every one of ``seeds``; returns ``table`` (markdown), ``scores``
+    {candidate: seed-0 mean Akhter/Dai}, ``seed_scores`` {finalist: mean over seeds and takes},
+    ``chosen`` (the lowest of those) and ``defaults_match``."""
     from .experiments import run_all
 
     root = Path(out_dir)
@@ -208,30 +226,44 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS) -> dict:
     classical = {take: classical_scores(path) for take, path in takes.items()}
     rows = {name: {take: next(results) for take in takes} for name in DEV_CANDIDATES}
     scores = {name: mean_std(r["akhter_error"] for r in per.values())[0] for name, per in rows.items()}
-    chosen = chosen_candidate(scores)
+    final = finalists(scores)
+    others = [seed for seed in seeds if seed != 0]
+    jobs = [({**DEV_CANDIDATES[name], "seed": seed}, path, steps, development_run_folder(root, name, take, seed))
+            for name in final for take, path in takes.items() for seed in others]
+    print(f"development, the {len(final)} finalists with seeds {others}: {len(jobs)} runs, {workers} at a time", flush=True)
+    results = iter(run_all(jobs, workers, reuse=True))
+    per_seed = {name: {take: [rows[name][take]["akhter_error"]] + [next(results)["akhter_error"] for _ in others]
+                       for take in takes} for name in final}
+    seed_scores = {name: float(np.mean([e for errors in per.values() for e in errors])) for name, per in per_seed.items()}
+    chosen = lowest(seed_scores, final)
     match = DEV_CANDIDATES[chosen] == defaults_overrides()
     header = " | ".join(f"{t}: Akhter/Dai | {t}: e3D (orth.) | {t}: mirrored" for t in takes)
+    seeds_text = ", ".join(map(str, seeds))
     lines = ["Development takes (never reported as results): " + "; ".join(
                  f"{t} = {Path(take).stem}, every 4th frame, camera circling at {deg:g}°/frame (seed {seed})"
-                 for t, (take, deg, seed) in DEV_TAKES.items()) + f". {steps} steps, seed 0, one CPU thread per run.", "",
-             f"| candidate | {header} | mean Akhter/Dai |", "|---|" + "---:|---:|---:|" * len(takes) + "---:|"]
+                 for t, (take, deg, seed) in DEV_TAKES.items()) + f". {steps} steps, one CPU thread per run. "
+             f"Every candidate with seed 0; those within {SCREEN_BAND:g} of the best seed-0 mean (two seed "
+             f"deviations, protocol.SEED_NOISE) also with seeds {seeds_text}, and the lowest mean over the seeds wins.", "",
+             f"| candidate | {header} | seed 0: mean Akhter/Dai | seeds {seeds_text}: per take | seeds {seeds_text}: mean |",
+             "|---|" + "---:|---:|---:|" * len(takes) + "---:|---|---:|"]
     for name, per in rows.items():
         cells = []
         for r in per.values():
             cells += [f"{r['akhter_error']:.4f}", f"{r['e3d_orthogonal']:.4f}", f"{r['mirrored_fraction']:.3f}"]
         mark = "**" if name == chosen else ""
-        lines.append(f"| {mark}{name}{mark} | " + " | ".join(cells) + f" | {mark}{scores[name]:.4f}{mark} |")
-    cells = []
-    for c in classical.values():
-        cells += [f"{c['bmm']:.4f}", "", ""]
-    lines.append("| BMM (ours, measured) | " + " | ".join(cells) + " | |")
-    cells = []
-    for c in classical.values():
-        cells += [f"{c['zero_depth']:.4f}", "", ""]
-    lines.append("| zero depth | " + " | ".join(cells) + " | |")
+        seeded = ["", ""] if name not in per_seed else [
+            " ; ".join(" / ".join(f"{e:.4f}" for e in errors) for errors in per_seed[name].values()),
+            f"{mark}{seed_scores[name]:.4f}{mark}"]
+        lines.append(f"| {mark}{name}{mark} | " + " | ".join(cells) + f" | {scores[name]:.4f} | " + " | ".join(seeded) + " |")
+    for label, key in (("BMM (ours, measured)", "bmm"), ("zero depth", "zero_depth")):
+        cells = []
+        for c in classical.values():
+            cells += [f"{c[key]:.4f}", "", ""]
+        lines.append(f"| {label} | " + " | ".join(cells) + " | | | |")
     lines += ["", f"Chosen by the rule: **{chosen}**. The TrainConfig defaults "
               + ("match it." if match else "do NOT match it: update config.TrainConfig.")]
-    return {"table": "\n".join(lines), "scores": scores, "chosen": chosen, "defaults_match": match}
+    return {"table": "\n".join(lines), "scores": scores, "seed_scores": seed_scores, "chosen": chosen,
+            "defaults_match": match}
 
 
 def default_sign_rule() -> str:

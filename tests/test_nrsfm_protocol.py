@@ -106,18 +106,66 @@ def test_report_table_says_where_the_mean_beats_bmm_and_zero_depth(monkeypatch, 
         assert line.endswith("| no | no | no | 0.6000 ± 0.0000, 0.200 |")
 
 
-def test_development_names_the_winner_and_checks_the_defaults(monkeypatch, tmp_path):
-    names = list(protocol.DEV_CANDIDATES)
-    per_candidate = {name: 0.3 + 0.1 * i for i, name in enumerate(names)}
-    per_candidate[protocol.CHOSEN] = 0.1
-    errors = iter([per_candidate[name] for name in names for _ in protocol.DEV_TAKES])
-    monkeypatch.setattr(experiments, "run_all", lambda jobs, workers, reuse=False: [_fake_run(next(errors)) for _ in jobs])
+def _development_with(monkeypatch, tmp_path, seed0: dict, other_seeds: dict):
+    """protocol.development with every run faked: ``seed0`` {candidate: error on both takes},
+    ``other_seeds`` {candidate: error of seeds 1 and 2}; returns the result and the jobs run."""
+    ran = []
+
+    def fake_run_all(jobs, workers, reuse=False):
+        ran.append(jobs)
+        return [_fake_run(seed0[name] if job[0]["seed"] == 0 else other_seeds[name])
+                for job in jobs for name in [_candidate_of(job)]]
+
+    monkeypatch.setattr(experiments, "run_all", fake_run_all)
     monkeypatch.setattr(protocol, "classical_scores",
                         lambda ref: {"bmm": 0.2, "bmm_K": 7, "bmm_converged": True, "zero_depth": 0.6})
     result = protocol.development(str(tmp_path), workers=2, steps=5)
     _well_formed(result["table"])
+    return result, ran
+
+
+def _candidate_of(job) -> str:
+    overrides = {k: v for k, v in job[0].items() if k != "seed"}
+    return next(name for name, candidate in protocol.DEV_CANDIDATES.items() if candidate == overrides)
+
+
+def test_development_names_the_winner_and_checks_the_defaults(monkeypatch, tmp_path):
+    names = list(protocol.DEV_CANDIDATES)
+    seed0 = {name: 0.3 + 0.1 * i for i, name in enumerate(names)}
+    seed0[protocol.CHOSEN] = 0.1
+    result, ran = _development_with(monkeypatch, tmp_path, seed0, {protocol.CHOSEN: 0.1})
     assert result["chosen"] == protocol.CHOSEN and result["defaults_match"]
     assert f"**{protocol.CHOSEN}**" in result["table"] and "match it." in result["table"]
+    assert len(ran[0]) == len(names) * len(protocol.DEV_TAKES)  # every candidate with seed 0
+    assert {_candidate_of(job) for job in ran[1]} == {protocol.CHOSEN}  # alone within the band: only it gets more seeds
+    assert sorted(job[0]["seed"] for job in ran[1]) == [1, 1, 2, 2]
+    assert len({job[3] for job in ran[0] + ran[1]}) == len(ran[0]) + len(ran[1])  # every run its own folder
+
+
+def test_development_chooses_among_the_finalists_by_the_mean_over_seeds(monkeypatch, tmp_path):
+    names = list(protocol.DEV_CANDIDATES)
+    first, second, third = names[1], names[4], names[6]
+    seed0 = {name: 0.9 for name in names}
+    # seed 0 puts `first` ahead; its other seeds are worse than `second`'s, which lies within the band
+    seed0.update({first: 0.30, second: 0.30 + protocol.SCREEN_BAND, third: 0.30 + protocol.SCREEN_BAND + 0.001})
+    result, ran = _development_with(monkeypatch, tmp_path, seed0, {first: 0.40, second: 0.33})
+    assert protocol.finalists(result["scores"]) == [first, second]
+    assert {_candidate_of(job) for job in ran[1]} == {first, second}  # `third` lies outside the band
+    assert result["chosen"] == second
+    assert result["seed_scores"][first] == pytest.approx((0.30 + 2 * 0.40) / 3)
+    assert result["seed_scores"][second] == pytest.approx((0.30 + protocol.SCREEN_BAND + 2 * 0.33) / 3)
+    row = next(line for line in result["table"].splitlines() if line.startswith(f"| **{second}**"))
+    assert row.endswith(f"| **{result['seed_scores'][second]:.4f}** |")
+    assert "0.3000 / 0.4000 / 0.4000" in next(line for line in result["table"].splitlines() if line.startswith(f"| {first} |"))
+
+
+def test_finalists_are_the_candidates_within_the_band_of_the_best_in_candidate_order():
+    names = list(protocol.DEV_CANDIDATES)
+    scores = {name: 1.0 for name in names}
+    scores[names[5]], scores[names[2]] = 0.5, 0.5 + protocol.SCREEN_BAND / 2
+    assert protocol.finalists(scores) == [names[2], names[5]]
+    assert protocol.finalists(scores, band=0.0) == [names[5]]
+    assert protocol.SCREEN_BAND == pytest.approx(2 * protocol.SEED_NOISE)
 
 
 def test_seeded_ablation_marks_differences_beyond_the_seed_spread(monkeypatch, tmp_path):

@@ -167,7 +167,7 @@ def test_the_seed_trials_train_in_the_protocols_folders_and_score_every_trio(mon
     assert row["errors"] == errors and row["nuclear"] == nuclear
     assert row["folders"] == [str(protocol.development_run_folder(tmp_path, protocol.CHOSEN, take, seed))
                               for seed in range(4)]
-    assert row["folders"][1] == str(tmp_path / "seeds" / take / "seed1")
+    assert row["folders"][1] == str(tmp_path / "seeds" / experiments._slug(protocol.CHOSEN) / take / "seed1")
     trio = trials.subsets_of_three(errors, nuclear)
     # (0, 1, 2) picks seed 2, the worst of the three; the other three trios pick seed 3, their best
     assert trio["trios"] == 4 and trio["at_or_below_mean"] == 3
