@@ -26,9 +26,9 @@ class TrainConfig:
     # Defaults: the configuration the accuracy protocol chose on development data only
     # (protocol.py, protocol.CHOSEN; docs/results.md reports it on the Akhter sequences with
     # three seeds): 3000 steps of 16 windows of 32 frames, K = 5, the scale-free nuclear term
-    # with beta = 0.3 (session 12's third round; 1 before) and a x0.1 lr step at 80 %. The
-    # paper's printed loss (|S^|_* / F, beta = 0.1) flattens depth; it stays available as
-    # configs/paper.json.
+    # with beta = 0.1 (session 18, over three seeds with onednn; 0.3 from session 12, 1 before)
+    # and a x0.1 lr step at 80 %. The paper's printed loss (not scale-free: |S^|_* / F, also with
+    # beta = 0.1) flattens depth; it stays available as configs/paper.json.
     # data: one sequence or a list with the same number of points; each a file (.mat, .npz, .bvh)
     # or a bundled name (resources.py: "akhter_drink", "cmu_mocap_bvh/scaled_131_01.bvh")
     sequence: Union[str, list] = "akhter_drink"
@@ -50,7 +50,7 @@ class TrainConfig:
     device: str = "cpu"  # "cpu", "cuda" or "auto"; under torchrun each rank takes its own GPU
     # loss
     alpha: float = 9.0
-    beta: float = 0.3
+    beta: float = 0.1
     use_nuclear: bool = True
     nuclear_scale_free: bool = True  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
     mean_loss_weight: float = 0.0

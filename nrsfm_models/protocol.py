@@ -10,11 +10,13 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
    them (scratch runs had shown 64-frame windows failing on the 1° take); each is a set of
    TrainConfig overrides on top of the defaults of the previous protocol. A second round
    (frames 2 or 4 apart) came after the report had been seen, and lost on development. A
-   third round (session 12, after the report too) made the nuclear term lighter: beta 0.3 won.
-3. **Rule**: the candidate with the lowest mean Akhter/Dai error over the development takes
-   (seed 0; ties go to the earlier candidate) becomes the ``TrainConfig`` default, so that
-   ``nrsfm train`` and ``nrsfm reconstruct`` use it with no flags. ``development`` names the
-   winner and says whether the defaults still match it.
+   third round (session 12, after the report too) made the nuclear term lighter: beta 0.3 won,
+   and beta 0.1 in session 18, once the rule compared the finalists over three seeds.
+3. **Rule**: every candidate trains with seed 0; those within ``SCREEN_BAND`` of the best
+   mean Akhter/Dai error over the development takes train with the other ``SEEDS`` too, and
+   the lowest mean over seeds and takes (ties go to the earlier candidate) becomes the
+   ``TrainConfig`` default, so that ``nrsfm train`` and ``nrsfm reconstruct`` use it with no
+   flags. ``development`` names the winner and says whether the defaults still match it.
 4. **Per-frame depth signs** (``sign_rules``): every development run is re-scored with each
    rule in ``SIGN_RULES`` (the GPA-mean repair, and the factorisation's signs with each margin
    of ``SIGN_MARGINS``); the lowest mean Akhter/Dai error over all development runs (ties to
@@ -79,7 +81,7 @@ DEV_CANDIDATES = {
 }
 # The candidate the last `nrsfm results` run chose (docs/results.md); TrainConfig holds it as its
 # defaults, and a test checks that the two agree.
-CHOSEN = "K = 5, beta 0.3"
+CHOSEN = "K = 5, beta 0.1"
 DEV_STEPS = REPORT_STEPS = 3000
 SEEDS = (0, 1, 2)
 # Seed 0 alone cannot rank candidates that lie closer than the seeds scatter. The nine-seed
