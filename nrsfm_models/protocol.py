@@ -105,7 +105,7 @@ SIGN_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None, None),
                   ("factorisation", 0.2, "previous frame")}
 # The rule the last `nrsfm results` run chose (docs/results.md); the evaluation's default is it,
 # and a test checks that the two agree.
-CHOSEN_SIGN_RULE = "factorisation signs, margin 0.2, frames within it chained to the previous frame"
+CHOSEN_SIGN_RULE = "factorisation signs, margin 0"
 # How each frame's depth magnitude is set after its sign (depth_spread.py), chosen on the same
 # development runs as the sign rule; name: evaluation.reconstruct_sequence's depth_spread.
 # Added in session 11, after a report run (yoga, seed 0) had been seen 20-35 % too deep.

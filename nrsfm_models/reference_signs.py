@@ -17,11 +17,13 @@ correlates with BMM's centred depth for that frame. The global reflection BMM le
 the one that agrees with most of the model's frames (weighted by how clearly they agree), so
 the model's majority sign is kept and only the minority is flipped. A frame is flipped only
 when the correlation with its mirror image exceeds ``margin``. A frame that BMM's depth barely
-distinguishes from its mirror takes, by default (``UNSURE``), the sign under which its depth
-agrees with the previous frame's final depth, chained in time order: consecutive frames of a
-body are alike, and the window chain's sign, the alternative (``"keep"``), is what a model that
-drifts into the mirror solution inside a window gets wrong (dance kept 3 % of its frames
-mirrored that way).
+distinguishes from its mirror (within the margin) keeps the window chain's sign (``"keep"``) or,
+with ``unsure="previous frame"``, takes the sign under which its depth agrees with the previous
+frame's final depth, chained in time order: consecutive frames of a body are alike, and the
+window chain's sign is what a model that drifts into the mirror solution inside a window gets
+wrong (dance kept 3 % of its frames mirrored that way, session 11). The defaults (``MARGIN``,
+``UNSURE``) are the development rule's choice: margin 0.2 chained from session 11, margin 0
+(where no frame lies within the margin) since session 18's regenerated round.
 
 Where this is better than the GPA-mean repair (frame_signs.py): a body whose mirror image is
 close to another of its own poses (a dancer turning in front of a fixed camera) gives the
@@ -59,13 +61,13 @@ import torch
 from .arrays import as_tensor
 from .stitching import centred_depth
 
-MARGIN = 0.2  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
+MARGIN = 0.0  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
 MISSING_POLICIES = ("common", "fill", "common, else fill")  # what BMM sees where points are missing (module docstring)
 MISSING = "common, else fill"  # chosen on occluded development takes: protocol.missing_point_rules, docs/results.md
 # What a frame gets whose correlation with BMM is within the margin: the window chain's sign
 # ("keep") or the one that agrees with the previous frame's final depth ("previous frame")
 UNSURE_POLICIES = ("keep", "previous frame")
-UNSURE = "previous frame"  # chosen on the development takes: protocol.SIGN_RULES, docs/results.md
+UNSURE = "keep"  # chosen on the development takes with MARGIN: protocol.SIGN_RULES, docs/results.md
 _CACHE_SIZE = 8
 
 
