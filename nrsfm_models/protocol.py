@@ -124,7 +124,7 @@ MISSING_RULES = {"GPA-mean repair (frame_signs.py)": ("mean_shape", None),
                  # in different takes (fill on long-hidden groups, common where none is seen throughout)
                  "factorisation, points seen in every frame, else filled": ("factorisation", "common, else fill")}
 # The rule the last `nrsfm results` run chose; reference_signs.MISSING is it, and a test checks it.
-CHOSEN_MISSING_RULE = "factorisation, points seen in every frame, else filled"
+CHOSEN_MISSING_RULE = "factorisation, missing points at the model's reprojection"
 
 
 def dev_sequences(folder: Path) -> dict:

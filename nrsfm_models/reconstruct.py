@@ -18,8 +18,8 @@ The output ``.npz`` holds (F frames, P points):
 - ``scale`` (F,), ``centroid`` (F, 2) the normalisation that was undone
 - ``frame_signs`` (F,) the depth sign each frame was given after the window chain, and
   ``frame_sign_rule`` the rule that gave them (``factorisation``: from BMM on the same tracks,
-  with points missing on those seen in every frame or else with the missing ones at the model's
-  reprojection, reference_signs.MISSING; ``mean_shape``: from the sequence's GPA mean, where
+  with points missing by default with the missing ones at the model's reprojection,
+  reference_signs.MISSING; ``mean_shape``: from the sequence's GPA mean, where
   BMM cannot run; ``none``); ``frame_sign_correlation`` (F,) where BMM gave them, each frame's
   depth correlation with BMM's before its sign was set (near 0: BMM barely tells the two signs
   apart there, and the frame took the sign that agrees with the previous frame's,

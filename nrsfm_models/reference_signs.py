@@ -34,12 +34,14 @@ reported sequence.
 BMM needs complete tracks. Where points are missing, three policies (``MISSING_POLICIES``):
 ``"common"`` runs BMM on the points observed in every frame and compares the depths over
 those; ``"fill"`` gives BMM every point, each missing one at the model's own reprojection of
-it, and compares each frame over the points it observed; ``"common, else fill"`` (the
-default, ``MISSING``) is ``"common"`` where BMM can run on those points and ``"fill"`` where
-it cannot. Occlusion that moves about leaves few or no points seen in every frame, so
-``"common"`` alone often has nothing to run on; but where a group of points stays hidden for
-long, the model's guesses at them mislead BMM's cameras, so observed points come first. The
-choice was made on occluded development takes (protocol.missing_point_rules). BMM also
+it, and compares each frame over the points it observed (the default, ``MISSING``, since
+session 18); ``"common, else fill"`` (the default from session 9 to 17) is ``"common"`` where
+BMM can run on those points and ``"fill"`` where it cannot. Occlusion that moves about leaves
+few or no points seen in every frame, so ``"common"`` alone often has nothing to run on; where
+a group of points stays hidden for long, the model's guesses at them can mislead BMM's
+cameras, which is why observed points came first until the regenerated development round
+measured the other way. The choice is made on occluded development takes
+(protocol.missing_point_rules). BMM also
 needs enough frames and points (baselines/bmm.max_rank), and tracks that some basis of
 shapes under an orthographic camera fits. Where it cannot give a reference,
 :func:`factorisation_signs` returns None and the caller falls back to the GPA-mean repair.
@@ -63,7 +65,7 @@ from .stitching import centred_depth
 
 MARGIN = 0.0  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
 MISSING_POLICIES = ("common", "fill", "common, else fill")  # what BMM sees where points are missing (module docstring)
-MISSING = "common, else fill"  # chosen on occluded development takes: protocol.missing_point_rules, docs/results.md
+MISSING = "fill"  # chosen on occluded development takes: protocol.missing_point_rules, docs/results.md
 # What a frame gets whose correlation with BMM is within the margin: the window chain's sign
 # ("keep") or the one that agrees with the previous frame's final depth ("previous frame")
 UNSURE_POLICIES = ("keep", "previous frame")

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from nrsfm_models import metrics
 from nrsfm_models.data import Sequence
 from nrsfm_models.data.occlusion import occluded
-from nrsfm_models.evaluation import frame_signs_summary, reconstruct_sequence, reprojection_in_units, score
+from nrsfm_models.evaluation import (frame_signs_summary, reconstruct_sequence, reprojection_in_units, score,
+                                    with_frame_signs)
 from nrsfm_models.frame_signs import MIRROR
 from nrsfm_models.reference_signs import chained_unsure_signs, factorisation_signs, signs_from_reference
 from test_nrsfm_frame_signs import FrameMirroringOracle, _body, _flip_pattern, _mirror
@@ -87,7 +88,7 @@ def test_with_points_missing_the_points_seen_in_every_frame_decide():
     tracks[mask == 0] = 0.0  # what a Sequence holds where a point is missing
     given_shapes = _mirror(S, flip).clone()
     given_shapes[mask == 0] = float("nan")
-    result = factorisation_signs(given_shapes, mask, tracks)
+    result = factorisation_signs(given_shapes, mask, tracks, missing="common")
     assert result.missing == "common" and result.filled == 0
     assert torch.equal(result.points, mask.bool().all(0)) and int(result.points.sum()) == S.shape[1] - 2
     assert torch.equal(result.signs < 0, torch.as_tensor(flip))
@@ -111,13 +112,16 @@ def test_where_every_point_is_missing_somewhere_the_filled_tracks_decide():
     assert factorisation_signs(given_shapes, mask, tracks) is None  # no reprojection: nothing to fill with
 
 
-def test_points_seen_in_every_frame_come_before_filled_ones():
+def test_common_else_fill_puts_points_seen_in_every_frame_before_filled_ones():
     S = _body()
     mask = torch.ones(S.shape[:2])
     mask[10:40, :3] = 0  # a group hidden for long: the other nine points are seen throughout
     misleading = _tracks(S) + 5.0  # a model's wild guesses at the hidden points
-    by_default = factorisation_signs(S, mask, _tracks(S), reprojection=misleading)
-    assert by_default.missing == "common" and int(by_default.points.sum()) == 9 and by_default.filled == 0
+    common_first = factorisation_signs(S, mask, _tracks(S), reprojection=misleading, missing="common, else fill")
+    assert common_first.missing == "common" and int(common_first.points.sum()) == 9 and common_first.filled == 0
+    by_default = factorisation_signs(S, mask, _tracks(S), reprojection=misleading)  # MISSING, chosen on development
+    assert by_default.missing == importlib.import_module("nrsfm_models.reference_signs").MISSING == "fill"
+    assert by_default.filled == 90
     filled = factorisation_signs(S, mask, _tracks(S), reprojection=misleading, missing="fill")
     assert filled.missing == "fill" and filled.filled == 90
     complete = factorisation_signs(S, torch.ones(S.shape[:2]), _tracks(S), reprojection=misleading, missing="fill")
@@ -271,11 +275,15 @@ def test_an_occluded_sequence_takes_its_signs_from_bmm_on_the_filled_tracks(patt
     assert np.allclose(reprojection_in_units(after, seq), _tracks(S), atol=1e-6)
     hidden = int((~seq.mask).sum())
     assert after["frame_sign_rule"] == "factorisation"
-    if pattern == "block":  # half the points stay seen throughout: BMM runs on those
-        assert "from BMM on the 6 points seen in every frame" in frame_signs_summary(after)
-    else:  # none is: the hidden ones are filled in
-        assert f"{hidden} missing positions at the model's reprojection" in frame_signs_summary(after)
+    # by default (reference_signs.MISSING) the hidden points are filled in, whether or not some
+    # points stay seen throughout (block: half of them)
+    assert f"{hidden} missing positions at the model's reprojection" in frame_signs_summary(after)
     assert score(after, seq)["mirrored_fraction"] == 0.0
+    if pattern == "block":  # with observed points first, BMM runs on the six seen in every frame
+        common_first = with_frame_signs(reconstruct_sequence(model, seq, 16, frame_signs="none"), seq,
+                                        "factorisation", missing="common, else fill")
+        assert "from BMM on the 6 points seen in every frame" in frame_signs_summary(common_first)
+        assert score(common_first, seq)["mirrored_fraction"] == 0.0
 
 
 @pytest.mark.parametrize("missing", ["common", "fill", "common, else fill"])
