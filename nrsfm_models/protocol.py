@@ -182,11 +182,6 @@ def lowest(scores: dict, names) -> str:
     return min(order, key=lambda name: (scores[name], order.index(name)))
 
 
-def chosen_candidate(scores: dict) -> str:
-    """The rule: the lowest mean development error; ties go to the earlier candidate."""
-    return lowest(scores, DEV_CANDIDATES)
-
-
 def finalists(scores: dict, band: float = SCREEN_BAND) -> list:
     """The candidates whose seed-0 score lies within ``band`` of the lowest, in candidate order:
     the ones seed 0 cannot tell apart, which the rule then compares over every seed."""

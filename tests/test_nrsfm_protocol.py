@@ -20,11 +20,11 @@ TINY = dict(batch=4, width=32, log_every=100, plots=False)
 def test_the_rule_takes_the_lowest_mean_and_ties_go_to_the_earlier_candidate():
     names = list(protocol.DEV_CANDIDATES)
     scores = {name: 0.5 for name in names}
-    assert protocol.chosen_candidate(scores) == names[0]
+    assert protocol.lowest(scores, names) == names[0]
     scores[names[2]] = 0.4
-    assert protocol.chosen_candidate(scores) == names[2]
+    assert protocol.lowest(scores, names) == names[2]
     scores[names[3]] = 0.4
-    assert protocol.chosen_candidate(scores) == names[2]
+    assert protocol.lowest(scores, names) == names[2]
 
 
 def test_the_defaults_are_the_candidate_the_rule_chose():
