@@ -240,7 +240,8 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS, seeds=SE
                  f"{t} = {Path(take).stem}, every 4th frame, camera circling at {deg:g}°/frame (seed {seed})"
                  for t, (take, deg, seed) in DEV_TAKES.items()) + f". {steps} steps, one CPU thread per run. "
              f"Every candidate with seed 0; those within {SCREEN_BAND:g} of the best seed-0 mean (two seed "
-             f"deviations, protocol.SEED_NOISE) also with seeds {seeds_text}, and the lowest mean over the seeds wins.", "",
+             f"deviations, protocol.SEED_NOISE) also with seeds {', '.join(map(str, others))}, and the lowest mean over "
+             f"seeds {seeds_text} wins.", "",
              f"| candidate | {header} | seed 0: mean Akhter/Dai | seeds {seeds_text}: per take | seeds {seeds_text}: mean |",
              "|---|" + "---:|---:|---:|" * len(takes) + "---:|---|---:|"]
     for name, per in rows.items():
