@@ -185,7 +185,10 @@ def lowest(scores: dict, names) -> str:
 def finalists(scores: dict, band: float = SCREEN_BAND) -> list:
     """The candidates whose seed-0 score lies within ``band`` of the lowest, in candidate order:
     the ones seed 0 cannot tell apart, which the rule then compares over every seed."""
-    best = min(scores.values())
+    finite = [v for v in scores.values() if math.isfinite(v)]  # a diverged run (NaN) is never a finalist
+    if not finite:
+        raise ValueError("finalists: every candidate's development score is NaN or infinite")
+    best = min(finite)
     return [name for name in DEV_CANDIDATES if scores[name] <= best + band]
 
 

@@ -166,6 +166,10 @@ def test_finalists_are_the_candidates_within_the_band_of_the_best_in_candidate_o
     assert protocol.finalists(scores) == [names[2], names[5]]
     assert protocol.finalists(scores, band=0.0) == [names[5]]
     assert protocol.SCREEN_BAND == pytest.approx(2 * protocol.SEED_NOISE)
+    scores[names[0]] = float("nan")  # a diverged candidate first must not hide the others
+    assert protocol.finalists(scores) == [names[2], names[5]]
+    with pytest.raises(ValueError, match="every candidate's development score is NaN"):
+        protocol.finalists({name: float("nan") for name in names})
 
 
 def test_seeded_ablation_marks_differences_beyond_the_seed_spread(monkeypatch, tmp_path):
