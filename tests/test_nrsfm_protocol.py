@@ -62,6 +62,11 @@ def test_development_takes_are_seeded_views_of_the_bundled_mocap(tmp_path):
         assert seq.mask.all() and seq.n_points == 31
     slow, fast = load_sequence(paths["cmu131_01_1deg"]), load_sequence(paths["cmu131_02_3deg"])
     assert slow.n_frames != fast.n_frames  # two different takes
+    # the cameras span the Akhter sequences' (about 5° per frame), not only slower ones
+    assert max(degrees for _, degrees, _ in protocol.DEV_TAKES.values()) >= 5
+    same_motion = load_sequence(paths["cmu131_01_5deg"])
+    np.testing.assert_allclose(np.linalg.norm(same_motion.S, axis=-1), np.linalg.norm(slow.S, axis=-1), atol=1e-9)
+    assert not np.allclose(same_motion.W, slow.W)  # the same body seen by a faster camera
 
 
 def test_zero_depth_is_the_akhter_error_of_flat_shapes_and_nan_without_complete_truth():
@@ -138,7 +143,7 @@ def test_development_names_the_winner_and_checks_the_defaults(monkeypatch, tmp_p
     assert f"**{protocol.CHOSEN}**" in result["table"] and "match it." in result["table"]
     assert len(ran[0]) == len(names) * len(protocol.DEV_TAKES)  # every candidate with seed 0
     assert {_candidate_of(job) for job in ran[1]} == {protocol.CHOSEN}  # alone within the band: only it gets more seeds
-    assert sorted(job[0]["seed"] for job in ran[1]) == [1, 1, 2, 2]
+    assert sorted(job[0]["seed"] for job in ran[1]) == sorted([1, 2] * len(protocol.DEV_TAKES))  # each take
     assert len({job[3] for job in ran[0] + ran[1]}) == len(ran[0]) + len(ran[1])  # every run its own folder
 
 
@@ -147,13 +152,15 @@ def test_development_chooses_among_the_finalists_by_the_mean_over_seeds(monkeypa
     first, second, third = names[1], names[4], names[6]
     seed0 = {name: 0.9 for name in names}
     # seed 0 puts `first` ahead; its other seeds are worse than `second`'s, which lies within the band
-    seed0.update({first: 0.30, second: 0.30 + protocol.SCREEN_BAND, third: 0.30 + protocol.SCREEN_BAND + 0.001})
+    # (a hair inside the band: a mean over three takes rounds differently from its one value)
+    inside, outside = 0.30 + protocol.SCREEN_BAND - 1e-6, 0.30 + protocol.SCREEN_BAND + 0.001
+    seed0.update({first: 0.30, second: inside, third: outside})
     result, ran = _development_with(monkeypatch, tmp_path, seed0, {first: 0.40, second: 0.33})
     assert protocol.finalists(result["scores"]) == [first, second]
     assert {_candidate_of(job) for job in ran[1]} == {first, second}  # `third` lies outside the band
     assert result["chosen"] == second
     assert result["seed_scores"][first] == pytest.approx((0.30 + 2 * 0.40) / 3)
-    assert result["seed_scores"][second] == pytest.approx((0.30 + protocol.SCREEN_BAND + 2 * 0.33) / 3)
+    assert result["seed_scores"][second] == pytest.approx((inside + 2 * 0.33) / 3)
     row = next(line for line in result["table"].splitlines() if line.startswith(f"| **{second}**"))
     assert row.endswith(f"| **{result['seed_scores'][second]:.4f}** |")
     assert "0.3000 / 0.4000 / 0.4000" in next(line for line in result["table"].splitlines() if line.startswith(f"| {first} |"))

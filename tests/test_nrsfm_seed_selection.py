@@ -89,8 +89,10 @@ def test_real_runs_from_two_seeds_are_compared_and_the_command_names_the_choice(
 def test_the_protocol_adopts_the_rule_only_where_it_beats_the_seed_mean_on_every_take(monkeypatch, tmp_path):
     dev, rep = tmp_path / "development", tmp_path / "report"
     # development: the lowest nuclear term sits on the best seed of each take
-    dev_errors = {"cmu131_01_1deg": [0.50, 0.40, 0.60], "cmu131_02_3deg": [0.20, 0.30, 0.17]}
-    dev_nuclear = {"cmu131_01_1deg": [1.30, 1.25, 1.35], "cmu131_02_3deg": [1.19, 1.20, 1.18]}
+    dev_errors = {"cmu131_01_1deg": [0.50, 0.40, 0.60], "cmu131_02_3deg": [0.20, 0.30, 0.17],
+                  "cmu131_01_5deg": [0.30, 0.35, 0.25]}
+    dev_nuclear = {"cmu131_01_1deg": [1.30, 1.25, 1.35], "cmu131_02_3deg": [1.19, 1.20, 1.18],
+                   "cmu131_01_5deg": [1.22, 1.23, 1.21]}
     monkeypatch.setattr(protocol, "dev_sequences", lambda folder: {t: f"{t}.npz" for t in protocol.DEV_TAKES})
     jobs_seen = []
 
