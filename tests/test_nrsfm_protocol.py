@@ -35,6 +35,17 @@ def test_the_defaults_are_the_candidate_the_rule_chose():
     assert {k: getattr(defaults, k) for k in chosen} == chosen
 
 
+def test_the_documented_block_reports_the_rules_the_code_holds():
+    # protocol.CHOSEN* are copied by hand from the last `nrsfm results` run; docs/results.md's
+    # generated block is that run. A block left from an earlier run (session 18 kept one for
+    # a session) would report a configuration that `nrsfm train` no longer trains.
+    text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
+    block = text.split(experiments.START, 1)[1].split(experiments.END, 1)[0]
+    for chosen in (protocol.CHOSEN, protocol.CHOSEN_SIGN_RULE, protocol.CHOSEN_DEPTH_RULE,
+                   protocol.CHOSEN_MISSING_RULE):
+        assert f"Chosen by the rule: **{chosen}**." in block
+
+
 def test_every_candidate_names_every_key_a_candidate_changes():
     # else a change of the TrainConfig defaults would silently change what an earlier candidate trains
     keys = {frozenset(c) for c in protocol.DEV_CANDIDATES.values()}
