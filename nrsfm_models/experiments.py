@@ -141,8 +141,10 @@ def finished_run(cfg: TrainConfig):
         return None
     # where torch lacks oneDNN an "onednn" run trains, and records itself, as "aten"
     wanted = {**asdict(cfg), "linear_backend": backend_here(cfg.linear_backend)}
-    # out_dir names the folder being read: a run folder moved or copied is still the same run
-    same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE | {"out_dir"})
+    # out_dir names the folder being read, and sequence where its tracks lay: a results folder
+    # moved or copied (its development takes inside it) is still the same run, and whether its
+    # tracks are the ones the paths hold now is the fingerprints' question below
+    same = all(saved.get(k) == v for k, v in wanted.items() if k not in RESUME_FREE | {"out_dir", "sequence"})
     if not (same and metrics.get("steps") == cfg.steps and (folder / "model.pt").is_file()):
         return None
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]

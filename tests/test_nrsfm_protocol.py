@@ -273,6 +273,33 @@ def test_a_run_trained_on_other_tracks_than_its_file_holds_now_is_retrained(monk
         experiments.run(TINY, str(data), 3, tmp_path / "run", progress=False, reuse=True)
 
 
+def test_a_results_folder_copied_with_its_own_tracks_is_reused_where_the_tracks_agree(monkeypatch, tmp_path):
+    # the protocol writes its development takes inside --out-dir, so a copied folder's runs name
+    # tracks at another path; session 19 found such a copy being retrained from nothing
+    import shutil
+
+    import nrsfm_models.training as training
+    from nrsfm_models import atomic
+
+    seq = load_sequence("akhter_yoga")
+    (tmp_path / "old").mkdir()
+    atomic.save_npz(tmp_path / "old" / "take.npz", W=seq.W[:40], mask=seq.mask[:40], S=seq.S[:40])
+    first = experiments.run(TINY, str(tmp_path / "old" / "take.npz"), 3, tmp_path / "old" / "run", progress=False)
+    shutil.copytree(tmp_path / "old", tmp_path / "new")
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("retrained")
+
+    monkeypatch.setattr(training, "train", no_training)
+    again = experiments.run(TINY, str(tmp_path / "new" / "take.npz"), 3, tmp_path / "new" / "run", progress=False,
+                            reuse=True)
+    assert again["train_seconds"] == first["train_seconds"]
+    atomic.save_npz(tmp_path / "new" / "take.npz", W=seq.W[1:41], mask=seq.mask[1:41], S=seq.S[1:41])
+    with pytest.raises(AssertionError, match="retrained"):  # other tracks at the new path
+        experiments.run(TINY, str(tmp_path / "new" / "take.npz"), 3, tmp_path / "new" / "run", progress=False,
+                        reuse=True)
+
+
 def test_generated_data_is_rewritten_only_where_it_differs(tmp_path):
     path = protocol.dev_sequences(tmp_path)["cmu131_02_3deg"]
     before = open(path, "rb").read()
