@@ -118,8 +118,8 @@ def run(overrides: dict, sequence: str, steps: int, out_dir: Path, progress: boo
     if reuse:
         finished = finished_run(cfg)
         if finished is not None:
-            return finished
-    return train(cfg, progress=progress, overwrite=True)  # a fixed experiment: rerunning it replaces its runs
+            return {**finished, "reused": True}
+    return {**train(cfg, progress=progress, overwrite=True), "reused": False}  # rerunning replaces its runs
 
 
 def finished_run(cfg: TrainConfig):
@@ -174,12 +174,36 @@ def _run_job(job: tuple) -> dict:
     return run(*job[:4], progress=False, reuse=job[4])
 
 
+# {run folder: (its training seconds, trained by this process's call rather than read back)} of
+# every run_all job since the last reset: what `nrsfm results` reports as its cost from nothing
+RUNS_SEEN: dict = {}
+
+
+def _tally(jobs: list, results: list) -> list:
+    for job, result in zip(jobs, results):
+        folder = str(Path(job[3]).resolve())
+        trained_before = RUNS_SEEN.get(folder, (0.0, False))[1]
+        RUNS_SEEN[folder] = (float(result.get("train_seconds") or 0.0), trained_before or not result.get("reused"))
+    return results
+
+
+def runs_cost(runs: dict, workers: int) -> str:
+    """One sentence on the runs a block used: how many this invocation trained, and what all
+    of them cost to train, summed and at ``workers`` at a time."""
+    trained = sum(1 for _, now in runs.values() if now)
+    minutes = sum(seconds for seconds, _ in runs.values()) / 60
+    return (f"It used {len(runs)} runs, {trained} of them trained by this invocation and {len(runs) - trained} "
+            f"read back; their own training times add up to {minutes:.0f} min, about {minutes / max(workers, 1):.0f} "
+            f"min at {workers} at a time, which is what a run from nothing costs before evaluation (each time as "
+            "measured when its run trained, beside whatever else ran then).")
+
+
 def run_all(jobs: list, workers: int, reuse: bool = False) -> list:
     """Runs (overrides, sequence, steps, out_dir) jobs, ``workers`` at a time, each on one thread
     (deterministic per job whatever the pool size: CPU training here is thread-count
-    sensitive only through float rounding). ``reuse``: see ``run``."""
+    sensitive only through float rounding). ``reuse``: see ``run``. Every job lands in RUNS_SEEN."""
     if workers <= 1:
-        return [run(*job, progress=False, reuse=reuse) for job in jobs]
+        return _tally(jobs, [run(*job, progress=False, reuse=reuse) for job in jobs])
     import multiprocessing
 
     # NumPy's BLAS (BMM, the sign reference) reads its thread count when a worker imports it:
@@ -188,7 +212,7 @@ def run_all(jobs: list, workers: int, reuse: bool = False) -> list:
     os.environ.update({k: "1" for k in BLAS_THREAD_VARIABLES})
     try:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            return pool.map(_run_job, [(*job, reuse) for job in jobs], chunksize=1)
+            return _tally(jobs, pool.map(_run_job, [(*job, reuse) for job in jobs], chunksize=1))
     finally:
         for k, v in saved.items():
             if v is None:
@@ -434,7 +458,7 @@ def replace_generated_block(text: str, block: str) -> str:
 
 
 def results_block(development: dict, signs: dict, depth: dict, missing: dict, report: dict, seeds: dict,
-                  ablation: dict, gpa: dict, minutes: float, workers: int) -> str:
+                  ablation: dict, gpa: dict, minutes: float, workers: int, runs: dict) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "### The per-frame depth sign, chosen on the same runs", "", signs["table"], "",
@@ -447,7 +471,7 @@ def results_block(development: dict, signs: dict, depth: dict, missing: dict, re
         "### The GPA layer at the report's budget", "", gpa["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
         f"{os.cpu_count()} cores ({platform.machine()}), one thread per run (finished runs in the output "
-        "folder reused and re-scored)."])
+        "folder reused and re-scored). " + runs_cost(runs, workers)])
 
 
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
@@ -461,6 +485,7 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     from . import protocol
 
     started = time.perf_counter()
+    RUNS_SEEN.clear()
     out = Path(out_dir)
     development = protocol.development(str(out / "development"), workers)
     if not development["defaults_match"]:
@@ -486,5 +511,6 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
     results_md.write_text(replace_generated_block(text, results_block(development, signs, depth, missing, report,
-                                                                      seeds, ablation, gpa, minutes, workers)))
+                                                                      seeds, ablation, gpa, minutes, workers,
+                                                                      dict(RUNS_SEEN))))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

@@ -333,6 +333,23 @@ def test_results_block_is_replaced_and_the_analysis_kept():
     assert "table 1" not in again and "table 2" in again and again.endswith("analysis\n")
 
 
+def test_run_all_tallies_what_each_run_cost_and_whether_it_was_trained_now(monkeypatch, tmp_path):
+    from nrsfm_models import experiments as e
+
+    done = {str(tmp_path / "a"): 100.0}  # a finished run read back; b trains now
+    monkeypatch.setattr(e, "run", lambda overrides, seq, steps, out, progress, reuse: {
+        "train_seconds": done.get(str(out), 200.0), "reused": str(out) in done})
+    monkeypatch.setattr(e, "RUNS_SEEN", {})
+    jobs = [({}, "s", 5, tmp_path / "a"), ({}, "s", 5, tmp_path / "b")]
+    e.run_all(jobs, workers=1, reuse=True)
+    done[str(tmp_path / "b")] = 200.0
+    e.run_all(jobs, workers=1, reuse=True)  # b read back the second time: still trained by this invocation
+    assert e.RUNS_SEEN == {str((tmp_path / "a").resolve()): (100.0, False), str((tmp_path / "b").resolve()): (200.0, True)}
+    text = e.runs_cost(e.RUNS_SEEN, workers=2)
+    assert "2 runs, 1 of them trained by this invocation and 1 read back" in text
+    assert "add up to 5 min, about 2 min at 2 at a time" in text  # 300 s in all
+
+
 def test_result_tables_are_well_formed_markdown():
     from nrsfm_models import experiments as e
 
