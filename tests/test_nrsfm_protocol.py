@@ -44,6 +44,8 @@ def test_the_documented_block_reports_the_rules_the_code_holds():
     for chosen in (protocol.CHOSEN, protocol.CHOSEN_SIGN_RULE, protocol.CHOSEN_DEPTH_RULE,
                    protocol.CHOSEN_MISSING_RULE):
         assert f"Chosen by the rule: **{chosen}**." in block
+    for take in protocol.DEV_TAKES:  # chosen on every development take the code names
+        assert f" {take}: Akhter/Dai |" in block
 
 
 def test_every_candidate_names_every_key_a_candidate_changes():
