@@ -174,7 +174,7 @@ def _run_job(job: tuple) -> dict:
     return run(*job[:4], progress=False, reuse=job[4])
 
 
-# {run folder: (its training seconds, trained by this process's call rather than read back)} of
+# {run folder: (its training seconds, trained by this invocation rather than read back)} of
 # every run_all job since the last reset: what `nrsfm results` reports as its cost from nothing
 RUNS_SEEN: dict = {}
 

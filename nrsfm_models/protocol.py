@@ -4,8 +4,8 @@ reported unchanged, with three seeds, on sequences that played no part in choosi
 1. **Development data** (``DEV_TAKES``): CMU subject 131's two bundled BVH takes, each seen by
    a seeded synthetic orthographic camera that circles the subject (data/cameras.py) at 1°
    and 3° per frame, and the first take again at 5° (session 19). They are a stand-in for
-   the failure the Akhter sequences do not show (a walking body, a moving camera, frames wrong one by
-   one) and they are never reported as results.
+   the failure the Akhter sequences do not show (a walking body, a moving camera, frames
+   wrong one by one) and they are never reported as results.
 2. **Candidates** (``DEV_CANDIDATES``): fixed before the development runs that chose among
    them (scratch runs had shown 64-frame windows failing on the 1° take); each is a set of
    TrainConfig overrides on top of the defaults of the previous protocol. A second round
@@ -94,8 +94,8 @@ SEEDS = (0, 1, 2)
 # the rule's pick flip with the backend (beta 0.3 with aten, beta 0.1 with onednn). So every
 # candidate whose seed-0 mean lies within two of those deviations of the best is trained with
 # the other SEEDS too, and the lowest mean over all SEEDS wins. Fixed in session 18, after the
-# flip had been seen and before the finalists' other seeds were. With a third take (session
-# 19) a mean over the takes scatters less, so the band admits more finalists, not fewer.
+# flip had been seen and before the finalists' other seeds were. A mean over three takes
+# (session 19) should scatter less than over two (not measured), so the band errs wide.
 SEED_NOISE = 0.03
 SCREEN_BAND = 2 * SEED_NOISE
 EVALUATION = ("drink", "pickup", "yoga", "stretch", "dance")  # the five Akhter sequences
