@@ -4,6 +4,8 @@
                (``--model RUN_DIR``), or training one on the tracks first
   baseline     the same with a classical method, no training: ``--method bmm`` (Dai et al.'s
                block matrix method, CVPR 2012; complete tracks, frames in temporal order)
+  combine      several reconstructions of the same tracks (runs from different seeds) into
+               one: each point's depth combined, each frame's disagreement reported
   train    train one configuration: ``--config NAME`` (a bundled config, e.g. akhter) or
            ``--config FILE.json``, ``--set key=value`` overrides,
            ``--resume`` (continue from the run folder's checkpoint), ``--until STEP``;
@@ -278,6 +280,34 @@ def _choose_seed(args) -> None:
               "(docs/results.md, \"The seed rule with nine seeds\").")
 
 
+def _combine(args) -> None:
+    import numpy as np
+
+    from . import atomic
+    from .reconstruct import load_reconstruction
+    from .seed_ensemble import combined_export
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must name an .npz file (got {out})")
+    if len(args.reconstructions) < 2:
+        raise ConfigError("combine needs at least two reconstructions of the same tracks")
+    result = combined_export([load_reconstruction(p) for p in args.reconstructions], args.rule)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.save_npz(out, **result, sources=np.array([str(p) for p in args.reconstructions]))
+    disagreement, members = result["disagreement"], result["members"]
+    mirrored = (result["member_signs"] < 0).mean(1)
+    print(f"wrote {out}: S {result['S'].shape}, the {args.rule} of {len(args.reconstructions)} reconstructions' depths")
+    print("frames turned to the common sign, per input: " + ", ".join(f"{m:.1%}" for m in mirrored))
+    finite = disagreement[np.isfinite(disagreement)]
+    if finite.size:
+        print(f"disagreement (the inputs' depth spread over the combined depth's, per frame): median "
+              f"{np.median(finite):.3f}, worst {finite.max():.3f} at frame {int(np.nanargmax(disagreement))}")
+    if (members < len(args.reconstructions)).any():
+        print(f"warning: {int((members < len(args.reconstructions)).sum())} frame(s) combine fewer inputs (some input "
+              f"was not finite there); {int((members == 0).sum())} have none and stay NaN", file=sys.stderr)
+
+
 def _add_training_options(p, resume: bool = True) -> None:
     p.add_argument("--config", help="a bundled config's name (e.g. akhter, paper; a wrong name lists them) or a JSON "
                                     "file of config keys (below)")
@@ -348,6 +378,23 @@ def parser() -> argparse.ArgumentParser:
                                    "was no better than chance (nine seeds on each development take: "
                                    "seed_selection.py, docs/results.md).")
     c.add_argument("runs", nargs="+", help="run folders (config.json + log.csv) that differ only in the seed")
+    from .seed_ensemble import DEFAULT_RULE, ENSEMBLE_RULES
+
+    m = sub.add_parser("combine", help="reconstructions of the same tracks (e.g. from several seeds) into one",
+                       description="Combine reconstructions (nrsfm reconstruct's .npz) of the same tracks, e.g. from "
+                                   "runs that differ only in their seed: each input is turned to a common depth sign "
+                                   "(whole, then frame by frame), then each point's depth is combined; x, y stay the "
+                                   "input's. On the development takes and the Akhter sequences the mean of three "
+                                   "seeds scored below the seeds' own mean error on every sequence "
+                                   "(seed_ensemble.py, docs/results.md).",
+                       epilog="The .npz holds S, W, mask, scale, centroid as the inputs had them, and member_signs "
+                              "(N, F) the sign each input's frame was given, members (F,) how many inputs were finite "
+                              "there, disagreement (F,) the inputs' RMS depth spread about the combined depth over its "
+                              "RMS (high: the inputs disagree, trust the frame less), ensemble_rule, sources.")
+    m.add_argument("reconstructions", nargs="+", help="two or more reconstruction .npz files of the same tracks")
+    m.add_argument("--out", required=True, help="the combined reconstruction .npz to write")
+    m.add_argument("--rule", choices=ENSEMBLE_RULES, default=DEFAULT_RULE,
+                   help="how each point's depth is combined (default %(default)s, chosen on the development takes)")
     d = sub.add_parser("demo", help="the main job: full model vs baselines on a real sequence")
     d.add_argument("--steps", type=int, default=experiments.DEMO_STEPS)
     d.add_argument("--sequence", default=TrainConfig.sequence, help="a file or a bundled name (default %(default)s)")
@@ -405,6 +452,8 @@ def _run(args) -> None:
         _eval(args)
     elif args.command == "choose-seed":
         _choose_seed(args)
+    elif args.command == "combine":
+        _combine(args)
     elif args.command == "demo":
         _set_threads(args)
         experiments.demo(args.steps, args.sequence, args.out_dir)

@@ -628,3 +628,71 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
         "better than chance among seeds that did not fail (docs/results.md, \"The seed rule with nine seeds\"). "
         "The report's mean ± std stays the measure of one seed."]
     return {"table": "\n".join(lines), "adopted": adopted, "rows": rows}
+
+
+# How several seeds' runs of one sequence become one reconstruction (seed_ensemble.py). "one
+# seed" is no combination: its score is the mean of the seeds' own errors, what one run is
+# worth on average. Added in session 20, after the report's runs had been combined too
+# (the tenth disclosure, docs/results.md).
+ENSEMBLE_RULES = {"one seed": None, "mean of the seeds' depths": "mean", "median of the seeds' depths": "median"}
+# The rule the last `nrsfm results` run chose; `nrsfm combine` defaults to it (a test checks).
+CHOSEN_ENSEMBLE_RULE = "mean of the seeds' depths"
+
+
+def seed_ensembles(rows: dict) -> dict:
+    """The seeds of ``rows`` (seed_selection's: each with the seeds' ``folders`` and
+    ``errors``) combined by each of ENSEMBLE_RULES. The rule with the lowest mean Akhter/Dai
+    error over the development takes (ties to the earlier rule) is chosen; the report's rows
+    show it beside BMM. Returns ``table``, ``chosen``, ``default_matches`` and ``rows``
+    ({sequence: {rule: error}, plus "disagreement", "mirrored")."""
+    from .evaluation import reconstruct_sequence, score
+    from .seed_ensemble import DEFAULT_RULE, combined_evaluation
+    from .training import load_run, load_sequence
+
+    out = {}
+    for name, row in rows.items():
+        recs, sequence = [], None
+        for folder in row["folders"]:
+            cfg, model = load_run(folder)
+            sequence = sequence or load_sequence(cfg.sequence)
+            recs.append(reconstruct_sequence(model, sequence, cfg.window, dilation=cfg.dilation))
+        scores = {"one seed": mean_std(row["errors"])[0]}
+        for rule, how in ENSEMBLE_RULES.items():
+            if how is not None:
+                combined = combined_evaluation(recs, how)
+                scores[rule] = score(combined, sequence)["akhter_error"]
+                if how == DEFAULT_RULE:
+                    scores["disagreement"] = float(np.nanmean(combined["ensemble"].disagreement))
+                    scores["mirrored"] = score(combined, sequence)["mirrored_fraction"]
+        out[name] = scores
+    development = [name for name, row in rows.items() if row["development"]]
+    means = {rule: float(np.mean([out[name][rule] for name in development])) for rule in ENSEMBLE_RULES}
+    chosen = lowest(means, ENSEMBLE_RULES)
+    default = next(rule for rule, how in ENSEMBLE_RULES.items() if how == DEFAULT_RULE)
+    from .experiments import BMM
+
+    lines = [f"The seeds of the table above ({', '.join(map(str, SEEDS))}) made into one reconstruction by each rule "
+             "(seed_ensemble.py: each run turned to a common depth sign, frame by frame, then each point's depth "
+             "combined; `nrsfm combine`). 'One seed' is the mean of the seeds' own errors. Disagreement: the seeds' "
+             f"RMS spread about the {DEFAULT_RULE} over its RMS, mean over the frames; mirrored: the {DEFAULT_RULE}'s "
+             "fraction of frames. Akhter/Dai. The rule is chosen on the development takes (lowest mean). None uses "
+             "ground truth.", "",
+             "| sequence | " + " | ".join(ENSEMBLE_RULES) + " | disagreement | mirrored | BMM published | BMM measured "
+             "| chosen ≤ BMM published | chosen ≤ BMM measured |",
+             "|---|" + "---:|" * (len(ENSEMBLE_RULES) + 4) + ":---:|:---:|"]
+    verdict = lambda ok: "yes" if ok else "no"  # noqa: E731
+    for name, scores in out.items():
+        cells = [f"{scores[rule]:.4f}" for rule in ENSEMBLE_RULES]
+        if rows[name]["development"]:
+            tail = "| | | | |"
+            name = f"{name} (development)"
+        else:
+            bmm, ours = rows[name]["bmm"], scores[chosen]
+            tail = f"| {BMM[name]:.4f} | {bmm:.4f} | {verdict(ours <= BMM[name])} | {verdict(ours <= bmm)} |"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {scores['disagreement']:.3f} | "
+                     f"{scores['mirrored']:.3f} " + tail)
+    lines.append("| **mean over the development takes** | "
+                 + " | ".join(f"{'**' if r == chosen else ''}{means[r]:.4f}{'**' if r == chosen else ''}"
+                              for r in ENSEMBLE_RULES) + " | | | | | | |")
+    lines += ["", _default_verdict(chosen, default).replace("The evaluation's default", "`nrsfm combine`'s default")]
+    return {"table": "\n".join(lines), "chosen": chosen, "default_matches": chosen == default, "rows": out}
