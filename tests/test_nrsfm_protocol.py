@@ -42,7 +42,7 @@ def test_the_documented_block_reports_the_rules_the_code_holds():
     text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
     block = text.split(experiments.START, 1)[1].split(experiments.END, 1)[0]
     for chosen in (protocol.CHOSEN, protocol.CHOSEN_SIGN_RULE, protocol.CHOSEN_DEPTH_RULE,
-                   protocol.CHOSEN_MISSING_RULE):
+                   protocol.CHOSEN_MISSING_RULE, protocol.CHOSEN_ENSEMBLE_RULE):
         assert f"Chosen by the rule: **{chosen}**." in block
     for take in protocol.DEV_TAKES:  # chosen on every development take the code names
         assert f" {take}: Akhter/Dai |" in block

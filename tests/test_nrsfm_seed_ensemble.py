@@ -188,3 +188,27 @@ def test_the_protocol_chooses_the_rule_on_the_development_takes_only(monkeypatch
 
 def test_the_chosen_rule_is_the_default_of_nrsfm_combine():
     assert protocol.ENSEMBLE_RULES[protocol.CHOSEN_ENSEMBLE_RULE] == DEFAULT_RULE
+
+
+def test_the_trials_script_combines_real_runs_and_reports_every_size(tmp_path, capsys):
+    # scripts/seed_ensemble_trials.py, the record behind docs/results.md "Combining the seeds"
+    import importlib.util
+    from pathlib import Path
+
+    from nrsfm_models import experiments
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "seed_ensemble_trials.py"
+    spec = importlib.util.spec_from_file_location("seed_ensemble_trials", script)
+    trials = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(trials)
+    runs = []
+    for seed in range(3):
+        runs.append(tmp_path / f"seed{seed}")
+        experiments.run(dict(batch=4, width=32, log_every=100, plots=False, seed=seed), "akhter_pickup", 5, runs[-1],
+                        progress=False)
+    trials.main([*map(str, runs), "--sizes", "2", "3", "9"])
+    out = capsys.readouterr().out
+    assert "3 seeds, their own errors" in out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert [row.split("|")[1].strip() for row in rows] == ["2", "3"]  # 9 > the runs given: skipped
+    assert rows[0].split("|")[2].strip() == "3" and rows[1].split("|")[2].strip() == "1"
