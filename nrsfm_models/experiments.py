@@ -325,7 +325,46 @@ def unseen(steps: int, out_dir: str, workers: int = 1, windows: dict = None, see
             folders = [_unseen_folder(root, group, seed) for seed in seeds]
             rows.append((members[held], [score_run(f / "all", members[held], depth_spread) for f in folders],
                          [score_run(f / _without(held), members[held], depth_spread) for f in folders]))
-    return unseen_table(rows, steps, workers, windows, seeds, depth_spread)
+    table = unseen_table(rows, steps, workers, windows, seeds, depth_spread)
+    if len(seeds) < 2:
+        return table
+    combined = []
+    for group in UNSEEN_GROUPS:
+        folders = [_unseen_folder(root, group, seed) for seed in seeds]
+        for held in group:
+            combined.append((members[held], score_combined([f / "all" for f in folders], members[held], depth_spread),
+                             score_combined([f / _without(held) for f in folders], members[held], depth_spread)))
+    return table + "\n\n" + combined_unseen_table(combined, seeds)
+
+
+def score_combined(run_dirs, sequence: str, depth_spread: str = None) -> dict:
+    """The metrics on one sequence of the runs in ``run_dirs`` (seeds of one configuration)
+    combined into one reconstruction (seed_ensemble.py, its default rule)."""
+    from .evaluation import DEFAULT_DEPTH_SPREAD, reconstruct_sequence, score
+    from .seed_ensemble import combined_evaluation
+    from .training import load_run, load_sequence
+
+    seq, recs = load_sequence(sequence), []
+    for run_dir in run_dirs:
+        cfg, model = load_run(run_dir)
+        recs.append(reconstruct_sequence(model, seq, cfg.window, dilation=cfg.dilation,
+                                         depth_spread=depth_spread or DEFAULT_DEPTH_SPREAD))
+    return score(combined_evaluation(recs), seq)
+
+
+def combined_unseen_table(rows: list, seeds) -> str:
+    """``rows``: (sequence, "all" metrics, "unseen" metrics) of the seeds combined."""
+    from .seed_ensemble import DEFAULT_RULE
+
+    lines = [f"The same models, the seeds ({', '.join(map(str, seeds))}) combined into one reconstruction per row "
+             f"(`nrsfm combine`, the {DEFAULT_RULE} of their depths; seed_ensemble.py). Akhter/Dai; ratio = unseen / all.",
+             "", "| sequence | all, combined | unseen, combined | ratio |", "|---|---:|---:|---:|"]
+    for name, seen, held in rows:
+        a, u = seen.get("akhter_error"), held.get("akhter_error")
+        ratio = f"{u / a:.2f}" if a and u is not None else "n/a"
+        lines.append(f"| {Path(name).stem} | {_cell([a] if a is not None else [])} | "
+                     f"{_cell([u] if u is not None else [])} | {ratio} |")
+    return "\n".join(lines)
 
 
 def _unseen_folder(root: Path, group, seed: int) -> Path:

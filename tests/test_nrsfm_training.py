@@ -408,8 +408,15 @@ def test_unseen_trains_every_model_once_per_seed_with_seed_0_where_it_always_was
     scored_with = set()
     monkeypatch.setattr(e, "score_run", lambda folder, sequence, depth_spread: scored_with.add(depth_spread)
                         or {"akhter_error": 0.1})
-    assert "Depth magnitude" not in e.unseen(10, str(tmp_path), seeds=(0, 2))
+    combined_from = []
+    monkeypatch.setattr(e, "score_combined", lambda folders, sequence, depth_spread: combined_from.append(folders)
+                        or {"akhter_error": 0.05})
+    text = e.unseen(10, str(tmp_path), seeds=(0, 2))
+    assert "Depth magnitude" not in text
     assert scored_with == {"none"}  # the evaluation's default
+    # the seeds combined: one row per held-out sequence, each from the same model of every seed
+    assert "| akhter_pickup | 0.0500 | 0.0500 | 1.00 |" in text
+    assert combined_from[0] == [tmp_path / "akhter_pickup" / "all", tmp_path / "akhter_pickup" / "seed2" / "all"]
     per_seed = sum(len(g) + 1 for g in e.UNSEEN_GROUPS)
     assert len(trained) == 2 * per_seed
     assert {job[0]["seed"] for job in trained[:per_seed]} == {0} and {job[0]["seed"] for job in trained[per_seed:]} == {2}
@@ -417,7 +424,8 @@ def test_unseen_trains_every_model_once_per_seed_with_seed_0_where_it_always_was
     assert trained[per_seed][3] == tmp_path / "akhter_pickup" / "seed2" / "all"
     assert len({job[3] for job in trained}) == len(trained)  # no two runs share a folder
     trained.clear()
-    assert "`--depth-spread sequence`" in e.unseen(10, str(tmp_path), seeds=(0,), depth_spread="sequence")
+    one_seed = e.unseen(10, str(tmp_path), seeds=(0,), depth_spread="sequence")
+    assert "`--depth-spread sequence`" in one_seed and "combined" not in one_seed  # nothing to combine
     assert scored_with == {"none", "sequence"}
 
 
