@@ -133,9 +133,12 @@ def _eval(args) -> None:
 def _reconstruct(args) -> None:
     import time
 
-    from . import export
+    import numpy as np
+
+    from . import atomic, export
     from .plots import sequence_edges
     from .reconstruct import auto_window, missing_points_warning, reconstruct_tracks, save_reconstruction
+    from .seed_ensemble import combined_export
     from .training import load_run, load_sequence, train
 
     out = Path(args.out)
@@ -145,32 +148,55 @@ def _reconstruct(args) -> None:
     sequence = load_sequence(args.tracks)
     started = time.perf_counter()
     if args.model:
-        if args.config or args.set or args.steps or args.max_seconds:
-            raise ConfigError("--config, --set, --steps and --max-seconds train a model; with --model there is nothing to train")
-        run_dir = Path(args.model)
+        if args.config or args.set or args.steps or args.max_seconds or args.seeds:
+            raise ConfigError("--config, --set, --steps, --max-seconds and --seeds train a model; with --model there is "
+                              "nothing to train (give --model several run folders to combine them)")
+        run_dirs = [Path(m) for m in args.model]
     else:
-        run_dir = Path(args.run_dir or out.with_name(out.stem + "_run"))
-        cfg = load_config(args.config) if args.config else TrainConfig()  # the protocol's defaults (issue 13)
-        values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
-                  "out_dir": str(run_dir), **({"steps": args.steps} if args.steps else {}), **parse_overrides(args.set)}
-        cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
-        print(f"training {cfg.steps} steps on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} points) "
-              f"into {run_dir}" + (f", at most {args.max_seconds:.0f} s" if args.max_seconds else ""), file=sys.stderr)
-        train(cfg, progress=not args.quiet, overwrite=args.overwrite, max_seconds=args.max_seconds)
-    cfg, model = load_run(run_dir)
-    if model.predictor.n_points != sequence.n_points:
-        raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has {sequence.n_points}")
-    warning = missing_points_warning(cfg, sequence) if args.model else None
-    if warning:
-        print(warning, file=sys.stderr)
-    result = reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs,
-                                depth_spread=args.depth_spread)
+        base = Path(args.run_dir or out.with_name(out.stem + "_run"))
+        if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
+            raise ConfigError(f"--seeds must not repeat a seed (got {args.seeds})")
+        run_dirs = []
+        for seed in args.seeds or [None]:  # one run in the folder itself, or one per seed below it
+            run_dir = base if seed is None else base / f"seed{seed}"
+            cfg = load_config(args.config) if args.config else TrainConfig()  # the protocol's defaults (issue 13)
+            values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
+                      "out_dir": str(run_dir), **({"steps": args.steps} if args.steps else {}),
+                      **parse_overrides(args.set), **({} if seed is None else {"seed": seed})}
+            cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
+            print(f"training {cfg.steps} steps on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} "
+                  f"points), seed {cfg.seed}, into {run_dir}"
+                  + (f", at most {args.max_seconds:.0f} s" if args.max_seconds else ""), file=sys.stderr)
+            train(cfg, progress=not args.quiet, overwrite=args.overwrite, max_seconds=args.max_seconds)
+            run_dirs.append(run_dir)
+    results = []
+    for run_dir in run_dirs:
+        cfg, model = load_run(run_dir)
+        if model.predictor.n_points != sequence.n_points:
+            raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has "
+                              f"{sequence.n_points}")
+        warning = missing_points_warning(cfg, sequence) if args.model else None
+        if warning:
+            print(f"{run_dir}: {warning}", file=sys.stderr)
+        results.append(reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation,
+                                          frame_signs=args.frame_signs, depth_spread=args.depth_spread))
     out.parent.mkdir(parents=True, exist_ok=True)
-    save_reconstruction(out, result, args.tracks, run_dir)
-    error = result["reprojection_error"]
-    print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
-          f"(input units), {time.perf_counter() - started:.0f} s")
-    print(str(result["frame_signs_summary"]))
+    if len(results) == 1:
+        result = results[0]
+        save_reconstruction(out, result, args.tracks, run_dirs[0])
+        error = result["reprojection_error"]
+        print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
+              f"(input units), {time.perf_counter() - started:.0f} s")
+        print(str(result["frame_signs_summary"]))
+    else:
+        for run_dir, one in zip(run_dirs, results):
+            print(f"{run_dir}: {one['frame_signs_summary']}")
+        result = combined_export(results)
+        atomic.save_npz(out, **result, source=np.array(str(args.tracks)),
+                        sources=np.array([str(d) for d in run_dirs]))
+        print(f"wrote {out}: S {result['S'].shape}, the {result['ensemble_rule']} of {len(results)} runs' depths, "
+              f"{time.perf_counter() - started:.0f} s")
+        _print_combination(result)
     edges = sequence_edges(sequence)
     if args.csv:
         export.write_csv(args.csv, result["S"], result["mask"])
@@ -295,17 +321,23 @@ def _combine(args) -> None:
     result = combined_export([load_reconstruction(p) for p in args.reconstructions], args.rule)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.save_npz(out, **result, sources=np.array([str(p) for p in args.reconstructions]))
-    disagreement, members = result["disagreement"], result["members"]
-    mirrored = (result["member_signs"] < 0).mean(1)
     print(f"wrote {out}: S {result['S'].shape}, the {args.rule} of {len(args.reconstructions)} reconstructions' depths")
+    _print_combination(result)
+
+
+def _print_combination(result: dict) -> None:
+    import numpy as np
+
+    disagreement, members, n = result["disagreement"], result["members"], len(result["member_signs"])
+    mirrored = (result["member_signs"] < 0).mean(1)
     print("frames turned to the common sign, per input: " + ", ".join(f"{m:.1%}" for m in mirrored))
     finite = disagreement[np.isfinite(disagreement)]
     if finite.size:
         print(f"disagreement (the inputs' depth spread over the combined depth's, per frame): median "
               f"{np.median(finite):.3f}, worst {finite.max():.3f} at frame {int(np.nanargmax(disagreement))}")
-    if (members < len(args.reconstructions)).any():
-        print(f"warning: {int((members < len(args.reconstructions)).sum())} frame(s) combine fewer inputs (some input "
-              f"was not finite there); {int((members == 0).sum())} have none and stay NaN", file=sys.stderr)
+    if (members < n).any():
+        print(f"warning: {int((members < n).sum())} frame(s) combine fewer inputs (some input was not finite there); "
+              f"{int((members == 0).sum())} have none and stay NaN", file=sys.stderr)
 
 
 def _add_training_options(p, resume: bool = True) -> None:
@@ -336,7 +368,11 @@ def parser() -> argparse.ArgumentParser:
                        epilog=RECONSTRUCT_EPILOG)
     r.add_argument("tracks", help="the 2-D tracks (.npz, .csv, .json, .mat, .bvh; below)")
     r.add_argument("--out", required=True, help="the reconstruction .npz to write")
-    r.add_argument("--model", help="a trained run folder (config.json + model.pt or checkpoint.pt)")
+    r.add_argument("--model", nargs="+", help="a trained run folder (config.json + model.pt or checkpoint.pt); "
+                                              "several: their reconstructions combined (as nrsfm combine)")
+    r.add_argument("--seeds", type=int, nargs="+", help="without --model: train one model per seed (into "
+                                                        "<run-dir>/seed<N>) and combine their reconstructions "
+                                                        "(as nrsfm combine; docs/results.md, \"Combining the seeds\")")
     r.add_argument("--run-dir", help="where to train without --model (default: <out>_run beside --out)")
     r.add_argument("--steps", type=int, help="training steps (default: the config's)")
     r.add_argument("--max-seconds", type=float, help="stop training after this much time and use its checkpoint")

@@ -303,6 +303,34 @@ def test_reconstruct_trains_first_without_a_model(tmp_path):
     assert again.returncode == 2 and "not empty" in again.stderr  # the run it trained is kept
 
 
+def test_reconstruct_with_seeds_trains_one_model_each_and_combines_them(tmp_path):
+    from nrsfm_models.seed_ensemble import combined_export
+
+    out = tmp_path / "r.npz"
+    done = cli("reconstruct", "akhter_pickup", "--out", str(out), "--steps", "3", "--set", "width=32", "--set", "batch=4",
+               "--seeds", "0", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    runs = [tmp_path / "r_run" / f"seed{seed}" for seed in (0, 1)]
+    assert [json.loads((run / "config.json").read_text())["seed"] for run in runs] == [0, 1]
+    combined = load_reconstruction(out)
+    assert combined["member_signs"].shape == (2, combined["S"].shape[0]) and str(combined["ensemble_rule"]) == "mean"
+    assert "frames turned to the common sign" in done.stdout and "disagreement" in done.stdout
+    # the same as reconstructing each run and combining the two files
+    singles = []
+    for run in runs:
+        single = tmp_path / f"{run.name}.npz"
+        assert cli("reconstruct", "akhter_pickup", "--model", str(run), "--out", str(single)).returncode == 0
+        singles.append(load_reconstruction(single))
+    np.testing.assert_allclose(combined["S"], combined_export(singles)["S"])
+    again = cli("reconstruct", "akhter_pickup", "--model", *map(str, runs), "--out", str(tmp_path / "m.npz"))
+    assert again.returncode == 0, again.stderr
+    np.testing.assert_allclose(load_reconstruction(tmp_path / "m.npz")["S"], combined["S"])
+    refused = cli("reconstruct", "akhter_pickup", "--model", str(runs[0]), "--seeds", "2", "--out", str(out))
+    assert refused.returncode == 2 and "nothing to train" in refused.stderr
+    repeated = cli("reconstruct", "akhter_pickup", "--seeds", "3", "3", "--out", str(tmp_path / "x.npz"))
+    assert repeated.returncode == 2 and "must not repeat" in repeated.stderr
+
+
 def test_csv_and_json_tracks_with_missing_points(tmp_path):
     rng = np.random.default_rng(1)
     W = rng.normal(size=(6, 5, 2))
