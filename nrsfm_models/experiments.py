@@ -497,7 +497,8 @@ def replace_generated_block(text: str, block: str) -> str:
 
 
 def results_block(development: dict, signs: dict, depth: dict, missing: dict, report: dict, seeds: dict,
-                  ensembles: dict, ablation: dict, gpa: dict, minutes: float, workers: int, runs: dict) -> str:
+                  ensembles: dict, stability: dict, ablation: dict, gpa: dict, minutes: float, workers: int,
+                  runs: dict) -> str:
     return "\n".join([
         "## How the default configuration was chosen (development data only)", "", development["table"], "",
         "### The per-frame depth sign, chosen on the same runs", "", signs["table"], "",
@@ -507,6 +508,7 @@ def results_block(development: dict, signs: dict, depth: dict, missing: dict, re
         "### The depth's magnitude on the same runs", "", report["depth_table"], "",
         "### Choosing among seeds without ground truth", "", seeds["table"], "",
         "### Combining the seeds without ground truth", "", ensembles["table"], "",
+        "### On each sequence, the finalist whose seeds agree best", "", stability["table"], "",
         "## Ablation with seeds (paper Table 3 rows)", "", ablation["table"], "",
         "### The GPA layer at the report's budget", "", gpa["table"], "",
         f"This block took {minutes:.0f} min: `python -m nrsfm_models results --workers {workers}` on "
@@ -517,12 +519,13 @@ def results_block(development: dict, signs: dict, depth: dict, missing: dict, re
 def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     """Runs the protocol (protocol.py: development, the per-frame sign rule and the rule for the
     depth's magnitude chosen on its runs, the rule for missing points chosen on occluded development takes, the seeded report,
-    the choice among seeds checked on the development takes, the seeds combined), the
+    the choice among seeds checked on the development takes, the seeds combined, the finalist
+    whose seeds agree best on each sequence), the
     seeded ablation and the GPA row at the report's budget (its full-model runs are the
     report's), and replaces the generated block of ``results_md``; the analysis
     around it is kept. Finished runs in ``out_dir`` are reused (experiments.run). The unseen
     setting is its own command (``nrsfm unseen``, about 19 minutes more)."""
-    from . import protocol
+    from . import protocol, protocol_stability
 
     started = time.perf_counter()
     RUNS_SEEN.clear()
@@ -546,6 +549,8 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     report = protocol.report(str(out / "report"), workers)
     seeds = protocol.seed_selection(str(out / "development"), report, str(out / "report"), workers)
     ensembles = protocol.seed_ensembles(seeds["rows"])
+    stability = protocol_stability.stability_selection(str(out / "development"), development["finalists"], report,
+                                                       str(out / "report"), str(out / "report_finalists"), workers)
     if not ensembles["default_matches"]:
         print(f"warning: the development rule chose {ensembles['chosen']!r} to combine seeds, which `nrsfm combine`'s "
               "default does not match", flush=True)
@@ -555,6 +560,7 @@ def write_results(out_dir: str, results_md: Path, workers: int = 1) -> None:
     minutes = (time.perf_counter() - started) / 60
     text = results_md.read_text() if results_md.is_file() else "# Results\n"
     results_md.write_text(replace_generated_block(text, results_block(development, signs, depth, missing, report,
-                                                                      seeds, ensembles, ablation, gpa, minutes, workers,
+                                                                      seeds, ensembles, stability, ablation, gpa,
+                                                                      minutes, workers,
                                                                       dict(RUNS_SEEN))))
     print(json.dumps({"written": str(results_md), "minutes": minutes}))

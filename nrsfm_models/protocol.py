@@ -219,7 +219,7 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS, seeds=SE
     """Trains every candidate on every development take with seed 0, then the finalists (within
     SCREEN_BAND of the best) with every one of ``seeds``; returns ``table`` (markdown), ``scores``
     {candidate: seed-0 mean Akhter/Dai}, ``seed_scores`` {finalist: mean over seeds and takes},
-    ``chosen`` (the lowest of those) and ``defaults_match``."""
+    ``chosen`` (the lowest of those), ``defaults_match`` and ``finalists``."""
     from .experiments import run_all
 
     root = Path(out_dir)
@@ -269,7 +269,7 @@ def development(out_dir: str, workers: int = 1, steps: int = DEV_STEPS, seeds=SE
     lines += ["", f"Chosen by the rule: **{chosen}**. The TrainConfig defaults "
               + ("match it." if match else "do NOT match it: update config.TrainConfig.")]
     return {"table": "\n".join(lines), "scores": scores, "seed_scores": seed_scores, "chosen": chosen,
-            "defaults_match": match}
+            "defaults_match": match, "finalists": final}
 
 
 def default_sign_rule() -> str:
