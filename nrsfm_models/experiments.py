@@ -183,7 +183,8 @@ def _tally(jobs: list, results: list) -> list:
     for job, result in zip(jobs, results):
         folder = str(Path(job[3]).resolve())
         trained_before = RUNS_SEEN.get(folder, (0.0, False))[1]
-        RUNS_SEEN[folder] = (float(result.get("train_seconds") or 0.0), trained_before or not result.get("reused"))
+        seconds = result.get("train_seconds")  # None: a run saved before the field existed
+        RUNS_SEEN[folder] = (None if seconds is None else float(seconds), trained_before or not result.get("reused"))
     return results
 
 
@@ -191,11 +192,14 @@ def runs_cost(runs: dict, workers: int) -> str:
     """One sentence on the runs a block used: how many this invocation trained, and what all
     of them cost to train, summed and at ``workers`` at a time."""
     trained = sum(1 for _, now in runs.values() if now)
-    minutes = sum(seconds for seconds, _ in runs.values()) / 60
+    minutes = sum(seconds for seconds, _ in runs.values() if seconds is not None) / 60
+    untimed = sum(1 for seconds, _ in runs.values() if seconds is None)
     return (f"It used {len(runs)} runs, {trained} of them trained by this invocation and {len(runs) - trained} "
             f"read back; their own training times add up to {minutes:.0f} min, about {minutes / max(workers, 1):.0f} "
             f"min at {workers} at a time, which is what a run from nothing costs before evaluation (each time as "
-            "measured when its run trained, beside whatever else ran then).")
+            "measured when its run trained, beside whatever else ran then)"
+            + (f"; {untimed} of the runs recorded no training time and are not in that sum, so it is too low."
+               if untimed else "."))
 
 
 def run_all(jobs: list, workers: int, reuse: bool = False) -> list:

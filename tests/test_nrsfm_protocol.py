@@ -46,6 +46,8 @@ def test_the_documented_block_reports_the_rules_the_code_holds():
         assert f"Chosen by the rule: **{chosen}**." in block
     for take in protocol.DEV_TAKES:  # chosen on every development take the code names
         assert f" {take}: Akhter/Dai |" in block
+    for step in ("### Combining the seeds without ground truth", "### On each sequence, the finalist whose seeds agree best"):
+        assert step in block  # every step write_results runs
 
 
 def test_every_candidate_names_every_key_a_candidate_changes():

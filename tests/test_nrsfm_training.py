@@ -347,7 +347,10 @@ def test_run_all_tallies_what_each_run_cost_and_whether_it_was_trained_now(monke
     assert e.RUNS_SEEN == {str((tmp_path / "a").resolve()): (100.0, False), str((tmp_path / "b").resolve()): (200.0, True)}
     text = e.runs_cost(e.RUNS_SEEN, workers=2)
     assert "2 runs, 1 of them trained by this invocation and 1 read back" in text
-    assert "add up to 5 min, about 2 min at 2 at a time" in text  # 300 s in all
+    assert "add up to 5 min, about 2 min at 2 at a time" in text and "too low" not in text  # 300 s in all
+    e.RUNS_SEEN[str(tmp_path / "old")] = (None, False)  # a run saved before train_seconds existed
+    text = e.runs_cost(e.RUNS_SEEN, workers=2)
+    assert "add up to 5 min" in text and "1 of the runs recorded no training time" in text and "too low" in text
 
 
 def test_result_tables_are_well_formed_markdown():
