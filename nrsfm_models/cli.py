@@ -135,75 +135,115 @@ def _reconstruct(args) -> None:
 
     import numpy as np
 
-    from . import atomic, export
-    from .plots import sequence_edges
-    from .reconstruct import auto_window, missing_points_warning, reconstruct_tracks, save_reconstruction
+    from . import atomic
+    from .protocol_stability import FINALISTS, choose_by_agreement
+    from .reconstruct import save_reconstruction
     from .seed_ensemble import combined_export
-    from .training import load_run, load_sequence, train
+    from .training import load_sequence
 
     out = Path(args.out)
     if out.suffix != ".npz":
         raise ConfigError(f"--out must name an .npz file (got {out})")
+    _check_reconstruct_options(args)
     _set_threads(args)
     sequence = load_sequence(args.tracks)
     started = time.perf_counter()
     if args.model:
-        if args.config or args.set or args.steps or args.max_seconds or args.seeds:
-            raise ConfigError("--config, --set, --steps, --max-seconds and --seeds train a model; with --model there is "
-                              "nothing to train (give --model several run folders to combine them)")
-        run_dirs = [Path(m) for m in args.model]
+        groups = {None: [Path(m) for m in args.model]}
     else:
         base = Path(args.run_dir or out.with_name(out.stem + "_run"))
-        if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
-            raise ConfigError(f"--seeds must not repeat a seed (got {args.seeds})")
-        run_dirs = []
-        for seed in args.seeds or [None]:  # one run in the folder itself, or one per seed below it
-            run_dir = base if seed is None else base / f"seed{seed}"
-            cfg = load_config(args.config) if args.config else TrainConfig()  # the protocol's defaults (issue 13)
-            values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
-                      "out_dir": str(run_dir), **({"steps": args.steps} if args.steps else {}),
-                      **parse_overrides(args.set), **({} if seed is None else {"seed": seed})}
-            cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
-            print(f"training {cfg.steps} steps on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} "
-                  f"points), seed {cfg.seed}, into {run_dir}"
-                  + (f", at most {args.max_seconds:.0f} s" if args.max_seconds else ""), file=sys.stderr)
-            train(cfg, progress=not args.quiet, overwrite=args.overwrite, max_seconds=args.max_seconds)
-            run_dirs.append(run_dir)
-    results = []
-    for run_dir in run_dirs:
-        cfg, model = load_run(run_dir)
-        if model.predictor.n_points != sequence.n_points:
-            raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has "
-                              f"{sequence.n_points}")
-        warning = missing_points_warning(cfg, sequence) if args.model else None
-        if warning:
-            print(f"{run_dir}: {warning}", file=sys.stderr)
-        results.append(reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation,
-                                          frame_signs=args.frame_signs, depth_spread=args.depth_spread))
+        groups = {finalist: [_train_for_reconstruction(args, sequence, base if finalist is None else
+                                                       base / experiments._slug(finalist), seed, finalist)
+                             for seed in args.seeds or [None]]
+                  for finalist in (FINALISTS if args.finalists else [None])}
+    reconstructions = {name: [_reconstructed(args, sequence, d) for d in dirs] for name, dirs in groups.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    if len(results) == 1:
-        result = results[0]
-        save_reconstruction(out, result, args.tracks, run_dirs[0])
+    if len(groups) == 1 and len(groups[None]) == 1:
+        result = reconstructions[None][0]
+        save_reconstruction(out, result, args.tracks, groups[None][0])
         error = result["reprojection_error"]
         print(f"wrote {out}: S {result['S'].shape}, mean reprojection error {error[error == error].mean():.4g} "
               f"(input units), {time.perf_counter() - started:.0f} s")
         print(str(result["frame_signs_summary"]))
     else:
-        for run_dir, one in zip(run_dirs, results):
-            print(f"{run_dir}: {one['frame_signs_summary']}")
-        result = combined_export(results)
-        atomic.save_npz(out, **result, source=np.array(str(args.tracks)),
-                        sources=np.array([str(d) for d in run_dirs]))
-        print(f"wrote {out}: S {result['S'].shape}, the {result['ensemble_rule']} of {len(results)} runs' depths, "
-              f"{time.perf_counter() - started:.0f} s")
+        for name, dirs in groups.items():
+            for run_dir, one in zip(dirs, reconstructions[name]):
+                print(f"{run_dir}: {one['frame_signs_summary']}")
+        combinations = {name: combined_export(recs) for name, recs in reconstructions.items()}
+        chosen = choose_by_agreement(combinations)
+        if len(combinations) > 1:
+            for name, combination in combinations.items():
+                print(f"{name}: its seeds' disagreement {np.nanmean(combination['disagreement']):.3f} (mean over the "
+                      f"frames){'  <- chosen: the least' if name == chosen else ''}")
+        result = combinations[chosen]
+        extra = {} if chosen is None else {"finalist": np.array(chosen)}
+        atomic.save_npz(out, **result, **extra, source=np.array(str(args.tracks)),
+                        sources=np.array([str(d) for d in groups[chosen]]))
+        print(f"wrote {out}: S {result['S'].shape}, the {result['ensemble_rule']} of {len(groups[chosen])} runs' "
+              f"depths{'' if chosen is None else f' ({chosen})'}, {time.perf_counter() - started:.0f} s")
         _print_combination(result)
+    _write_views(args, sequence, result["S"], result["mask"])
+
+
+def _check_reconstruct_options(args) -> None:
+    if args.model and (args.config or args.set or args.steps or args.max_seconds or args.seeds or args.finalists):
+        raise ConfigError("--config, --set, --steps, --max-seconds, --seeds and --finalists train a model; with --model "
+                          "there is nothing to train (give --model several run folders to combine them)")
+    if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError(f"--seeds must not repeat a seed (got {args.seeds})")
+    if args.finalists and (args.config or not args.seeds or len(args.seeds) < 2):
+        raise ConfigError("--finalists trains each of the protocol's finalists with every seed of --seeds (give at "
+                          "least two) and keeps the one whose seeds agree best; it takes no --config")
+
+
+def _train_for_reconstruction(args, sequence, folder: Path, seed, finalist) -> Path:
+    """Trains one model for ``nrsfm reconstruct`` into ``folder`` (or ``folder/seed<N>``): the
+    TrainConfig defaults (the protocol's, issue 13) or --config, the finalist's keys, --steps,
+    --set, the seed."""
+    from .protocol import DEV_CANDIDATES
+    from .reconstruct import auto_window
+    from .training import train
+
+    run_dir = folder if seed is None else folder / f"seed{seed}"
+    cfg = load_config(args.config) if args.config else TrainConfig()
+    values = {"sequence": str(Path(args.tracks)) if Path(args.tracks).is_file() else args.tracks,
+              "out_dir": str(run_dir), **(DEV_CANDIDATES[finalist] if finalist else {}),
+              **({"steps": args.steps} if args.steps else {}), **parse_overrides(args.set),
+              **({} if seed is None else {"seed": seed})}
+    cfg = auto_window(config_from_dict(values, cfg), sequence.n_frames)
+    print(f"training {cfg.steps} steps on {sequence.name} ({sequence.n_frames} frames, {sequence.n_points} points), "
+          f"seed {cfg.seed}{f', {finalist}' if finalist else ''}, into {run_dir}"
+          + (f", at most {args.max_seconds:.0f} s" if args.max_seconds else ""), file=sys.stderr)
+    train(cfg, progress=not args.quiet, overwrite=args.overwrite, max_seconds=args.max_seconds)
+    return run_dir
+
+
+def _reconstructed(args, sequence, run_dir: Path) -> dict:
+    from .reconstruct import missing_points_warning, reconstruct_tracks
+    from .training import load_run
+
+    cfg, model = load_run(run_dir)
+    if model.predictor.n_points != sequence.n_points:
+        raise ConfigError(f"the model in {run_dir} takes {model.predictor.n_points} points; {args.tracks} has "
+                          f"{sequence.n_points}")
+    warning = missing_points_warning(cfg, sequence) if args.model else None
+    if warning:
+        print(f"{run_dir}: {warning}" if len(args.model) > 1 else warning, file=sys.stderr)
+    return reconstruct_tracks(model, sequence, cfg.window, dilation=cfg.dilation, frame_signs=args.frame_signs,
+                              depth_spread=args.depth_spread)
+
+
+def _write_views(args, sequence, S, mask) -> None:
+    from . import export
+    from .plots import sequence_edges
+
     edges = sequence_edges(sequence)
     if args.csv:
-        export.write_csv(args.csv, result["S"], result["mask"])
+        export.write_csv(args.csv, S, mask)
         print(f"wrote {args.csv}")
-    if args.png and export.write_png(args.png, result["S"], edges):
+    if args.png and export.write_png(args.png, S, edges):
         print(f"wrote {args.png}")
-    if args.animation and export.write_animation(args.animation, result["S"], edges):
+    if args.animation and export.write_animation(args.animation, S, edges):
         print(f"wrote {args.animation}")
 
 
@@ -373,6 +413,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--seeds", type=int, nargs="+", help="without --model: train one model per seed (into "
                                                         "<run-dir>/seed<N>) and combine their reconstructions "
                                                         "(as nrsfm combine; docs/results.md, \"Combining the seeds\")")
+    r.add_argument("--finalists", action="store_true",
+                   help="with --seeds: train each of the protocol's finalists (protocol_stability.FINALISTS) with "
+                        "every seed and keep the combination of the one whose seeds disagree least (docs/results.md, "
+                        "\"The finalist whose seeds agree best\"; twice the training)")
     r.add_argument("--run-dir", help="where to train without --model (default: <out>_run beside --out)")
     r.add_argument("--steps", type=int, help="training steps (default: the config's)")
     r.add_argument("--max-seconds", type=float, help="stop training after this much time and use its checkpoint")

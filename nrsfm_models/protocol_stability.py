@@ -26,6 +26,23 @@ from .protocol import (CHOSEN, DEV_CANDIDATES, EVALUATION, REPORT_STEPS, SEEDS, 
                        development_run_folder, lowest, mean_std, report_run_folder)
 
 
+# The finalists of the last `nrsfm results` run (docs/results.md), in candidate order: what
+# `nrsfm reconstruct --finalists` trains. A test checks that the generated block names them.
+FINALISTS = ("K = 5, beta 0.3", "K = 5, beta 0.1")
+
+
+def choose_by_agreement(combinations: dict) -> str:
+    """The key of ``combinations`` ({finalist: seed_ensemble.Combined or a dict with
+    "disagreement" per frame}) whose seeds disagree least (mean over the frames), ties to the
+    earlier key: the rule of this step, without ground truth."""
+    means = {name: float(np.nanmean(_disagreement(c))) for name, c in combinations.items()}
+    return lowest(means, combinations)
+
+
+def _disagreement(combination):
+    return combination["disagreement"] if isinstance(combination, dict) else combination.disagreement
+
+
 def finalist_report_folder(root: Path, candidate: str, sequence: str, seed: int) -> Path:
     """Where a finalist other than the default keeps its report run (the default's are the report's)."""
     from .experiments import _slug
@@ -74,14 +91,14 @@ def stability_selection(dev_dir: str, finalists: list, report: dict, report_dir:
                                           finalist_report_folder(finalists_dir, name, seq, s) for s in seeds])
                      for name in finalists}
     for per in rows.values():
-        per["chosen"] = lowest({name: per[name]["disagreement"] for name in finalists}, finalists)
+        per["chosen"] = choose_by_agreement({name: {"disagreement": per[name]["disagreement"]} for name in finalists})
     takes = [t for t in rows if t not in EVALUATION]
     by_rule = float(np.mean([mean_std(rows[t][rows[t]["chosen"]]["errors"])[0] for t in takes]))
     by_default = float(np.mean([mean_std(rows[t][CHOSEN]["errors"])[0] for t in takes]))
     adopted = by_rule <= by_default
     verdict = lambda ok: "yes" if ok else "no"  # noqa: E731
     head = " | ".join(f"{name}: seeds, combined, disagreement" for name in finalists)
-    lines = [f"Each finalist of the development rule ({', '.join(finalists)}) with seeds {', '.join(map(str, seeds))} "
+    lines = [f"Each finalist of the development rule ({'; '.join(finalists)}) with seeds {', '.join(map(str, seeds))} "
              "on every sequence; its seeds combined (seed_ensemble.py) and their disagreement (mean over the frames). "
              "On each sequence the finalist whose seeds disagree least is chosen (protocol_stability.py); no ground "
              "truth is used to choose. Akhter/Dai: the seeds' mean ± std, and their combination.", "",

@@ -48,6 +48,10 @@ def test_the_documented_block_reports_the_rules_the_code_holds():
         assert f" {take}: Akhter/Dai |" in block
     for step in ("### Combining the seeds without ground truth", "### On each sequence, the finalist whose seeds agree best"):
         assert step in block  # every step write_results runs
+    from nrsfm_models.protocol_stability import FINALISTS
+
+    assert f"Each finalist of the development rule ({'; '.join(FINALISTS)})" in block  # what --finalists trains
+    assert set(FINALISTS) <= set(protocol.DEV_CANDIDATES) and protocol.CHOSEN in FINALISTS
 
 
 def test_every_candidate_names_every_key_a_candidate_changes():

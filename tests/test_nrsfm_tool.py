@@ -331,6 +331,31 @@ def test_reconstruct_with_seeds_trains_one_model_each_and_combines_them(tmp_path
     assert repeated.returncode == 2 and "must not repeat" in repeated.stderr
 
 
+def test_reconstruct_with_finalists_keeps_the_one_whose_seeds_agree_best(tmp_path):
+    from nrsfm_models import experiments
+    from nrsfm_models.protocol import DEV_CANDIDATES
+    from nrsfm_models.protocol_stability import FINALISTS
+
+    out = tmp_path / "f.npz"
+    done = cli("reconstruct", "akhter_pickup", "--out", str(out), "--steps", "3", "--set", "width=32", "--set",
+               "batch=4", "--seeds", "0", "1", "--finalists", "--quiet")
+    assert done.returncode == 0, done.stderr
+    for finalist in FINALISTS:  # each finalist with each seed, its own keys under --set's
+        for seed in (0, 1):
+            config = json.loads((tmp_path / "f_run" / experiments._slug(finalist) / f"seed{seed}" / "config.json")
+                                .read_text())
+            assert config["beta"] == DEV_CANDIDATES[finalist]["beta"] and config["seed"] == seed
+            assert config["width"] == 32
+    printed = {name: float(line.split("disagreement ")[1].split()[0]) for name in FINALISTS
+               for line in done.stdout.splitlines() if line.startswith(f"{name}: its seeds' disagreement")}
+    chosen = str(load_reconstruction(out)["finalist"])
+    if len(set(printed.values())) == len(FINALISTS):  # printed to 3 decimals: equal ones tie below that
+        assert chosen == min(FINALISTS, key=printed.get)
+    assert f"{chosen}: its seeds' disagreement" in done.stdout and "<- chosen" in done.stdout
+    alone = cli("reconstruct", "akhter_pickup", "--out", str(tmp_path / "g.npz"), "--finalists", "--seeds", "0")
+    assert alone.returncode == 2 and "at least two" in alone.stderr
+
+
 def test_csv_and_json_tracks_with_missing_points(tmp_path):
     rng = np.random.default_rng(1)
     W = rng.normal(size=(6, 5, 2))
