@@ -19,7 +19,7 @@
   unseen   the paper's "all" and "unseen" rows (Table 2): Akhter leave-one-out, CMU 131_01 -> 131_02
   results  the accuracy protocol (protocol.py: the default configuration chosen on development
            data, then three seeds on the Akhter sequences against BMM and zero depth) and the
-           seeded ablation, written to docs/results.md (2.5-3 hours on 2 cores from nothing; finished
+           seeded ablation, written to docs/results.md (about 3.5 hours on 2 cores from nothing; finished
            runs in --out-dir are reused)
 
 Sequences (``--sequence``, ``--set sequence=...``) are files or bundled names: ``akhter_drink``
