@@ -5,7 +5,8 @@ Runs that differ only in their seed reconstruct the same frames differently, and
 are partly independent: on the development takes and the report the mean of three seeds' depths
 scores below the mean of the three seeds' own errors on every sequence (docs/results.md,
 "Combining the seeds"). Under orthography the observed x, y are every run's, so only the depth
-(camera frame, centred on each frame's visible centroid) is combined.
+(camera frame, centred on each frame's visible centroid) is combined, and the x, y of points
+a run did not observe (its own prediction there) are averaged.
 
 Depth is known only up to one sign per frame, and two runs may carry opposite signs: a whole run
 mirrored (the Akhter/Dai metric allows one global reflection, so nothing in a run fixes it), or
@@ -85,6 +86,15 @@ def combine(depths, mask, rule: str = DEFAULT_RULE) -> Combined:
     return Combined(depth=depth, signs=signs, members=members, disagreement=disagreement)
 
 
+def _unobserved_xy_averaged(shapes: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """x, y (F, P, 2) of the first of ``shapes`` (N, F, P, 3), with each unobserved point's x, y
+    (every run's own prediction there, unlike the observed ones) averaged over the runs."""
+    xy = shapes[0, ..., :2].copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a point no run predicted stays NaN
+        xy[~mask] = np.nanmean(shapes[:, ~mask, :2], 0)
+    return xy
+
 
 def combined_evaluation(results: list, rule: str = DEFAULT_RULE) -> dict:
     """The combination of evaluation.reconstruct_sequence results of the same sequence (each a
@@ -102,6 +112,8 @@ def combined_evaluation(results: list, rule: str = DEFAULT_RULE) -> dict:
     combined = combine(np.stack([r["pred"][..., 2].double().numpy() for r in results]), first["mask"].bool().numpy(), rule)
     pred = first["pred"].clone()
     pred[..., 2] = torch.from_numpy(combined.depth).to(pred.dtype)
+    shapes = np.stack([r["pred"].double().numpy() for r in results])
+    pred[..., :2] = torch.from_numpy(_unobserved_xy_averaged(shapes, first["mask"].bool().numpy())).to(pred.dtype)
     return {**first, "pred": pred, "ensemble": combined}
 
 
@@ -122,6 +134,7 @@ def combined_export(reconstructions: list, rule: str = DEFAULT_RULE) -> dict:
     combined = combine(np.stack([r["S"][..., 2] for r in reconstructions]), first["mask"], rule)
     S = first["S"].copy()
     S[..., 2] = combined.depth
+    S[..., :2] = _unobserved_xy_averaged(np.stack([r["S"] for r in reconstructions]), first["mask"].astype(bool))
     return {"S": S, "W": first["W"], "mask": first["mask"], "scale": first["scale"], "centroid": first["centroid"],
             "member_signs": combined.signs, "members": combined.members, "disagreement": combined.disagreement,
             "ensemble_rule": np.array(rule)}

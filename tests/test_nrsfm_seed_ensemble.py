@@ -74,6 +74,20 @@ def test_a_non_finite_frame_is_left_out_of_that_frame_only():
     assert np.isfinite(out.depth[:4]).all()
 
 
+def test_the_xy_of_unobserved_points_are_averaged_and_observed_ones_kept():
+    z, W = _depths(), np.random.default_rng(5).normal(size=(6, 5, 2))
+    mask = np.ones(z.shape, bool)
+    mask[2, 3] = False
+    runs = [_export(z, W), _export(z, W.copy())]
+    runs[1]["W"] = W
+    runs[1]["S"][2, 3, :2] += 1.0  # the second model predicts the hidden point elsewhere
+    for r in runs:
+        r["mask"] = mask
+    S = combined_export(runs)["S"]
+    np.testing.assert_allclose(S[2, 3, :2], W[2, 3] + 0.5)
+    np.testing.assert_array_equal(S[mask][:, :2], W[mask])
+
+
 def test_an_unobserved_point_decides_nothing_and_a_nan_there_drops_no_frame():
     z = _depths()
     mask = np.ones(z.shape, bool)
