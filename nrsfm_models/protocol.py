@@ -630,6 +630,20 @@ def seed_selection(dev_dir: str, report: dict, report_dir: str, workers: int = 1
     return {"table": "\n".join(lines), "adopted": adopted, "rows": rows}
 
 
+def runs_reconstructed(folders) -> tuple:
+    """(sequence, [reconstruct_sequence result per run]) of finished runs of one sequence, with
+    the evaluation's default rules: what the steps that combine seeds (6 and 7) start from."""
+    from .evaluation import reconstruct_sequence
+    from .training import load_run, load_sequence
+
+    recs, sequence = [], None
+    for folder in folders:
+        cfg, model = load_run(folder)
+        sequence = sequence or load_sequence(cfg.sequence)
+        recs.append(reconstruct_sequence(model, sequence, cfg.window, dilation=cfg.dilation))
+    return sequence, recs
+
+
 # How several seeds' runs of one sequence become one reconstruction (seed_ensemble.py). "one
 # seed" is no combination: its score is the mean of the seeds' own errors, what one run is
 # worth on average. Added in session 20, after the report's runs had been combined too
@@ -645,17 +659,12 @@ def seed_ensembles(rows: dict) -> dict:
     error over the development takes (ties to the earlier rule) is chosen; the report's rows
     show it beside BMM. Returns ``table``, ``chosen``, ``default_matches`` and ``rows``
     ({sequence: {rule: error}, plus "disagreement", "mirrored")."""
-    from .evaluation import reconstruct_sequence, score
+    from .evaluation import score
     from .seed_ensemble import DEFAULT_RULE, combined_evaluation
-    from .training import load_run, load_sequence
 
     out = {}
     for name, row in rows.items():
-        recs, sequence = [], None
-        for folder in row["folders"]:
-            cfg, model = load_run(folder)
-            sequence = sequence or load_sequence(cfg.sequence)
-            recs.append(reconstruct_sequence(model, sequence, cfg.window, dilation=cfg.dilation))
+        sequence, recs = runs_reconstructed(row["folders"])
         scores = {"one seed": mean_std(row["errors"])[0]}
         for rule, how in ENSEMBLE_RULES.items():
             if how is not None:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .protocol import (CHOSEN, DEV_CANDIDATES, EVALUATION, REPORT_STEPS, SEEDS, _pm, dev_sequences,
-                       development_run_folder, lowest, mean_std, report_run_folder)
+                       development_run_folder, lowest, mean_std, report_run_folder, runs_reconstructed)
 
 
 # The finalists of the last `nrsfm results` run (docs/results.md), in candidate order: what
@@ -53,15 +53,10 @@ def finalist_report_folder(root: Path, candidate: str, sequence: str, seed: int)
 def _seeds_scored(folders) -> dict:
     """The runs in ``folders`` (one sequence, one configuration, one seed each) scored one by one
     and combined: ``errors`` per seed, ``combined`` error, ``disagreement`` (mean over frames)."""
-    from .evaluation import reconstruct_sequence, score
+    from .evaluation import score
     from .seed_ensemble import combined_evaluation
-    from .training import load_run, load_sequence
 
-    recs, sequence = [], None
-    for folder in folders:
-        cfg, model = load_run(folder)
-        sequence = sequence or load_sequence(cfg.sequence)
-        recs.append(reconstruct_sequence(model, sequence, cfg.window, dilation=cfg.dilation))
+    sequence, recs = runs_reconstructed(folders)
     combined = combined_evaluation(recs)
     return {"errors": [score(r, sequence)["akhter_error"] for r in recs],
             "combined": score(combined, sequence)["akhter_error"],
