@@ -371,10 +371,10 @@ def _print_combination(result: dict) -> None:
     disagreement, members, n = result["disagreement"], result["members"], len(result["member_signs"])
     mirrored = (result["member_signs"] < 0).mean(1)
     print("frames turned to the common sign, per input: " + ", ".join(f"{m:.1%}" for m in mirrored))
-    finite = disagreement[np.isfinite(disagreement)]
-    if finite.size:
+    defined = disagreement[~np.isnan(disagreement)]  # inf stays: runs spread about a zero combined depth
+    if defined.size:
         print(f"disagreement (the inputs' depth spread over the combined depth's, per frame): median "
-              f"{np.median(finite):.3f}, worst {finite.max():.3f} at frame {int(np.nanargmax(disagreement))}")
+              f"{np.median(defined):.3f}, worst {defined.max():.3f} at frame {int(np.nanargmax(disagreement))}")
     if (members < n).any():
         print(f"warning: {int((members < n).sum())} frame(s) combine fewer inputs (some input was not finite there); "
               f"{int((members == 0).sum())} have none and stay NaN", file=sys.stderr)

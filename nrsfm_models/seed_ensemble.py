@@ -19,8 +19,9 @@ the others and flatten the result toward zero depth.
 A run whose frame is not finite (a diverged run, a frame it could not reconstruct) is left out
 of that frame only; a frame no run reconstructed stays NaN. ``disagreement`` (F,) measures the
 runs' spread around the combined depth, relative to its size: the RMS over the runs and the
-observed points of (run - combined), over the RMS of the combined depth. It is high where the
-runs tell different stories, which is where no single run can be trusted either.
+observed points of (run - combined), over the RMS of the combined depth (0 where every run
+puts the frame at zero depth, inf where the runs spread about a combined depth of zero). It is
+high where the runs tell different stories, which is where no single run can be trusted either.
 """
 from __future__ import annotations
 
@@ -82,7 +83,10 @@ def combine(depths, mask, rule: str = DEFAULT_RULE) -> Combined:
         depth = np.nanmean(aligned, 0) if rule == "mean" else np.nanmedian(aligned, 0)
         spread = np.sqrt(np.nanmean(np.where(m, (aligned - depth) ** 2, np.nan), axis=(0, 2)))
         size = np.sqrt(np.nanmean(np.where(m, depth ** 2, np.nan), axis=1))
-        disagreement = np.where(members >= 2, spread / size, np.nan)
+        # a frame every run puts at zero depth (flat, or a degenerate fit) agrees exactly: 0, not 0/0;
+        # spread about a zero combination is unbounded relative to it: inf, not a silent NaN
+        relative = np.where(size > 0, spread / np.where(size > 0, size, 1.0), np.where(spread > 0, np.inf, 0.0))
+        disagreement = np.where(members >= 2, relative, np.nan)
     return Combined(depth=depth, signs=signs, members=members, disagreement=disagreement)
 
 

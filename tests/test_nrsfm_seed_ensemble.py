@@ -26,6 +26,20 @@ def test_identical_runs_combine_to_themselves_with_no_disagreement():
     np.testing.assert_allclose(out.disagreement, 0.0, atol=1e-12)
 
 
+def test_a_frame_at_zero_depth_in_every_run_agrees_and_a_spread_about_zero_is_unbounded():
+    z = _depths()
+    z[2] = 0.0
+    out = combine(np.stack([z, z, z]), np.ones(z.shape, bool))
+    assert out.disagreement[2] == 0.0 and np.isfinite(out.disagreement).all()
+    opposite = z.copy()
+    opposite[4] = [1.0, -1.0, 0.0, 0.0, 0.0]
+    other = opposite.copy()
+    other[4] = [-1.0, 1.0, 0.0, 0.0, 0.0]
+    # the two tie on frame 4 (their consensus there is zero), so neither is turned and their mean is zero
+    out = combine(np.stack([opposite, other]), np.ones(z.shape, bool), rule="mean")
+    assert (out.depth[4] == 0.0).all() and out.disagreement[4] == np.inf
+
+
 def test_a_mirrored_run_is_turned_before_averaging_not_cancelled():
     z = _depths()
     noisy = [z + 0.01 * _depths(seed=i) for i in (1, 2)]
