@@ -51,7 +51,6 @@ changes as it trains, so they rarely hit the cache.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import warnings
 from collections import OrderedDict
@@ -60,7 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .arrays import as_tensor
+from .arrays import as_tensor, fingerprint
 from .stitching import centred_depth
 
 MARGIN = 0.0  # chosen on the development takes: protocol.SIGN_MARGINS, docs/results.md
@@ -100,10 +99,6 @@ class ReferenceSigns:
 _cache: "OrderedDict[str, tuple]" = OrderedDict()
 
 
-def _fingerprint(tracks: np.ndarray) -> str:
-    return hashlib.sha1(np.ascontiguousarray(tracks, dtype=np.float64).tobytes()).hexdigest() + str(tracks.shape)
-
-
 def reference_shapes(tracks: np.ndarray):
     """BMM's camera-frame shapes (F, P, 3) of complete (F, P, 2) tracks, with its K and
     convergence flag, or None where BMM cannot give one (too few frames or points, a single
@@ -114,7 +109,7 @@ def reference_shapes(tracks: np.ndarray):
     from .errors import ConfigError
 
     tracks = np.asarray(tracks, dtype=np.float64)
-    key = _fingerprint(tracks)
+    key = fingerprint(np.asarray(tracks, dtype=np.float64))
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]

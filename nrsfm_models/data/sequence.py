@@ -1,13 +1,13 @@
 """One observed sequence: 2-D tracks, optional 3-D ground truth and visibility, points as rows."""
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 
 
+from ..arrays import fingerprint
 from ..errors import UserError
 
 
@@ -93,11 +93,7 @@ class Sequence:
         """A digest of what training sees (W and mask, after the checks above): a run records
         the one it trained on, so that a changed file or loader is never mistaken for the same
         data (experiments.finished_run)."""
-        digest = hashlib.sha256()
-        for array in (self.W.astype(np.float64), self.mask.astype(np.bool_)):
-            digest.update(str(array.shape).encode())
-            digest.update(np.ascontiguousarray(array).tobytes())
-        return digest.hexdigest()
+        return fingerprint(self.W.astype(np.float64), self.mask.astype(np.bool_))
 
 
 CHECKED_ARRAYS = ("W", "mask", "S", "cameras")
