@@ -243,3 +243,20 @@ def test_world_frame_truth_in_extras_gets_the_same_checks(key):
     assert seq.extras["fps"] == 30 and seq.extras["units"] == "mm" and seq.extras[key] is not spoiled
     changed = dataclasses.replace(seq, extras={**seq.extras, key: truth + 1})
     np.testing.assert_array_equal(changed.extras[key], truth + 1)
+
+
+def test_the_tracks_fingerprint_keeps_the_scheme_saved_runs_recorded():
+    # saved runs are recognised by this digest (experiments.finished_run): a change of scheme
+    # would retrain every run of `nrsfm results`
+    import hashlib
+
+    from nrsfm_models.data import Sequence
+
+    W = np.arange(24, dtype=np.float32).reshape(3, 4, 2)
+    mask = np.ones((3, 4), bool)
+    mask[1, 2] = False
+    expected = hashlib.sha256()
+    for array in (W.astype(np.float64), mask):
+        expected.update(str(array.shape).encode())
+        expected.update(array.tobytes())
+    assert Sequence("s", W, mask).tracks_fingerprint() == expected.hexdigest()
