@@ -79,3 +79,21 @@ def test_with_one_finalist_nothing_is_trained_and_it_is_always_chosen(monkeypatc
                                                     str(tmp_path / "report"), str(tmp_path / "report_finalists"))
     assert trained == [] and {per["chosen"] for per in result["rows"].values()} == {protocol.CHOSEN}
     assert result["adopted"]  # the rule is the default then, and scores what it scores
+
+
+def test_seeds_are_scored_one_by_one_and_combined_from_their_real_runs(tmp_path):
+    # the fakes above stand in for this: real (tiny) runs, scored as the report scores them
+    from nrsfm_models.evaluation import score
+    from nrsfm_models.seed_ensemble import combined_evaluation
+
+    folders = [tmp_path / f"seed{seed}" for seed in range(2)]
+    for seed, folder in enumerate(folders):
+        experiments.run(dict(batch=4, width=32, log_every=100, plots=False, seed=seed), "akhter_pickup", 5, folder,
+                        progress=False)
+    scored = protocol_stability._seeds_scored(folders)
+    sequence, recs = protocol.runs_reconstructed(folders)
+    assert scored["errors"] == [score(r, sequence)["akhter_error"] for r in recs]
+    assert scored["errors"][0] != scored["errors"][1]  # two seeds, two runs
+    combined = combined_evaluation(recs)
+    assert scored["combined"] == score(combined, sequence)["akhter_error"]
+    assert 0 < scored["disagreement"] < float("inf")
