@@ -109,7 +109,7 @@ def reference_shapes(tracks: np.ndarray):
     from .errors import ConfigError
 
     tracks = np.asarray(tracks, dtype=np.float64)
-    key = fingerprint(np.asarray(tracks, dtype=np.float64))
+    key = fingerprint(tracks)
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]

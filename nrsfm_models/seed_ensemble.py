@@ -85,7 +85,7 @@ def combine(depths, mask, rule: str = DEFAULT_RULE) -> Combined:
         size = np.sqrt(np.nanmean(np.where(m, depth ** 2, np.nan), axis=1))
         # a frame every run puts at zero depth (flat, or a degenerate fit) agrees exactly: 0, not 0/0;
         # spread about a zero combination is unbounded relative to it: inf, not a silent NaN
-        relative = np.where(size > 0, spread / np.where(size > 0, size, 1.0), np.where(spread > 0, np.inf, 0.0))
+        relative = np.where((size == 0) & (spread == 0), 0.0, spread / size)
         disagreement = np.where(members >= 2, relative, np.nan)
     return Combined(depth=depth, signs=signs, members=members, disagreement=disagreement)
 
