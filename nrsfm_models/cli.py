@@ -170,7 +170,7 @@ def _reconstruct(args) -> None:
             for run_dir, one in zip(dirs, reconstructions[name]):
                 print(f"{run_dir}: {one['frame_signs_summary']}")
         combinations = {name: combined_export(recs) for name, recs in reconstructions.items()}
-        chosen = choose_by_agreement(combinations)
+        chosen = choose_by_agreement({name: c["disagreement"] for name, c in combinations.items()})
         if len(combinations) > 1:
             for name, combination in combinations.items():
                 print(f"{name}: its seeds' disagreement {np.nanmean(combination['disagreement']):.3f} (mean over the "

@@ -31,16 +31,12 @@ from .protocol import (CHOSEN, DEV_CANDIDATES, EVALUATION, REPORT_STEPS, SEEDS, 
 FINALISTS = ("K = 5, beta 0.3", "K = 5, beta 0.1")
 
 
-def choose_by_agreement(combinations: dict) -> str:
-    """The key of ``combinations`` ({finalist: seed_ensemble.Combined or a dict with
-    "disagreement" per frame}) whose seeds disagree least (mean over the frames), ties to the
-    earlier key: the rule of this step, without ground truth."""
-    means = {name: float(np.nanmean(_disagreement(c))) for name, c in combinations.items()}
-    return lowest(means, combinations)
-
-
-def _disagreement(combination):
-    return combination["disagreement"] if isinstance(combination, dict) else combination.disagreement
+def choose_by_agreement(disagreements: dict) -> str:
+    """The key of ``disagreements`` ({finalist: its seeds' disagreement per frame, or already
+    its mean over the frames}) whose seeds disagree least, ties to the earlier key: the rule of
+    this step, without ground truth."""
+    means = {name: float(np.nanmean(d)) for name, d in disagreements.items()}
+    return lowest(means, disagreements)
 
 
 def finalist_report_folder(root: Path, candidate: str, sequence: str, seed: int) -> Path:
@@ -86,7 +82,7 @@ def stability_selection(dev_dir: str, finalists: list, report: dict, report_dir:
                                           finalist_report_folder(finalists_dir, name, seq, s) for s in seeds])
                      for name in finalists}
     for per in rows.values():
-        per["chosen"] = choose_by_agreement({name: {"disagreement": per[name]["disagreement"]} for name in finalists})
+        per["chosen"] = choose_by_agreement({name: per[name]["disagreement"] for name in finalists})
     takes = [t for t in rows if t not in EVALUATION]
     by_rule = float(np.mean([mean_std(rows[t][rows[t]["chosen"]]["errors"])[0] for t in takes]))
     by_default = float(np.mean([mean_std(rows[t][CHOSEN]["errors"])[0] for t in takes]))
