@@ -113,11 +113,11 @@ def combined_evaluation(results: list, rule: str = DEFAULT_RULE) -> dict:
         if other["pred"].shape != first["pred"].shape or not torch.equal(other["W"], first["W"]):
             raise EnsembleError("reconstructions of different tracks cannot be combined (their normalised 2-D "
                                 "observations differ)")
-    combined = combine(np.stack([r["pred"][..., 2].double().numpy() for r in results]), first["mask"].bool().numpy(), rule)
+    shapes, mask = np.stack([r["pred"].double().numpy() for r in results]), first["mask"].bool().numpy()
+    combined = combine(shapes[..., 2], mask, rule)
     pred = first["pred"].clone()
     pred[..., 2] = torch.from_numpy(combined.depth).to(pred.dtype)
-    shapes = np.stack([r["pred"].double().numpy() for r in results])
-    pred[..., :2] = torch.from_numpy(_unobserved_xy_averaged(shapes, first["mask"].bool().numpy())).to(pred.dtype)
+    pred[..., :2] = torch.from_numpy(_unobserved_xy_averaged(shapes, mask)).to(pred.dtype)
     return {**first, "pred": pred, "ensemble": combined}
 
 
@@ -135,10 +135,11 @@ def combined_export(reconstructions: list, rule: str = DEFAULT_RULE) -> dict:
         if not same:
             raise EnsembleError(f"reconstruction {i + 1} is not of the same tracks as the first (its W or mask differ): "
                                 "only reconstructions of one sequence can be combined")
-    combined = combine(np.stack([r["S"][..., 2] for r in reconstructions]), first["mask"], rule)
+    shapes = np.stack([r["S"] for r in reconstructions])
+    combined = combine(shapes[..., 2], first["mask"], rule)
     S = first["S"].copy()
     S[..., 2] = combined.depth
-    S[..., :2] = _unobserved_xy_averaged(np.stack([r["S"] for r in reconstructions]), first["mask"].astype(bool))
+    S[..., :2] = _unobserved_xy_averaged(shapes, first["mask"].astype(bool))
     return {"S": S, "W": first["W"], "mask": first["mask"], "scale": first["scale"], "centroid": first["centroid"],
             "member_signs": combined.signs, "members": combined.members, "disagreement": combined.disagreement,
             "ensemble_rule": np.array(rule)}
