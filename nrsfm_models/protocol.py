@@ -182,9 +182,11 @@ def defaults_overrides() -> dict:
 
 
 def lowest(scores: dict, names) -> str:
-    """Every choice of the protocol: the name with the lowest score; ties go to the earlier name."""
+    """Every choice of the protocol: the name with the lowest score; ties go to the earlier name.
+    A NaN score (a diverged run, nothing to measure) ranks last: compared as it is, it would win
+    whenever it came first."""
     order = list(names)
-    return min(order, key=lambda name: (scores[name], order.index(name)))
+    return min(order, key=lambda name: (math.isnan(scores[name]), scores[name], order.index(name)))
 
 
 def finalists(scores: dict, band: float = SCREEN_BAND) -> list:

@@ -18,6 +18,7 @@ per finalist and seed on each sequence (six with two finalists and three seeds).
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +35,11 @@ FINALISTS = ("K = 5, beta 0.3", "K = 5, beta 0.1")
 def choose_by_agreement(disagreements: dict) -> str:
     """The key of ``disagreements`` ({finalist: its seeds' disagreement per frame, or already
     its mean over the frames}) whose seeds disagree least, ties to the earlier key: the rule of
-    this step, without ground truth."""
-    means = {name: float(np.nanmean(d)) for name, d in disagreements.items()}
+    this step, without ground truth. A finalist with no defined disagreement (no frame that two
+    of its runs reconstructed) ranks last (protocol.lowest)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the mean of an all-NaN disagreement: NaN, ranked last
+        means = {name: float(np.nanmean(d)) for name, d in disagreements.items()}
     return lowest(means, disagreements)
 
 

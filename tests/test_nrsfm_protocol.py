@@ -25,6 +25,9 @@ def test_the_rule_takes_the_lowest_mean_and_ties_go_to_the_earlier_candidate():
     assert protocol.lowest(scores, names) == names[2]
     scores[names[3]] = 0.4
     assert protocol.lowest(scores, names) == names[2]
+    scores[names[0]] = float("nan")  # a diverged candidate first in line still loses to every measured one
+    assert protocol.lowest(scores, names) == names[2]
+    assert protocol.lowest({n: float("nan") for n in names}, names) == names[0]
 
 
 def test_the_defaults_are_the_candidate_the_rule_chose():

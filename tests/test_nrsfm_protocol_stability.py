@@ -97,3 +97,12 @@ def test_seeds_are_scored_one_by_one_and_combined_from_their_real_runs(tmp_path)
     combined = combined_evaluation(recs)
     assert scored["combined"] == score(combined, sequence)["akhter_error"]
     assert 0 < scored["disagreement"] < float("inf")
+
+
+def test_a_finalist_with_no_defined_disagreement_never_wins_by_coming_first():
+    import numpy as np
+
+    nan = np.full(4, np.nan)
+    assert protocol_stability.choose_by_agreement({"diverged": nan, "ok": np.array([0.3, 0.5, np.nan, 0.4])}) == "ok"
+    assert protocol_stability.choose_by_agreement({"a": 0.2, "b": 0.1}) == "b"
+    assert protocol_stability.choose_by_agreement({"a": nan, "b": nan}) == "a"  # nothing to go on: the earlier
