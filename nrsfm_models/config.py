@@ -54,6 +54,7 @@ class TrainConfig:
     use_nuclear: bool = True
     nuclear_scale_free: bool = True  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
     mean_loss_weight: float = 0.0
+    temporal_weight: float = 0.0  # weight of the depth's roughness over a window's frames (losses.py)
     use_canonicalization: bool = False
     # model
     use_gpa: bool = True
@@ -96,6 +97,7 @@ FIELD_HELP = {
     "device": "cpu, cuda or auto", "alpha": "weight of the reprojection term", "beta": "weight of the nuclear term",
     "use_nuclear": "use the nuclear-norm term", "nuclear_scale_free": "nuclear norm / Frobenius norm (else / F)",
     "mean_loss_weight": "weight of the paper's mean-shape loss (0: off)",
+    "temporal_weight": "weight of the depth's frame-to-frame roughness in each window (0: off)",
     "use_canonicalization": "C3DPO's canonicalisation loss", "use_gpa": "the GPA layer in training",
     "use_context": "the context (sequence) layer", "all_one_series": "context layer with an all-one series vector",
     "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
@@ -129,7 +131,8 @@ def _check(cfg, name: str):
         return None if _is_number(v) and 0 <= v < 1 else f"hide_points must be a probability in [0, 1) (got {v!r})"
     if name in ("lr", "lr_gamma"):
         return None if _is_number(v) and v > 0 else f"{name} must be a number > 0 (got {v!r})"
-    if name in ("augment_inplane", "weight_decay", "alpha", "beta", "mean_loss_weight", "checkpoint_seconds"):
+    if name in ("augment_inplane", "weight_decay", "alpha", "beta", "mean_loss_weight", "temporal_weight",
+                "checkpoint_seconds"):
         return None if _is_number(v) and v >= 0 else f"{name} must be a number >= 0 (got {v!r})"
     if name in ("use_nuclear", "nuclear_scale_free", "use_canonicalization", "use_gpa", "use_context",
                 "all_one_series", "plots"):
@@ -163,7 +166,7 @@ def help_text() -> str:
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 # Keys added after run folders had been saved, with the value every run saved before them used.
 # A saved run's config.json lacks them, and must not pick up today's default instead.
-ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten"}
+ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten", "temporal_weight": 0.0}
 
 
 def saved_run_values(values: dict) -> dict:

@@ -42,10 +42,30 @@ def mean_shape_loss(shape: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).abs().sum(-1).mean()
 
 
+def depth_roughness(camera_shape: torch.Tensor) -> torch.Tensor:
+    """How far each window's depth moves between consecutive frames, relative to its size:
+    mean_f,p (z_f+1,p - z_f,p)^2 / mean_f,p z_f,p^2 (depth centred per frame, because an
+    orthographic camera leaves each frame's depth offset open), averaged over windows.
+
+    Why: x, y are the tracks', so the one thing a frame can get wrong on its own is its depth,
+    and the common way to get it wrong is a mirrored frame (z -> -z), which costs about
+    8 / (F - 1) here and nothing in the reprojection term; smooth motion (a camera turning
+    theta per frame) costs about theta^2. Divided by the depth's size so that, like the
+    scale-free nuclear term, it cannot be lowered by flattening the shapes."""
+    z = camera_shape[..., 2]
+    z = z - z.mean(-1, keepdim=True)
+    if z.shape[-2] < 2:
+        return z.new_zeros(())
+    motion = (z[..., 1:, :] - z[..., :-1, :]).pow(2).mean((-2, -1))
+    return (motion / z.pow(2).mean((-2, -1)).clamp(min=1e-12)).mean()
+
+
 def nrsfm_loss(out: dict, W: torch.Tensor, mask: torch.Tensor, alpha: float = 9.0, beta: float = 0.1,
-               use_nuclear: bool = True, mean_loss_weight: float = 0.0, nuclear_scale_free: bool = False) -> dict:
+               use_nuclear: bool = True, mean_loss_weight: float = 0.0, nuclear_scale_free: bool = False,
+               temporal_weight: float = 0.0) -> dict:
     """alpha * reprojection + beta * nuclear norm (of the GPA-aligned shapes when the GPA layer
-    ran, else of the unaligned ones, as in the paper's "w/o GPA" row) [+ the mean-shape loss]."""
+    ran, else of the unaligned ones, as in the paper's "w/o GPA" row) [+ the mean-shape loss]
+    [+ temporal_weight * the depth's roughness over each window's frames]."""
     terms = {"reprojection": reprojection_error(W, mask, out["camera_shape"])}
     terms["loss"] = alpha * terms["reprojection"]
     if use_nuclear:
@@ -54,6 +74,9 @@ def nrsfm_loss(out: dict, W: torch.Tensor, mask: torch.Tensor, alpha: float = 9.
     if mean_loss_weight:
         terms["mean_shape"] = mean_shape_loss(out["shape"], mask)
         terms["loss"] = terms["loss"] + mean_loss_weight * terms["mean_shape"]
+    if temporal_weight:
+        terms["temporal"] = depth_roughness(out["camera_shape"])
+        terms["loss"] = terms["loss"] + temporal_weight * terms["temporal"]
     if "canonicalization" in out:  # C3DPO weighs it 1, like the reprojection term
         terms["canonicalization"] = out["canonicalization"]
         terms["loss"] = terms["loss"] + terms["canonicalization"]

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 
-LOSS_TERMS = ("loss", "reprojection", "nuclear", "canonicalization", "mean_shape")
+LOSS_TERMS = ("loss", "reprojection", "nuclear", "canonicalization", "mean_shape", "temporal")
 
 
 def have_matplotlib() -> bool:

@@ -32,7 +32,8 @@ from .models.canonical import random_rotations
 from .progress import ProgressBar
 from .stopping import StopSignals
 
-LOG_COLUMNS = ("step", "loss", "reprojection", "nuclear", "canonicalization", "mean_shape", "lr", "seconds")
+LOG_COLUMNS = ("step", "loss", "reprojection", "nuclear", "canonicalization", "mean_shape", "temporal", "lr",
+               "seconds")
 # What a run writes (besides *.png): --overwrite removes exactly these, and nothing else.
 RESUME_FREE = frozenset({"log_every", "checkpoint_every", "checkpoint_seconds", "plots", "eval_every", "extras"})
 RUN_FILES = ("config.json", "log.csv", "eval.csv", "checkpoint.pt", "model.pt", "metrics.json", "eval_metrics.json")
@@ -128,7 +129,7 @@ def optimisation_step(net, optimizer, cfg: TrainConfig, W: torch.Tensor, mask: t
     """One step of training on a batch: the loss terms (tensors) after the optimiser's update."""
     try:
         terms = nrsfm_loss(net(W, mask, canonical_rotations=rotations), W, mask, cfg.alpha, cfg.beta,
-                           cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free)
+                           cfg.use_nuclear, cfg.mean_loss_weight, cfg.nuclear_scale_free, cfg.temporal_weight)
     except torch.linalg.LinAlgError as exc:  # the nuclear norm's SVD meets non-finite shapes
         raise FloatingPointError(f"training diverged: non-finite shapes at step {step} ({exc})") from exc
     optimizer.zero_grad(set_to_none=True)
@@ -332,7 +333,12 @@ def _summary(per_sequence: dict) -> dict:
 
 
 def _append_row(path: Path, columns, row: dict) -> None:
+    """A row under the file's own header where it has one: a run resumed from a log written
+    before a column was added keeps that log's columns instead of misaligning its rows."""
     new = not path.is_file() or path.stat().st_size == 0
+    if not new:
+        with path.open(newline="") as f:
+            columns = next(csv.reader(f), None) or columns
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(columns), restval="nan", extrasaction="ignore")
         if new:

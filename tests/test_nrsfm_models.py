@@ -4,7 +4,7 @@ import json
 import pytest
 import torch
 
-from nrsfm_models.losses import nrsfm_loss, nuclear_norm
+from nrsfm_models.losses import depth_roughness, nrsfm_loss, nuclear_norm
 from nrsfm_models.models import C3DPOPredictor, ContextLayer, NRSfMNet, Tno
 from nrsfm_models.resources import bundled_path
 from nrsfm_models.training import TrainConfig, load_model, train
@@ -122,6 +122,43 @@ def test_pseudo_huber_matches_c3dpo_formula():
     d2 = torch.tensor([0.0, 1e-4, 1.0])
     expected = 0.01 * (torch.sqrt(1 + d2 / 1e-4 + 1e-4) - 1)
     torch.testing.assert_close(pseudo_huber(d2), expected)
+
+
+def _turning_camera(frames: int, per_frame: float) -> torch.Tensor:
+    """One rigid shape seen by a camera turning ``per_frame`` radians about y each frame."""
+    S = torch.randn(1, 1, 12, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    th = torch.arange(frames, dtype=torch.float64) * per_frame
+    R = torch.zeros(frames, 3, 3, dtype=torch.float64)
+    R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = th.cos(), th.sin(), 1, -th.sin(), th.cos()
+    return S.expand(1, frames, 12, 3) @ R.mT
+
+
+def test_depth_roughness_is_small_for_smooth_motion_and_large_for_a_mirrored_frame():
+    smooth = _turning_camera(32, 0.02)
+    mirrored = smooth.clone()
+    mirrored[0, 10, :, 2] *= -1
+    assert depth_roughness(smooth) < 1e-3
+    assert depth_roughness(mirrored) > 0.1  # about 8 / (F - 1) of the depth's mean square
+    torch.testing.assert_close(depth_roughness(3 * smooth), depth_roughness(smooth))  # flattening gains nothing
+    shifted = smooth.clone()
+    shifted[0, 5:, :, 2] += 7.0  # an orthographic camera leaves each frame's depth offset open
+    torch.testing.assert_close(depth_roughness(shifted), depth_roughness(smooth))
+    assert depth_roughness(smooth[:, :1]) == 0  # one frame: nothing to compare
+
+
+def test_depth_roughness_gradients_in_float64():
+    X = _turning_camera(6, 0.3).clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(depth_roughness, (X,))
+    assert torch.autograd.gradgradcheck(depth_roughness, (X,))
+
+
+def test_the_temporal_term_enters_the_loss_only_when_weighted():
+    net = NRSfMNet(11, width=32)
+    W, mask = torch.randn(2, 8, 11, 2), torch.ones(2, 8, 11)
+    out = net(W, mask)
+    plain, weighted = nrsfm_loss(out, W, mask), nrsfm_loss(out, W, mask, temporal_weight=2.0)
+    assert "temporal" not in plain
+    torch.testing.assert_close(weighted["loss"], plain["loss"] + 2.0 * depth_roughness(out["camera_shape"]))
 
 
 def test_scale_free_nuclear_norm_ignores_size_and_is_one_at_rank_one():

@@ -65,6 +65,7 @@ def test_a_saved_run_keeps_the_value_of_keys_newer_than_it(tmp_path, monkeypatch
     assert config.ADDED_LATER["dilation"] == 1
     assert config.ADDED_LATER["hide_points"] == 0.0  # every run before it hid nothing
     assert config.ADDED_LATER["linear_backend"] == "aten"  # every run before it multiplied in torch's BLAS
+    assert config.ADDED_LATER["temporal_weight"] == 0.0  # every run before it had no temporal term
     monkeypatch.setattr(config, "ADDED_LATER", {"dilation": 2})
     old = {k: v for k, v in asdict(TrainConfig()).items() if k != "dilation"}
     (tmp_path / "config.json").write_text(json.dumps(old))
@@ -124,6 +125,25 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path, linear_backend):
         train(replace(split, lr=0.5), progress=False, resume=True)
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         train(replace(cfg, out_dir=str(tmp_path / "none")), progress=False, resume=True)
+
+
+def test_a_run_resumed_from_a_log_without_a_newer_column_keeps_its_columns(tmp_path):
+    cfg = TrainConfig(**TINY, checkpoint_every=3, temporal_weight=0.5, out_dir=str(tmp_path / "run"))
+    assert train(cfg, progress=False, until=3) == {"stopped_at": 3}
+    log = tmp_path / "run" / "log.csv"
+    with log.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert all(float(r["temporal"]) > 0 for r in rows)
+    old_columns = [c for c in rows[0] if c != "temporal"]  # as a log written before the column existed
+    with log.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=old_columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    train(cfg, progress=False, resume=True)
+    with log.open(newline="") as f:
+        reader = csv.reader(f)
+        header, body = next(reader), list(reader)
+    assert header == old_columns and len(body) == TINY["steps"] and all(len(r) == len(header) for r in body)
 
 
 def test_training_reads_no_uninitialised_memory_so_skipping_the_nan_fill_changes_nothing(tmp_path, monkeypatch):
