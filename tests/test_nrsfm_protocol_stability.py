@@ -106,3 +106,15 @@ def test_a_finalist_with_no_defined_disagreement_never_wins_by_coming_first():
     assert protocol_stability.choose_by_agreement({"diverged": nan, "ok": np.array([0.3, 0.5, np.nan, 0.4])}) == "ok"
     assert protocol_stability.choose_by_agreement({"a": 0.2, "b": 0.1}) == "b"
     assert protocol_stability.choose_by_agreement({"a": nan, "b": nan}) == "a"  # nothing to go on: the earlier
+
+
+def test_a_finalist_with_an_unbounded_frame_loses_to_a_bounded_one_but_not_to_an_undefined_one():
+    # inf (seeds spread about a combined depth of exactly zero) is the worst defined value:
+    # it loses to any finite disagreement, and still beats a finalist with none defined.
+    import numpy as np
+
+    unbounded = np.array([0.1, np.inf, 0.1])
+    assert protocol_stability.choose_by_agreement({"unbounded": unbounded, "finite": np.array([0.5, 0.6, 0.7])}) \
+        == "finite"
+    assert protocol_stability.choose_by_agreement({"undefined": np.full(3, np.nan), "unbounded": unbounded}) \
+        == "unbounded"
