@@ -47,11 +47,12 @@ def depth_roughness(camera_shape: torch.Tensor) -> torch.Tensor:
     mean_f,p (z_f+1,p - z_f,p)^2 / mean_f,p z_f,p^2 (depth centred per frame, because an
     orthographic camera leaves each frame's depth offset open), averaged over windows.
 
-    Why: x, y are the tracks', so the one thing a frame can get wrong on its own is its depth,
-    and the common way to get it wrong is a mirrored frame (z -> -z), which costs about
-    8 / (F - 1) here and nothing in the reprojection term; smooth motion (a camera turning
-    theta per frame) costs about theta^2. Divided by the depth's size so that, like the
-    scale-free nuclear term, it cannot be lowered by flattening the shapes."""
+    Why: x, y are the tracks', so what a frame can get wrong on its own is its depth, for
+    instance a mirrored frame (z -> -z), which costs about 8 / (F - 1) here and nothing in the
+    reprojection term; smooth motion (a camera turning theta per frame) costs about theta^2.
+    Divided by the depth's size so that, like the scale-free nuclear term, it cannot be
+    lowered by flattening the shapes. Off in the defaults: on the development takes it made
+    the depth worse (docs/results.md, "A temporal term in the loss")."""
     z = camera_shape[..., 2]
     z = z - z.mean(-1, keepdim=True)
     if z.shape[-2] < 2:
