@@ -19,6 +19,7 @@ from .models.onednn_linear import LINEAR_BACKENDS
 from .resources import config_path
 
 GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
+NUCLEAR_OVER = ("window", "batch")
 
 
 @dataclass
@@ -53,6 +54,9 @@ class TrainConfig:
     beta: float = 0.1
     use_nuclear: bool = True
     nuclear_scale_free: bool = True  # |S^|_* / |S^|_F instead of |S^|_* / F (losses.py)
+    # the frames one nuclear norm stacks: each window's, aligned by its own GPA (the paper), or
+    # the whole batch's, aligned together by one GPA (models/pipeline.py)
+    nuclear_over: str = "window"
     mean_loss_weight: float = 0.0
     temporal_weight: float = 0.0  # weight of the depth's roughness over a window's frames (losses.py)
     use_canonicalization: bool = False
@@ -96,6 +100,7 @@ FIELD_HELP = {
     "weight_decay": "Adam weight decay", "seed": "random seed (same seed, same run on the same CPU)",
     "device": "cpu, cuda or auto", "alpha": "weight of the reprojection term", "beta": "weight of the nuclear term",
     "use_nuclear": "use the nuclear-norm term", "nuclear_scale_free": "nuclear norm / Frobenius norm (else / F)",
+    "nuclear_over": "window (each window's frames, GPA per window) or batch (all the batch's frames, one GPA)",
     "mean_loss_weight": "weight of the paper's mean-shape loss (0: off)",
     "temporal_weight": "weight of the depth's frame-to-frame roughness in each window (0: off)",
     "use_canonicalization": "C3DPO's canonicalisation loss", "use_gpa": "the GPA layer in training",
@@ -140,6 +145,12 @@ def _check(cfg, name: str):
     if name == "lr_milestones":
         ok = isinstance(v, list) and all(_is_number(m) and 0 < m < 1 for m in v)
         return None if ok else f"lr_milestones must be a list of fractions of the run in (0, 1) (got {v!r})"
+    if name == "nuclear_over":
+        if v not in NUCLEAR_OVER:
+            return f"nuclear_over must be one of {NUCLEAR_OVER} (got {v!r})"
+        if v == "batch" and not cfg.use_gpa:
+            return "nuclear_over='batch' needs use_gpa=true: it is the GPA layer that aligns the batch's frames together"
+        return None
     if name == "gpa_backward":
         return None if v in GPA_BACKWARDS else f"gpa_backward must be one of {GPA_BACKWARDS} (got {v!r})"
     if name == "linear_backend":
@@ -166,7 +177,8 @@ def help_text() -> str:
 FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 # Keys added after run folders had been saved, with the value every run saved before them used.
 # A saved run's config.json lacks them, and must not pick up today's default instead.
-ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten", "temporal_weight": 0.0}
+ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten", "temporal_weight": 0.0,
+               "nuclear_over": "window"}
 
 
 def saved_run_values(values: dict) -> dict:

@@ -42,7 +42,8 @@ RUN_FILES = ("config.json", "log.csv", "eval.csv", "checkpoint.pt", "model.pt", 
 def build_model(cfg: TrainConfig, n_points: int) -> NRSfMNet:
     return NRSfMNet(n_points, n_basis=cfg.n_basis, use_context=cfg.use_context, use_gpa=cfg.use_gpa,
                     all_one_series=cfg.all_one_series, gpa_backward=cfg.gpa_backward, width=cfg.width,
-                    use_canonicalization=cfg.use_canonicalization, linear_backend=cfg.linear_backend)
+                    use_canonicalization=cfg.use_canonicalization, linear_backend=cfg.linear_backend,
+                    gpa_over=cfg.nuclear_over)
 
 
 def load_model(cfg: TrainConfig, path, n_points: int) -> NRSfMNet:
@@ -209,6 +210,9 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     device = _device(cfg, ctx)
     cfg = _buildable_here(cfg, out_dir, doing="training")  # the run's config.json records what it trained with
     local = ctx.shard(cfg.batch)
+    if cfg.nuclear_over == "batch" and ctx.world > 1:  # each process would align only its share
+        raise ConfigError(f"nuclear_over='batch' aligns the whole batch in one GPA and cannot be split over "
+                          f"{ctx.world} processes; train in one process or use nuclear_over='window'")
     sequences = [load_sequence(p) for p in cfg.sequence_paths()]
     windows = concat_windows([make_windows(s, cfg.window, cfg.stride, dilation=fitting_dilation(s.n_frames, cfg.window, cfg.dilation))
                               for s in sequences])

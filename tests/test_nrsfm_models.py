@@ -1,5 +1,6 @@
 """nrsfm_models: Toeplitz operator paths, predictor, context layer, pipeline, loss, training."""
 import json
+import math
 
 import pytest
 import torch
@@ -122,6 +123,49 @@ def test_pseudo_huber_matches_c3dpo_formula():
     d2 = torch.tensor([0.0, 1e-4, 1.0])
     expected = 0.01 * (torch.sqrt(1 + d2 / 1e-4 + 1e-4) - 1)
     torch.testing.assert_close(pseudo_huber(d2), expected)
+
+
+def test_batch_wide_gpa_aligns_every_frame_of_the_batch_together():
+    import procrustes
+
+    torch.manual_seed(0)
+    W, mask = torch.randn(3, 5, 11, 2), torch.ones(3, 5, 11)
+    mask[1, 2, :4] = 0
+    per_window = NRSfMNet(11, width=32)
+    together = NRSfMNet(11, width=32, gpa_over="batch")
+    together.load_state_dict(per_window.state_dict())
+    a, b = per_window(W, mask), together(W, mask)
+    torch.testing.assert_close(b["shape"], a["shape"])  # only the alignment differs
+    assert a["aligned"].shape == (3, 5, 11, 3) and b["aligned"].shape == (1, 15, 11, 3)
+    expected = procrustes.GPALayer(tol=1e-8, max_iter=100)(a["shape"].reshape(1, 15, 11, 3), mask.reshape(1, 15, 11))
+    torch.testing.assert_close(b["aligned"], expected)
+    # one set of 15 frames: a single 15 x 3P matrix, not three 5 x 3P ones
+    X = expected.reshape(15, 33)
+    torch.testing.assert_close(nuclear_norm(b["aligned"], scale_free=True),
+                               torch.linalg.matrix_norm(X, ord="nuc") / torch.linalg.matrix_norm(X))
+    together.eval()
+    assert "aligned" not in together(W, mask)  # inference is the same model either way
+    with pytest.raises(ValueError, match="gpa_over"):
+        NRSfMNet(11, width=32, gpa_over="sequence")
+
+
+def test_nuclear_over_is_checked_and_trains(tmp_path, monkeypatch):
+    from nrsfm_models import distributed
+    from nrsfm_models.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="nuclear_over must be one of"):
+        TrainConfig(nuclear_over="all")
+    with pytest.raises(ConfigError, match="needs use_gpa=true"):
+        TrainConfig(nuclear_over="batch", use_gpa=False)
+    cfg = TrainConfig(sequence="akhter_yoga", steps=4, batch=4, width=32, out_dir=str(tmp_path / "run"),
+                      log_every=100, plots=False, nuclear_over="batch")
+    assert math.isfinite(train(cfg, progress=False)["mpjpe_best_flip"])
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["nuclear_over"] == "batch"
+    # split over processes, each would align only its share of the batch: refused, not silently different
+    monkeypatch.setattr(distributed, "setup", lambda: distributed.Context(rank=0, world=2))
+    monkeypatch.setattr(distributed, "teardown", lambda ctx: None)
+    with pytest.raises(ConfigError, match="cannot be split over 2 processes"):
+        train(TrainConfig(**{**cfg.__dict__, "out_dir": str(tmp_path / "split")}), progress=False)
 
 
 def _turning_camera(frames: int, per_frame: float) -> torch.Tensor:

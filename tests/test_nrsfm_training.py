@@ -66,6 +66,7 @@ def test_a_saved_run_keeps_the_value_of_keys_newer_than_it(tmp_path, monkeypatch
     assert config.ADDED_LATER["hide_points"] == 0.0  # every run before it hid nothing
     assert config.ADDED_LATER["linear_backend"] == "aten"  # every run before it multiplied in torch's BLAS
     assert config.ADDED_LATER["temporal_weight"] == 0.0  # every run before it had no temporal term
+    assert config.ADDED_LATER["nuclear_over"] == "window"  # every run before it aligned each window on its own
     monkeypatch.setattr(config, "ADDED_LATER", {"dilation": 2})
     old = {k: v for k, v in asdict(TrainConfig()).items() if k != "dilation"}
     (tmp_path / "config.json").write_text(json.dumps(old))

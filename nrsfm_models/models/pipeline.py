@@ -18,14 +18,16 @@ class NRSfMNet(nn.Module):
     """``forward(W, mask)`` with W (B, F, P, 2) normalised windows and mask (B, F, P) returns a
     dict: ``shape`` S~ (B, F, P, 3) in each frame's canonical frame, ``rotation`` (B, F, 3, 3),
     ``camera_shape`` = S~ R^T (the reconstruction in the camera frame), and, when the GPA layer
-    is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights.
+    is on and the module is training, ``aligned`` = GPA(S~) with the mask as weights: per window
+    (B, F, P, 3), or with ``gpa_over="batch"`` all B * F frames aligned together (1, B * F, P, 3),
+    so that the nuclear term sees the batch as one low-rank set.
     ``canonical_rotations`` (B, F, n, 3, 3), optional, are the random rotations of the
     canonicalisation loss (drawn inside when not given). ``linear_backend`` "onednn" runs the
     float32 CPU products of every linear layer in oneDNN (onednn_linear.py)."""
 
     def __init__(self, n_points: int, *, n_basis: int = 10, use_context: bool = True, use_gpa: bool = True,
                  all_one_series: bool = False, gpa_backward: str = "one_step", width: int = 1024,
-                 use_canonicalization: bool = False, linear_backend: str = "aten"):
+                 use_canonicalization: bool = False, linear_backend: str = "aten", gpa_over: str = "window"):
         super().__init__()
         self.predictor = C3DPOPredictor(n_points, n_basis, width)
         # C3DPO's psi, sharing the predictor's shape basis ("Ours Canonical" and the C3DPO baseline)
@@ -34,6 +36,9 @@ class NRSfMNet(nn.Module):
         self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
+        if gpa_over not in ("window", "batch"):
+            raise ValueError(f"NRSfMNet: gpa_over must be 'window' or 'batch'; got {gpa_over!r}")
+        self.gpa_over = gpa_over
         if linear_backend not in LINEAR_BACKENDS:
             raise ValueError(f"NRSfMNet: linear_backend must be one of {LINEAR_BACKENDS}; got {linear_backend!r}")
         if linear_backend == "onednn":
@@ -50,7 +55,11 @@ class NRSfMNet(nn.Module):
         use_gpa = (self.training if with_gpa is None else with_gpa) and self.gpa is not None
         if use_gpa:
             weights = mask if procrustes.gpa_modes.get_mode(self.gpa_backward).weights else None
-            out["aligned"] = self.gpa(shape, weights)
+            if self.gpa_over == "batch":
+                out["aligned"] = self.gpa(shape.reshape(1, B * F, P, 3),
+                                          None if weights is None else weights.reshape(1, B * F, P))
+            else:
+                out["aligned"] = self.gpa(shape, weights)
         if self.training and self.canonicalization is not None:
             out["canonicalization"] = self.canonicalization.loss(
                 shape.reshape(B * F, P, 3),
