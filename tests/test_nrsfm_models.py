@@ -157,6 +157,8 @@ def test_nuclear_over_is_checked_and_trains(tmp_path, monkeypatch):
         TrainConfig(nuclear_over="all")
     with pytest.raises(ConfigError, match="needs use_gpa=true"):
         TrainConfig(nuclear_over="batch", use_gpa=False)
+    with pytest.raises(ConfigError, match="use gpa_backward='prn_vjp'"):
+        TrainConfig(nuclear_over="batch", gpa_backward="prn")
     cfg = TrainConfig(sequence="akhter_yoga", steps=4, batch=4, width=32, out_dir=str(tmp_path / "run"),
                       log_every=100, plots=False, nuclear_over="batch")
     assert math.isfinite(train(cfg, progress=False)["mpjpe_best_flip"])
