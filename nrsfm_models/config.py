@@ -150,7 +150,8 @@ def _check(cfg, name: str):
             return f"nuclear_over must be one of {NUCLEAR_OVER} (got {v!r})"
         if v == "batch" and not cfg.use_gpa:
             return "nuclear_over='batch' needs use_gpa=true: it is the GPA layer that aligns the batch's frames together"
-        if v == "batch" and cfg.gpa_backward == "prn":  # two (3 P B F)^2 matrices: ~32 GB in float32 at 16 x 32 frames of 41 points
+        # two (3 P B F)^2 matrices: ~32 GB in float32 at 16 x 32 frames of 41 points
+        if v == "batch" and cfg.gpa_backward == "prn":
             return ("nuclear_over='batch' with gpa_backward='prn' would build the dense PRN Jacobian over every frame "
                     "of the batch; use gpa_backward='prn_vjp' (the same derivative) or nuclear_over='window'")
         return None
