@@ -16,10 +16,10 @@ from . import atomic
 
 from .errors import ConfigError
 from .models.onednn_linear import LINEAR_BACKENDS
+from .models.pipeline import GPA_GROUPINGS
 from .resources import config_path
 
 GPA_BACKWARDS = gpa_modes.names()  # the registered GPA backward modes
-NUCLEAR_OVER = ("window", "batch")
 
 
 @dataclass
@@ -146,8 +146,8 @@ def _check(cfg, name: str):
         ok = isinstance(v, list) and all(_is_number(m) and 0 < m < 1 for m in v)
         return None if ok else f"lr_milestones must be a list of fractions of the run in (0, 1) (got {v!r})"
     if name == "nuclear_over":
-        if v not in NUCLEAR_OVER:
-            return f"nuclear_over must be one of {NUCLEAR_OVER} (got {v!r})"
+        if v not in GPA_GROUPINGS:
+            return f"nuclear_over must be one of {GPA_GROUPINGS} (got {v!r})"
         if v == "batch" and not cfg.use_gpa:
             return "nuclear_over='batch' needs use_gpa=true: it is the GPA layer that aligns the batch's frames together"
         # two (3 P B F)^2 matrices: ~32 GB in float32 at 16 x 32 frames of 41 points

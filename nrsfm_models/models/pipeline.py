@@ -14,6 +14,11 @@ from .onednn_linear import LINEAR_BACKENDS, route_linear_layers_through_onednn
 from .predictor import C3DPOPredictor
 
 
+# How the GPA layer groups the frames in training: each window on its own (the paper), or every
+# frame of the batch together, so that the nuclear term sees one low-rank set (config.nuclear_over)
+GPA_GROUPINGS = ("window", "batch")
+
+
 class NRSfMNet(nn.Module):
     """``forward(W, mask)`` with W (B, F, P, 2) normalised windows and mask (B, F, P) returns a
     dict: ``shape`` S~ (B, F, P, 3) in each frame's canonical frame, ``rotation`` (B, F, 3, 3),
@@ -36,8 +41,8 @@ class NRSfMNet(nn.Module):
         self.context = ContextLayer(n_points, all_one_series=all_one_series) if use_context else None
         self.gpa = procrustes.GPALayer(tol=1e-8, max_iter=100, backward=gpa_backward) if use_gpa else None
         self.gpa_backward = gpa_backward
-        if gpa_over not in ("window", "batch"):
-            raise ValueError(f"NRSfMNet: gpa_over must be 'window' or 'batch'; got {gpa_over!r}")
+        if gpa_over not in GPA_GROUPINGS:
+            raise ValueError(f"NRSfMNet: gpa_over must be one of {GPA_GROUPINGS}; got {gpa_over!r}")
         self.gpa_over = gpa_over
         if linear_backend not in LINEAR_BACKENDS:
             raise ValueError(f"NRSfMNet: linear_backend must be one of {LINEAR_BACKENDS}; got {linear_backend!r}")
