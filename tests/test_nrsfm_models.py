@@ -139,6 +139,7 @@ def test_batch_wide_gpa_aligns_every_frame_of_the_batch_together():
     assert a["aligned"].shape == (3, 5, 11, 3) and b["aligned"].shape == (1, 15, 11, 3)
     expected = procrustes.GPALayer(tol=1e-8, max_iter=100)(a["shape"].reshape(1, 15, 11, 3), mask.reshape(1, 15, 11))
     torch.testing.assert_close(b["aligned"], expected)
+    assert not torch.allclose(a["aligned"].reshape(1, 15, 11, 3), expected, atol=1e-3)  # not per window, reshaped
     # one set of 15 frames: a single 15 x 3P matrix, not three 5 x 3P ones
     X = expected.reshape(15, 33)
     torch.testing.assert_close(nuclear_norm(b["aligned"], scale_free=True),
