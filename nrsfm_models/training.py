@@ -240,6 +240,7 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
         save_config(cfg, out_dir / "config.json")
         _truncate_log(out_dir / "log.csv", first - 1)
         _truncate_log(out_dir / "eval.csv", first - 1)
+        log_columns = _columns_of(out_dir / "log.csv", LOG_COLUMNS)  # once: a run's header does not change
     net = model
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
@@ -260,12 +261,13 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
         if not math.isfinite(logged["loss"]):
             raise FloatingPointError(f"training diverged: the loss is {logged['loss']} at step {step}")
         if ctx.is_main:
-            _append_row(out_dir / "log.csv", LOG_COLUMNS,
+            _append_row(out_dir / "log.csv", log_columns,
                         {**logged, "step": step, "lr": lr, "seconds": time.perf_counter() - started})
             shown = {"loss": logged["loss"], "reproj": logged["reprojection"]}
             if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
                 summary = _summary(evaluate(model, sequences, cfg.window, device, dilation=cfg.dilation))
-                _append_row(out_dir / "eval.csv", ("step", *summary), {"step": step, **summary})
+                _append_row(out_dir / "eval.csv", _columns_of(out_dir / "eval.csv", ("step", *summary)),
+                            {"step": step, **summary})
                 shown["mpjpe"] = summary["mpjpe_best_flip"]
             if bar is not None:
                 bar.update(step, **shown)
@@ -305,7 +307,8 @@ def _finish(cfg, model, sequences, device, out_dir: Path, seconds: float) -> dic
     result = {**summary, "train_seconds": seconds, "steps": cfg.steps,
               "tracks_fingerprints": [s.tracks_fingerprint() for s in sequences], **scores}
     if summary:
-        _append_row(out_dir / "eval.csv", ("step", *summary), {"step": cfg.steps, **summary})
+        _append_row(out_dir / "eval.csv", _columns_of(out_dir / "eval.csv", ("step", *summary)),
+                    {"step": cfg.steps, **summary})
     atomic.write_json(out_dir / "metrics.json", result)  # before the plots: a plotting failure never loses it
     if cfg.plots:
         write_plots(model, sequences[0], cfg.window, out_dir, device, dilation=cfg.dilation)
@@ -336,13 +339,20 @@ def _summary(per_sequence: dict) -> dict:
     return per_sequence.get("mean", next(iter(per_sequence.values())))
 
 
-def _append_row(path: Path, columns, row: dict) -> None:
-    """A row under the file's own header where it has one: a run resumed from a log written
-    before a column was added keeps that log's columns instead of misaligning its rows."""
-    new = not path.is_file() or path.stat().st_size == 0
-    if not new:
+def _columns_of(path: Path, default) -> tuple:
+    """The header of the CSV file at ``path``, or ``default`` where it has none: a run resumed
+    from a log written before a column was added keeps that log's columns instead of
+    misaligning its rows."""
+    if path.is_file() and path.stat().st_size:
         with path.open(newline="") as f:
-            columns = next(csv.reader(f), None) or columns
+            header = next(csv.reader(f), None)
+        if header:
+            return tuple(header)
+    return tuple(default)
+
+
+def _append_row(path: Path, columns, row: dict) -> None:
+    new = not path.is_file() or path.stat().st_size == 0
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(columns), restval="nan", extrasaction="ignore")
         if new:
