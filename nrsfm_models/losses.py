@@ -57,6 +57,10 @@ def depth_roughness(camera_shape: torch.Tensor) -> torch.Tensor:
     z = z - z.mean(-1, keepdim=True)
     if z.shape[-2] < 2:
         return z.new_zeros(())
+    # The ratio does not change when a window's depth is scaled, nor does its gradient when the
+    # scale is held constant; dividing by the largest |z| first keeps the squares inside float32
+    # (at 1e-20 they underflowed to a roughness of 0, at 1e25 they overflowed to NaN).
+    z = z / z.abs().amax((-2, -1), keepdim=True).clamp(min=torch.finfo(z.dtype).tiny).detach()
     motion = (z[..., 1:, :] - z[..., :-1, :]).pow(2).mean((-2, -1))
     return (motion / z.pow(2).mean((-2, -1)).clamp(min=1e-12)).mean()
 

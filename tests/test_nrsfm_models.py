@@ -191,6 +191,8 @@ def test_depth_roughness_is_small_for_smooth_motion_and_large_for_a_mirrored_fra
     shifted[0, 5:, :, 2] += 7.0  # an orthographic camera leaves each frame's depth offset open
     torch.testing.assert_close(depth_roughness(shifted), depth_roughness(smooth))
     assert depth_roughness(smooth[:, :1]) == 0  # one frame: nothing to compare
+    for scale in (1e-20, 1e25):  # as right at any float32 scale, neither underflowing to 0 nor overflowing
+        torch.testing.assert_close(depth_roughness((scale * mirrored).float()), depth_roughness(mirrored).float())
 
 
 def test_depth_roughness_gradients_in_float64():
