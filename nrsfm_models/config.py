@@ -15,6 +15,7 @@ from procrustes import gpa_modes
 from . import atomic
 
 from .errors import ConfigError
+from .models.basis_init import BASIS_INITS
 from .models.onednn_linear import LINEAR_BACKENDS
 from .models.pipeline import GPA_GROUPINGS
 from .resources import config_path
@@ -66,6 +67,9 @@ class TrainConfig:
     all_one_series: bool = False
     gpa_backward: str = "one_step"
     n_basis: int = 5
+    # the shape basis's start: near zero ("random", the paper's) or BMM's mean shape and principal
+    # deformations on the training tracks ("bmm", models/basis_init.py)
+    basis_init: str = "random"
     width: int = 256
     linear_backend: str = "onednn"  # 0.68-0.89 of aten's step time here; the two round differently (docs/nrsfm.md)
     # outputs
@@ -106,6 +110,7 @@ FIELD_HELP = {
     "use_canonicalization": "C3DPO's canonicalisation loss", "use_gpa": "the GPA layer in training",
     "use_context": "the context (sequence) layer", "all_one_series": "context layer with an all-one series vector",
     "gpa_backward": f"GPA backward mode: {', '.join(GPA_BACKWARDS)}", "n_basis": "shape basis size K",
+    "basis_init": "random (near zero) or bmm (the shape basis starts from BMM's shapes of the training tracks)",
     "width": "hidden width of the networks",
     "linear_backend": "aten (torch's BLAS) or onednn: the library of the linear layers' float32 CPU products "
                       "(on a GPU both run torch's own kernels; where torch lacks oneDNN, onednn trains as aten)",
@@ -155,6 +160,8 @@ def _check(cfg, name: str):
             return ("nuclear_over='batch' with gpa_backward='prn' would build the dense PRN Jacobian over every frame "
                     "of the batch; use gpa_backward='prn_vjp' (the same derivative) or nuclear_over='window'")
         return None
+    if name == "basis_init":
+        return None if v in BASIS_INITS else f"basis_init must be one of {BASIS_INITS} (got {v!r})"
     if name == "gpa_backward":
         return None if v in GPA_BACKWARDS else f"gpa_backward must be one of {GPA_BACKWARDS} (got {v!r})"
     if name == "linear_backend":
@@ -182,7 +189,7 @@ FIELD_NAMES = frozenset(f.name for f in fields(TrainConfig))
 # Keys added after run folders had been saved, with the value every run saved before them used.
 # A saved run's config.json lacks them, and must not pick up today's default instead.
 ADDED_LATER = {"dilation": 1, "hide_points": 0.0, "linear_backend": "aten", "temporal_weight": 0.0,
-               "nuclear_over": "window"}
+               "nuclear_over": "window", "basis_init": "random"}
 
 
 def saved_run_values(values: dict) -> dict:

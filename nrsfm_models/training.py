@@ -28,6 +28,7 @@ from .errors import CheckpointError, ConfigError, Interrupted, NotARunFolder, Ru
 from .evaluation import evaluate, reconstruct_sequence, report
 from .losses import nrsfm_loss
 from .models import NRSfMNet, onednn_linear
+from .models.basis_init import classical_shape_model, set_shape_model
 from .models.canonical import random_rotations
 from .progress import ProgressBar
 from .stopping import StopSignals
@@ -217,7 +218,10 @@ def _train(cfg: TrainConfig, ctx: distributed.Context, progress: bool, resume: b
     windows = concat_windows([make_windows(s, cfg.window, cfg.stride, dilation=fitting_dilation(s.n_frames, cfg.window, cfg.dilation))
                               for s in sequences])
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg, windows.W.shape[2]).to(device)
+    model = build_model(cfg, windows.W.shape[2])
+    if cfg.basis_init == "bmm" and not resume:  # a resumed run restores the basis it trained
+        set_shape_model(model.predictor.shape_basis, *classical_shape_model(sequences, cfg.n_basis))
+    model = model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     n_rotations = model.canonicalization.n_rotations if model.canonicalization is not None else 0

@@ -1,0 +1,77 @@
+"""Starting the predictor's shape basis from BMM's reconstruction of the training tracks.
+
+The predictor's last layer is the shape model: weight = basis (3P x K), bias = mean shape. By
+default both start near zero, so the network begins with flat shapes and must find depth and
+its sign from the loss alone. ``basis_init="bmm"`` (config) starts them instead from the
+classical answer on the same 2-D tracks, without ground truth:
+
+1. BMM (baselines/bmm.py) on each training sequence: S_f (P x 3) in the camera frame.
+2. Each sequence's shapes divided by the RMS of its centred 2-D points: the windows' units
+   (data/windows.py divides each window by that RMS over the window).
+3. GPA (procrustes.gpa, rotations only) over all frames of all sequences, so the shapes share
+   one frame: X_f = R_f S_f, mean M.
+4. The mean goes into the bias, and the K leading principal directions of X_f - M, each times
+   its standard deviation over the frames, into the basis columns: a coefficient of 1 is one
+   standard deviation of BMM's deformation along that direction.
+
+BMM's global depth reflection stays undetermined (orthographic); the mean fixes one chirality
+for every frame, which is the point: a frame can no longer flip its depth sign alone by a
+small change of its coefficients.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+
+import procrustes
+
+from ..data.sequence import DataError, Sequence
+
+BASIS_INITS = ("random", "bmm")
+
+
+def _window_units(sequence: Sequence) -> float:
+    """The RMS of the centred 2-D points over the whole sequence (windows.py's per-window scale,
+    over every frame): BMM's shapes divided by it are in the units the network sees."""
+    W = sequence.W - sequence.W.mean(1, keepdims=True)
+    scale = float(np.sqrt((W ** 2).sum() / (W.shape[0] * W.shape[1])))
+    return scale if scale > 0 else 1.0
+
+
+def classical_shape_model(sequences, n_basis: int) -> tuple:
+    """(mean (P, 3), basis (n_basis, P, 3), float64 numpy) from BMM's shapes of ``sequences``
+    (module docstring). Every point must be observed in every frame: BMM needs complete tracks."""
+    from ..baselines.bmm import BMMNotConverged, bmm
+
+    shapes = []
+    for sequence in sequences:
+        if not bool(np.all(sequence.mask)):
+            raise DataError(f"basis_init='bmm': {sequence.name} has missing points, and BMM needs every point in "
+                            "every frame; use basis_init='random'")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", BMMNotConverged)  # an unconverged BMM still gives a usable start
+            shapes.append(bmm(sequence).S / _window_units(sequence))
+    S = torch.as_tensor(np.concatenate(shapes), dtype=torch.float64)
+    aligned = procrustes.gpa(S, tol=1e-10, max_iter=500).aligned  # (F, P, 3)
+    mean = aligned.mean(0)
+    deviations = (aligned - mean).reshape(aligned.shape[0], -1)
+    _, singular, directions = torch.linalg.svd(deviations, full_matrices=False)
+    k = min(n_basis, directions.shape[0])
+    basis = torch.zeros(n_basis, deviations.shape[1], dtype=torch.float64)
+    basis[:k] = directions[:k] * (singular[:k, None] / np.sqrt(aligned.shape[0]))
+    P = S.shape[1]
+    return mean.numpy(), basis.reshape(n_basis, P, 3).numpy()
+
+
+@torch.no_grad()
+def set_shape_model(shape_layer: torch.nn.Linear, mean: np.ndarray, basis: np.ndarray) -> None:
+    """Writes ``mean`` (P, 3) into the layer's bias and ``basis`` (K, P, 3) into its weight's
+    columns (weight: (3P, K), so that shape = weight @ coefficients + bias)."""
+    K = basis.shape[0]
+    if shape_layer.weight.shape != (mean.size, K):
+        raise ValueError(f"set_shape_model: the layer maps {shape_layer.weight.shape[1]} coefficients to "
+                         f"{shape_layer.weight.shape[0]} coordinates; got a basis of {K} shapes of {mean.shape[0]} points")
+    shape_layer.bias.copy_(torch.as_tensor(mean.reshape(-1)))
+    shape_layer.weight.copy_(torch.as_tensor(basis.reshape(K, -1).T))
