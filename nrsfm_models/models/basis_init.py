@@ -5,7 +5,8 @@ default both start near zero, so the network begins with flat shapes and must fi
 its sign from the loss alone. ``basis_init="bmm"`` (config) starts them instead from the
 classical answer on the same 2-D tracks, without ground truth:
 
-1. BMM (baselines/bmm.py) on each training sequence: S_f (P x 3) in the camera frame.
+1. BMM (baselines/bmm.py) on each training sequence, over its frames with every point
+   observed: S_f (P x 3) in the camera frame.
 2. Each sequence's shapes divided by the RMS of its centred 2-D points: the windows' units
    (data/windows.py divides each window by that RMS over the window).
 3. GPA (procrustes.gpa, rotations only) over all frames of all sequences, so the shapes share
@@ -30,29 +31,41 @@ import procrustes
 from ..data.sequence import DataError, Sequence
 
 BASIS_INITS = ("random", "bmm")
+# fewer complete frames than this and BMM's rank and sign rules have too little to work with
+MIN_COMPLETE_FRAMES = 10
 
 
-def _window_units(sequence: Sequence) -> float:
-    """The RMS of the centred 2-D points over the whole sequence (windows.py's per-window scale,
-    over every frame): BMM's shapes divided by it are in the units the network sees."""
-    W = sequence.W - sequence.W.mean(1, keepdims=True)
-    scale = float(np.sqrt((W ** 2).sum() / (W.shape[0] * W.shape[1])))
+def _window_units(W: np.ndarray) -> float:
+    """The RMS of the centred 2-D points over every frame of W (F, P, 2): windows.py's
+    per-window scale, over the whole sequence; BMM's shapes divided by it are in the units
+    the network sees."""
+    centred = W - W.mean(1, keepdims=True)
+    scale = float(np.sqrt((centred ** 2).sum() / (W.shape[0] * W.shape[1])))
     return scale if scale > 0 else 1.0
+
+
+def complete_frames(sequence: Sequence) -> np.ndarray:
+    """The tracks (F', P, 2) of the frames in which every point is observed, in order: BMM needs
+    complete tracks, and a basis needs no particular frame, only enough of them."""
+    complete = np.asarray(sequence.mask, dtype=bool).all(1)
+    if complete.sum() < MIN_COMPLETE_FRAMES:
+        raise DataError(f"basis_init='bmm': {sequence.name} has {int(complete.sum())} frames with every point "
+                        f"observed, fewer than {MIN_COMPLETE_FRAMES}; BMM needs complete tracks. Use "
+                        "basis_init='random'")
+    return np.asarray(sequence.W, dtype=np.float64)[complete]
 
 
 def classical_shape_model(sequences, n_basis: int) -> tuple:
     """(mean (P, 3), basis (n_basis, P, 3), float64 numpy) from BMM's shapes of ``sequences``
-    (module docstring). Every point must be observed in every frame: BMM needs complete tracks."""
+    (module docstring), on the frames of each in which every point is observed."""
     from ..baselines.bmm import BMMNotConverged, bmm
 
     shapes = []
     for sequence in sequences:
-        if not bool(np.all(sequence.mask)):
-            raise DataError(f"basis_init='bmm': {sequence.name} has missing points, and BMM needs every point in "
-                            "every frame; use basis_init='random'")
+        W = complete_frames(sequence)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", BMMNotConverged)  # an unconverged BMM still gives a usable start
-            shapes.append(bmm(sequence).S / _window_units(sequence))
+            shapes.append(bmm(W).S / _window_units(W))
     S = torch.as_tensor(np.concatenate(shapes), dtype=torch.float64)
     aligned = procrustes.gpa(S, tol=1e-10, max_iter=500).aligned  # (F, P, 3)
     mean = aligned.mean(0)
@@ -61,8 +74,7 @@ def classical_shape_model(sequences, n_basis: int) -> tuple:
     k = min(n_basis, directions.shape[0])
     basis = torch.zeros(n_basis, deviations.shape[1], dtype=torch.float64)
     basis[:k] = directions[:k] * (singular[:k, None] / np.sqrt(aligned.shape[0]))
-    P = S.shape[1]
-    return mean.numpy(), basis.reshape(n_basis, P, 3).numpy()
+    return mean.numpy(), basis.reshape(n_basis, *mean.shape).numpy()
 
 
 @torch.no_grad()
