@@ -1,0 +1,112 @@
+"""Does the training objective single out the truth? The record behind docs/results.md, "The
+objective at the truth".
+
+    python scripts/objective_at_truth.py truth SEQUENCE [SEQUENCE ...]   # exact fits of the tracks
+    python scripts/objective_at_truth.py runs RUN_DIR [RUN_DIR ...]      # trained models against the truth
+
+The loss is alpha * reprojection + beta * the scale-free nuclear norm of each GPA-aligned window
+(losses.py). Over the windows training draws (32 frames, stride 8, the defaults):
+
+* ``truth``: the nuclear term of reconstructions that all fit the tracks exactly (reprojection 0):
+  the truth, zero depth, the truth's depth halved and doubled, the truth with every other frame
+  mirrored; and BMM's reconstruction with its own reprojection. Where an exact fit other than
+  the truth scores lower, the objective's minimum is not the truth, whatever the optimiser does.
+* ``runs``: each run's model (eval mode, GPA on) on its training windows, against the truth:
+  reprojection, nuclear term and the weighted loss of both, with the run's Akhter/Dai error.
+  Where the truth's loss is lower, the training stopped above it: an optimisation shortfall,
+  not an objective that prefers the wrong shapes.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+WINDOW, STRIDE = 32, 8  # the TrainConfig defaults
+
+
+def objective_terms(sequence, S: np.ndarray) -> tuple:
+    """(reprojection, scale-free nuclear term) of camera-frame shapes S (F, P, 3) as a
+    reconstruction of ``sequence``, over its training windows, in float64."""
+    import procrustes
+    from nrsfm_models.data import Sequence, make_windows
+    from nrsfm_models.losses import nuclear_norm, reprojection_error
+
+    windows = make_windows(Sequence(sequence.name, sequence.W, sequence.mask, S), WINDOW, STRIDE, dtype=torch.float64)
+    aligned = procrustes.gpa(windows.S, windows.mask).aligned
+    return (reprojection_error(windows.W, windows.mask, windows.S).item(),
+            nuclear_norm(aligned, scale_free=True).item())
+
+
+def exact_fits(sequence) -> dict:
+    """Camera-frame reconstructions of ``sequence`` (which must have its truth) that reproduce
+    its tracks exactly, and BMM's, which need not."""
+    from nrsfm_models.baselines.bmm import bmm
+
+    S = np.asarray(sequence.S, dtype=np.float64)
+    S = S - S.mean(1, keepdims=True)
+    mirrored = S.copy()
+    mirrored[::2, :, 2] *= -1
+    fits = {"truth": S, "zero depth": S * [1, 1, 0], "depth x0.5": S * [1, 1, 0.5], "depth x2": S * [1, 1, 2],
+            "every other frame mirrored": mirrored}
+    if np.asarray(sequence.mask).all():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fits["BMM"] = bmm(sequence).S
+    return fits
+
+
+def model_against_truth(run_dir) -> dict:
+    """A trained run's objective on its own training windows against the truth's."""
+    import procrustes
+    from nrsfm_models.data import make_windows
+    from nrsfm_models.data.tracks import load_sequence
+    from nrsfm_models.losses import nuclear_norm, reprojection_error
+    from nrsfm_models.training import load_run
+
+    cfg, model = load_run(run_dir)
+    sequence = load_sequence(cfg.sequence)
+    windows = make_windows(sequence, cfg.window, cfg.stride)
+    model.eval()
+    with torch.no_grad():
+        out = model(windows.W, windows.mask, with_gpa=True)
+        model_terms = (reprojection_error(windows.W, windows.mask, out["camera_shape"]).item(),
+                       nuclear_norm(out["aligned"], scale_free=True).item())
+        truth = windows.S.double()
+        truth_terms = (reprojection_error(windows.W.double(), windows.mask.double(), truth).item(),
+                       nuclear_norm(procrustes.gpa(truth, windows.mask.double()).aligned, scale_free=True).item())
+    loss = lambda terms: cfg.alpha * terms[0] + cfg.beta * terms[1]  # noqa: E731
+    metrics = json.loads((Path(run_dir) / "metrics.json").read_text())
+    return {"reprojection": model_terms[0], "nuclear": model_terms[1], "loss": loss(model_terms),
+            "truth_reprojection": truth_terms[0], "truth_nuclear": truth_terms[1], "truth_loss": loss(truth_terms),
+            "akhter_error": metrics["akhter_error"]}
+
+
+def main(argv) -> int:
+    if len(argv) < 2 or argv[0] not in ("truth", "runs"):
+        print(__doc__)
+        return 2
+    torch.set_num_threads(1)
+    if argv[0] == "truth":
+        from nrsfm_models.data.tracks import load_sequence
+
+        for reference in argv[1:]:
+            sequence = load_sequence(reference)
+            cells = []
+            for name, S in exact_fits(sequence).items():
+                reprojection, nuclear = objective_terms(sequence, S)
+                cells.append(f"{name}: nuclear {nuclear:.4f}" + (f", reprojection {reprojection:.4f}" if name == "BMM" else ""))
+            print(f"{sequence.name} | " + " | ".join(cells), flush=True)
+    else:
+        for run_dir in argv[1:]:
+            row = model_against_truth(run_dir)
+            print(f"{run_dir} | " + " | ".join(f"{k} {v:.4f}" for k, v in row.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
