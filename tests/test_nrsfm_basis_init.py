@@ -122,3 +122,30 @@ def test_the_option_is_checked_recorded_and_trains(tmp_path):
     bias = load_weights(tmp_path / "run" / "model.pt")["predictor.shape_basis.bias"].double().numpy()
     assert np.abs(mean).max() > 0.5  # a real shape, where the default start is zero
     assert np.abs(bias - mean.reshape(-1)).max() < 2 * 2.5e-3  # two Adam steps of lr 1e-3 from the mean
+
+
+def test_a_non_finite_bmm_answer_is_refused_by_name(monkeypatch):
+    import importlib
+
+    bmm_module = importlib.import_module("nrsfm_models.baselines.bmm")  # the package exports the function
+    sequence, _ = turning_sequence()
+    real = bmm_module.bmm
+
+    def broken(W, *args, **kwargs):
+        result = real(W, *args, **kwargs)
+        result.S[3, 2, 1] = np.nan
+        return result
+
+    monkeypatch.setattr(bmm_module, "bmm", broken)
+    with pytest.raises(DataError, match="BMM's reconstruction of turning is not finite"):
+        classical_shape_model([sequence], 2)
+
+
+def test_an_unconverged_alignment_warns(monkeypatch):
+    from nrsfm_models.models import basis_init
+
+    real = basis_init.procrustes.gpa
+    monkeypatch.setattr(basis_init.procrustes, "gpa",
+                        lambda *a, **k: real(*a, **k)._replace(converged=torch.tensor(False)))
+    with pytest.warns(RuntimeWarning, match="the GPA of BMM's shapes stopped after"):
+        classical_shape_model([turning_sequence()[0]], 2)

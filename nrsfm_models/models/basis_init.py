@@ -65,9 +65,16 @@ def classical_shape_model(sequences, n_basis: int) -> tuple:
         W = complete_frames(sequence)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", BMMNotConverged)  # an unconverged BMM still gives a usable start
-            shapes.append(bmm(W).S / _window_units(W))
-    S = torch.as_tensor(np.concatenate(shapes), dtype=torch.float64)
-    aligned = procrustes.gpa(S, tol=1e-10, max_iter=500).aligned  # (F, P, 3)
+            S = bmm(W).S
+        if not np.isfinite(S).all():
+            raise DataError(f"basis_init='bmm': BMM's reconstruction of {sequence.name} is not finite; use "
+                            "basis_init='random'")
+        shapes.append(S / _window_units(W))
+    result = procrustes.gpa(torch.as_tensor(np.concatenate(shapes), dtype=torch.float64), tol=1e-10, max_iter=500)
+    if not bool(result.converged):  # only a start, still usable, but not what the docs describe
+        warnings.warn(f"basis_init='bmm': the GPA of BMM's shapes stopped after {int(result.n_iter)} iterations "
+                      "without converging; the basis starts from its last iterate", RuntimeWarning, stacklevel=2)
+    aligned = result.aligned  # (F, P, 3)
     mean = aligned.mean(0)
     deviations = (aligned - mean).reshape(aligned.shape[0], -1)
     _, singular, directions = torch.linalg.svd(deviations, full_matrices=False)
