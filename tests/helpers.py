@@ -1,8 +1,10 @@
 """The tests' builders and measures live in the library, in ``procrustes.testing``; this module
 re-exports them for the test files that import ``helpers``, beside the 2-D sequence builder the
-2-D kernel tests share."""
+2-D kernel tests share and the loader of scripts/ that the records' tests share."""
 import dataclasses
+import importlib.util
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -58,3 +60,13 @@ def _onednn_available() -> bool:
 
 # linear_backend "onednn" (nrsfm_models/models/onednn_linear.py) needs torch built with oneDNN
 needs_onednn = pytest.mark.skipif(not _onednn_available(), reason="torch built without oneDNN")
+
+
+def load_script(name: str):
+    """The module of scripts/<name>.py: the scripts are records behind docs/results.md, run as
+    files rather than installed, so their tests load them by path."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -2,24 +2,17 @@
 the nuclear term of exact fits of the tracks, and a trained run's objective against the truth's."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from helpers import load_script
 from nrsfm_models import experiments
 from nrsfm_models.data import Sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "objective_at_truth.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("objective_at_truth", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("objective_at_truth")
 
 
 def rigid_turning(F=64, P=10, seed=0):

@@ -2,24 +2,16 @@
 each refinement runs on a trained run and keeps the observed x, y."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
 
+from helpers import load_script
 from nrsfm_models import experiments
 from nrsfm_models.evaluation import reconstruct_sequence, score
 from nrsfm_models.training import load_run, load_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "refinement_trials.py"
-
-
 def _script():
-    spec = importlib.util.spec_from_file_location("refinement_trials", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("refinement_trials")
 
 
 def test_every_refinement_keeps_the_observations_and_the_row_reads_back(tmp_path):

@@ -220,15 +220,10 @@ def test_the_chosen_rule_is_the_default_of_nrsfm_combine():
 
 def test_the_trials_script_combines_real_runs_and_reports_every_size(tmp_path, capsys):
     # scripts/seed_ensemble_trials.py, the record behind docs/results.md "Combining the seeds"
-    import importlib.util
-    from pathlib import Path
-
+    from helpers import load_script
     from nrsfm_models import experiments
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "seed_ensemble_trials.py"
-    spec = importlib.util.spec_from_file_location("seed_ensemble_trials", script)
-    trials = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(trials)
+    trials = load_script("seed_ensemble_trials")
     runs = []
     for seed in range(3):
         runs.append(tmp_path / f"seed{seed}")

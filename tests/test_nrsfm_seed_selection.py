@@ -2,13 +2,13 @@
 a run's log, the choice, the refusals, the command, and the protocol's table."""
 from __future__ import annotations
 
-import importlib.util
 import json
 from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 
+from helpers import load_script
 from nrsfm_models import cli, experiments, protocol
 from nrsfm_models.config import TrainConfig
 from nrsfm_models.seed_selection import LAST_STEPS, SeedSelectionError, choose, final_nuclear
@@ -141,11 +141,7 @@ def test_a_run_saved_before_a_key_existed_compares_equal_to_one_saved_after(tmp_
 
 
 def _seed_rule_trials():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "seed_rule_trials.py"
-    spec = importlib.util.spec_from_file_location("seed_rule_trials", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("seed_rule_trials")
 
 
 def test_the_seed_trials_train_in_the_protocols_folders_and_score_every_trio(monkeypatch, tmp_path):
