@@ -88,11 +88,28 @@ def test_frames_with_missing_points_are_left_out_and_too_few_complete_frames_are
         classical_shape_model([Sequence("few", sequence.W, few)], 2)
 
 
-def test_several_sequences_share_one_mean():
+def test_several_sequences_share_one_mean_whatever_reflection_bmm_gives_each(monkeypatch):
+    import importlib
+
     a, world = turning_sequence(seed=2)
     b = Sequence("again", a.W[::-1] * 3.0, a.mask)  # the same body, three times the size, in reverse
+    truth = world[0] / window_units(a.W)
     mean, _ = classical_shape_model([a, b], n_basis=2)
-    assert orthogonal_residual(mean, world[0] / window_units(a.W)) < 1e-5  # each in its own units
+    assert orthogonal_residual(mean, truth) < 1e-5  # each in its own units
+    # BMM fixes each sequence's depth reflection on its own; mirror the second one's answer
+    bmm_module = importlib.import_module("nrsfm_models.baselines.bmm")
+    real, calls = bmm_module.bmm, []
+
+    def mirrored_second(W, *args, **kwargs):
+        result = real(W, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            result.S[..., 2] *= -1
+        return result
+
+    monkeypatch.setattr(bmm_module, "bmm", mirrored_second)
+    mean, _ = classical_shape_model([a, b], n_basis=2)
+    assert orthogonal_residual(mean, truth) < 1e-5  # not the average of a body and its mirror image
 
 
 def test_set_shape_model_writes_mean_and_basis_and_checks_sizes():
@@ -148,4 +165,20 @@ def test_an_unconverged_alignment_warns(monkeypatch):
     monkeypatch.setattr(basis_init.procrustes, "gpa",
                         lambda *a, **k: real(*a, **k)._replace(converged=torch.tensor(False)))
     with pytest.warns(RuntimeWarning, match="the GPA of BMM's shapes stopped after"):
+        classical_shape_model([turning_sequence()[0]], 2)
+
+
+def test_an_unconverged_bmm_warns_by_sequence(monkeypatch):
+    import importlib
+
+    bmm_module = importlib.import_module("nrsfm_models.baselines.bmm")
+    real = bmm_module.bmm
+
+    def unconverged(W, *args, **kwargs):
+        result = real(W, *args, **kwargs)
+        result.converged = False
+        return result
+
+    monkeypatch.setattr(bmm_module, "bmm", unconverged)
+    with pytest.warns(RuntimeWarning, match="BMM did not converge on turning"):
         classical_shape_model([turning_sequence()[0]], 2)

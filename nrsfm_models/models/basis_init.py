@@ -10,7 +10,8 @@ classical answer on the same 2-D tracks, without ground truth:
 2. Each sequence's shapes divided by the RMS of its centred 2-D points: the windows' units
    (data/windows.py divides each window by that RMS over the window).
 3. GPA (procrustes.gpa, rotations only) over all frames of all sequences, so the shapes share
-   one frame: X_f = R_f S_f, mean M.
+   one frame: X_f = R_f S_f, mean M. Each sequence after the first is first given the depth
+   reflection under which its mean matches the first one's (BMM leaves one open per sequence).
 4. The mean goes into the bias, and the K leading principal directions of X_f - M, each times
    its standard deviation over the frames, into the basis columns: a coefficient of 1 is one
    standard deviation of BMM's deformation along that direction.
@@ -64,13 +65,16 @@ def classical_shape_model(sequences, n_basis: int) -> tuple:
     for sequence in sequences:
         W = complete_frames(sequence)
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", BMMNotConverged)  # an unconverged BMM still gives a usable start
-            S = bmm(W).S
-        if not np.isfinite(S).all():
+            warnings.simplefilter("ignore", BMMNotConverged)  # said once below, in basis_init's words
+            result = bmm(W)
+        if not np.isfinite(result.S).all():
             raise DataError(f"basis_init='bmm': BMM's reconstruction of {sequence.name} is not finite; use "
                             "basis_init='random'")
-        shapes.append(S / _window_units(W))
-    result = procrustes.gpa(torch.as_tensor(np.concatenate(shapes), dtype=torch.float64), tol=1e-10, max_iter=500)
+        if not result.converged:  # only a start, still usable, but the user should know
+            warnings.warn(f"basis_init='bmm': BMM did not converge on {sequence.name}; the basis starts from its "
+                          "last iterate", RuntimeWarning, stacklevel=2)
+        shapes.append(torch.as_tensor(result.S / _window_units(W), dtype=torch.float64))
+    result = procrustes.gpa(torch.cat(_one_reflection(shapes)), tol=1e-10, max_iter=500)
     if not bool(result.converged):  # only a start, still usable, but not what the docs describe
         warnings.warn(f"basis_init='bmm': the GPA of BMM's shapes stopped after {int(result.n_iter)} iterations "
                       "without converging; the basis starts from its last iterate", RuntimeWarning, stacklevel=2)
@@ -82,6 +86,22 @@ def classical_shape_model(sequences, n_basis: int) -> tuple:
     basis = torch.zeros(n_basis, deviations.shape[1], dtype=torch.float64)
     basis[:k] = directions[:k] * (singular[:k, None] / np.sqrt(aligned.shape[0]))
     return mean.numpy(), basis.reshape(n_basis, *mean.shape).numpy()
+
+
+def _one_reflection(shapes: list) -> list:
+    """Each sequence's BMM shapes with the depth reflection that matches the first sequence's:
+    BMM leaves one global reflection open per sequence, and a GPA (rotations only) cannot undo
+    it, so a mirrored sequence would average with the others into no body at all. Decided on
+    each sequence's GPA mean against the first one's, by the smaller residual after a rotation."""
+    mirror = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    reference = procrustes.gpa(shapes[0], tol=1e-10, max_iter=500).mean
+    chosen = shapes[:1]
+    for S in shapes[1:]:
+        mean = procrustes.gpa(S, tol=1e-10, max_iter=500).mean
+        plain = (procrustes.align_points(mean, reference) - reference).norm()
+        mirrored = (procrustes.align_points(mean * mirror, reference) - reference).norm()
+        chosen.append(S * mirror if mirrored < plain else S)
+    return chosen
 
 
 @torch.no_grad()
