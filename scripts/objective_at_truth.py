@@ -55,22 +55,30 @@ def exact_fits(sequence) -> dict:
             "every other frame mirrored": mirrored}
     if np.asarray(sequence.mask).all():
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            fits["BMM"] = bmm(sequence).S
+            warnings.simplefilter("ignore")  # said in the row's name instead
+            result = bmm(sequence)
+        fits["BMM" if result.converged else "BMM (not converged)"] = result.S
     return fits
 
 
 def model_against_truth(run_dir) -> dict:
     """A trained run's objective on its own training windows against the truth's."""
     import procrustes
-    from nrsfm_models.data import make_windows
+    from nrsfm_models.data import fitting_dilation, make_windows
     from nrsfm_models.data.tracks import load_sequence
     from nrsfm_models.losses import nuclear_norm, reprojection_error
     from nrsfm_models.training import load_run
 
     cfg, model = load_run(run_dir)
-    sequence = load_sequence(cfg.sequence)
-    windows = make_windows(sequence, cfg.window, cfg.stride)
+    paths = cfg.sequence_paths()
+    if len(paths) != 1:
+        raise SystemExit(f"{run_dir}: trained on {len(paths)} sequences; this compares a run with one sequence's truth")
+    sequence = load_sequence(paths[0])
+    if sequence.S is None:
+        raise SystemExit(f"{run_dir}: {sequence.name} has no ground truth to compare with")
+    # the windows training drew from, dilation included
+    windows = make_windows(sequence, cfg.window, cfg.stride,
+                           dilation=fitting_dilation(sequence.n_frames, cfg.window, cfg.dilation))
     model.eval()
     with torch.no_grad():
         out = model(windows.W, windows.mask, with_gpa=True)
@@ -99,7 +107,8 @@ def main(argv) -> int:
             cells = []
             for name, S in exact_fits(sequence).items():
                 reprojection, nuclear = objective_terms(sequence, S)
-                cells.append(f"{name}: nuclear {nuclear:.4f}" + (f", reprojection {reprojection:.4f}" if name == "BMM" else ""))
+                shown = f", reprojection {reprojection:.4f}" if name.startswith("BMM") else ""
+                cells.append(f"{name}: nuclear {nuclear:.4f}{shown}")
             print(f"{sequence.name} | " + " | ".join(cells), flush=True)
     else:
         for run_dir in argv[1:]:

@@ -28,6 +28,7 @@ def test_a_rigid_truth_is_rank_one_and_its_exact_alternatives_are_not():
     sequence = rigid_turning()
     terms = {name: script.objective_terms(sequence, S) for name, S in script.exact_fits(sequence).items()}
     assert set(terms) == {"truth", "zero depth", "depth x0.5", "depth x2", "every other frame mirrored", "BMM"}
+    assert terms["BMM"][0] < 1e-4  # a rigid body is BMM's exact case, up to its iterations' tolerances
     for name in ("truth", "zero depth", "depth x0.5", "depth x2", "every other frame mirrored"):
         assert terms[name][0] < 1e-12, name  # every one reproduces the tracks
     assert terms["truth"][1] == pytest.approx(1.0, abs=1e-6)  # aligned, one shape: |X|_* = |X|_F
@@ -45,3 +46,13 @@ def test_a_trained_run_is_compared_with_its_truth(tmp_path, capsys):
     assert script.main(["runs", str(tmp_path / "run")]) == 0
     assert "truth_loss" in capsys.readouterr().out
     assert script.main([]) == 2
+
+
+def test_a_pooled_run_is_refused_by_name(tmp_path):
+    from nrsfm_models.config import TrainConfig
+    from nrsfm_models.training import train
+
+    train(TrainConfig(sequence=["akhter_pickup", "akhter_yoga"], steps=2, batch=4, width=32, plots=False,
+                      log_every=100, out_dir=str(tmp_path / "pooled")), progress=False)
+    with pytest.raises(SystemExit, match="trained on 2 sequences"):
+        _script().model_against_truth(tmp_path / "pooled")
