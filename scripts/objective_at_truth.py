@@ -12,16 +12,15 @@ The loss is alpha * reprojection + beta * the scale-free nuclear norm of each GP
   mirrored; and BMM's reconstruction with its own reprojection. Where an exact fit other than
   the truth scores lower, the objective's minimum is not the truth, whatever the optimiser does.
 * ``runs``: each run's model (eval mode, GPA on) on its training windows, against the truth:
-  reprojection, nuclear term and the weighted loss of both, with the run's Akhter/Dai error.
+  reprojection, nuclear term and the weighted loss of both, with the run's Akhter/Dai error
+  (scored as `nrsfm eval` scores it).
   Where the truth's loss is lower, the training stopped above it: an optimisation shortfall,
   not an objective that prefers the wrong shapes.
 """
 from __future__ import annotations
 
-import json
 import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -66,6 +65,7 @@ def model_against_truth(run_dir) -> dict:
     import procrustes
     from nrsfm_models.data import fitting_dilation, make_windows
     from nrsfm_models.data.tracks import load_sequence
+    from nrsfm_models.evaluation import report
     from nrsfm_models.losses import nuclear_norm, reprojection_error
     from nrsfm_models.training import load_run
 
@@ -88,10 +88,11 @@ def model_against_truth(run_dir) -> dict:
         truth_terms = (reprojection_error(windows.W.double(), windows.mask.double(), truth).item(),
                        nuclear_norm(procrustes.gpa(truth, windows.mask.double()).aligned, scale_free=True).item())
     loss = lambda terms: cfg.alpha * terms[0] + cfg.beta * terms[1]  # noqa: E731
-    metrics = json.loads((Path(run_dir) / "metrics.json").read_text())
+    # scored now, as `nrsfm eval` scores it: a metrics.json written under older evaluation rules can differ
+    scored = report(model, [sequence], min(cfg.window, sequence.n_frames), dilation=cfg.dilation)
     return {"reprojection": model_terms[0], "nuclear": model_terms[1], "loss": loss(model_terms),
             "truth_reprojection": truth_terms[0], "truth_nuclear": truth_terms[1], "truth_loss": loss(truth_terms),
-            "akhter_error": metrics["akhter_error"]}
+            "akhter_error": scored["per_sequence"][sequence.name]["akhter_error"]}
 
 
 def main(argv) -> int:
