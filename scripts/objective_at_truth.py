@@ -28,14 +28,15 @@ import torch
 WINDOW, STRIDE = 32, 8  # the TrainConfig defaults
 
 
-def objective_terms(sequence, S: np.ndarray) -> tuple:
+def objective_terms(sequence, S: np.ndarray, window: int = WINDOW, stride: int = STRIDE, dilation: int = 1) -> tuple:
     """(reprojection, scale-free nuclear term) of camera-frame shapes S (F, P, 3) as a
     reconstruction of ``sequence``, over its training windows, in float64."""
     import procrustes
     from nrsfm_models.data import Sequence, make_windows
     from nrsfm_models.losses import nuclear_norm, reprojection_error
 
-    windows = make_windows(Sequence(sequence.name, sequence.W, sequence.mask, S), WINDOW, STRIDE, dtype=torch.float64)
+    windows = make_windows(Sequence(sequence.name, sequence.W, sequence.mask, S), window, stride,
+                           dtype=torch.float64, dilation=dilation)
     aligned = procrustes.gpa(windows.S, windows.mask).aligned
     return (reprojection_error(windows.W, windows.mask, windows.S).item(),
             nuclear_norm(aligned, scale_free=True).item())
@@ -62,7 +63,6 @@ def exact_fits(sequence) -> dict:
 
 def model_against_truth(run_dir) -> dict:
     """A trained run's objective on its own training windows against the truth's."""
-    import procrustes
     from nrsfm_models.data import fitting_dilation, make_windows
     from nrsfm_models.data.tracks import load_sequence
     from nrsfm_models.evaluation import report
@@ -76,17 +76,14 @@ def model_against_truth(run_dir) -> dict:
     sequence = load_sequence(paths[0])
     if sequence.S is None:
         raise SystemExit(f"{run_dir}: {sequence.name} has no ground truth to compare with")
-    # the windows training drew from, dilation included
-    windows = make_windows(sequence, cfg.window, cfg.stride,
-                           dilation=fitting_dilation(sequence.n_frames, cfg.window, cfg.dilation))
+    dilation = fitting_dilation(sequence.n_frames, cfg.window, cfg.dilation)  # the windows training drew from
+    windows = make_windows(sequence, cfg.window, cfg.stride, dilation=dilation)
     model.eval()
     with torch.no_grad():
         out = model(windows.W, windows.mask, with_gpa=True)
         model_terms = (reprojection_error(windows.W, windows.mask, out["camera_shape"]).item(),
                        nuclear_norm(out["aligned"], scale_free=True).item())
-        truth = windows.S.double()
-        truth_terms = (reprojection_error(windows.W.double(), windows.mask.double(), truth).item(),
-                       nuclear_norm(procrustes.gpa(truth, windows.mask.double()).aligned, scale_free=True).item())
+    truth_terms = objective_terms(sequence, sequence.S, cfg.window, cfg.stride, dilation)
     loss = lambda terms: cfg.alpha * terms[0] + cfg.beta * terms[1]  # noqa: E731
     # scored now, as `nrsfm eval` scores it: a metrics.json written under older evaluation rules can differ
     scored = report(model, [sequence], min(cfg.window, sequence.n_frames), dilation=cfg.dilation)
